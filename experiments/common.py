@@ -1,0 +1,358 @@
+"""Shared code of the experiment scripts: RESULTS.md sections, checkpoints and test data, short
+training runs that are reused once finished, rendering chosen viewpoints, and model predictions.
+
+Scripts import this as ``import common`` (Python puts the script's folder on ``sys.path``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import functools
+import importlib
+import json
+import re
+import shlex
+import sys
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import jax
+import numpy as np
+
+from effgrot_jax import checkpoint, evaluate, model, rotations
+
+EXPERIMENTS = Path(__file__).resolve().parent
+DEFAULT_RESULTS = EXPERIMENTS / "RESULTS.md"
+DEFAULT_FIGURES = EXPERIMENTS / "figures"
+BASE_CONFIGS = ("cpu", "tiny")
+UNSEEN_STREAM = 0xE5E7  # seeds the figures' objects apart from data_gen's (seed, object) streams
+RESULTS_HEADER = (
+    "# Results of the experiment scripts\n\n"
+    "Each section below is written by the script it names (see experiments/README.md), with the exact\n"
+    "command and the date of the run. Sections still marked \"not run yet\" hold no numbers.\n"
+)
+
+
+# ----------------------------------------------------------------------------- RESULTS.md
+
+
+def markers(name: str) -> tuple[str, str]:
+    return f"<!-- begin {name} -->", f"<!-- end {name} -->"
+
+
+def command_line(script: str, argv: Sequence[str]) -> str:
+    """The command that reproduces this run, as typed from the repository root."""
+    return " ".join(["python", f"experiments/{script}.py", *map(shlex.quote, argv)])
+
+
+def write_section(results_path, name: str, title: str, body: str, command: str) -> Path:
+    """Writes (or rewrites) section ``name`` of ``results_path``, leaving every other byte alone.
+
+    A section lies between ``<!-- begin NAME -->`` and ``<!-- end NAME -->``; a missing one is
+    appended, a missing file is created with the header.
+    """
+    path = Path(results_path)
+    begin, end = markers(name)
+    section = (f"{begin}\n## {title}\n\nCommand: `{command}`\n\nDate: {datetime.date.today().isoformat()}\n\n"
+               f"{body.strip()}\n{end}")
+    text = path.read_text() if path.exists() else RESULTS_HEADER
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
+    if pattern.search(text):
+        text = pattern.sub(lambda _: section, text, count=1)
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def read_section(results_path, name: str) -> str:
+    """The text between the markers of section ``name`` (ValueError if absent)."""
+    begin, end = markers(name)
+    match = re.search(re.escape(begin) + r"(.*?)" + re.escape(end), Path(results_path).read_text(), re.DOTALL)
+    if match is None:
+        raise ValueError(f"section {name!r} not found in {results_path}")
+    return match.group(1)
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """A GitHub markdown table; floats with one decimal."""
+    cell = lambda x: f"{x:.1f}" if isinstance(x, float) else str(x)  # noqa: E731
+    lines = ["| " + " | ".join(map(cell, header)) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(map(cell, row)) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def parse_markdown_tables(text: str) -> list[list[list[str]]]:
+    """Every markdown table in ``text`` as rows of cells (header first, the ``---`` line dropped)."""
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if not all(set(c) <= {"-", ":"} for c in cells):
+                current.append(cells)
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def figure_markdown(figure: Path, results_path, caption: str) -> str:
+    """An image link to ``figure`` relative to the RESULTS.md that shows it."""
+    import os
+
+    relative = os.path.relpath(Path(figure).resolve(), Path(results_path).resolve().parent)
+    return f"![{caption}]({Path(relative).as_posix()})"
+
+
+def add_output_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--results", default=str(DEFAULT_RESULTS), help="the RESULTS.md to write the section into")
+    parser.add_argument("--figures", default=str(DEFAULT_FIGURES), help="folder for the PNG figures")
+
+
+def parse_counts(text: str, name: str) -> list[int]:
+    """``"16,32,64"`` -> [16, 32, 64]; ValueError naming the argument otherwise."""
+    try:
+        counts = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"`{name}` must be comma-separated integers, got {text!r}") from None
+    if not counts or min(counts) < 1:
+        raise ValueError(f"`{name}` must hold positive integers, got {text!r}")
+    return counts
+
+
+def run_main(main) -> None:
+    """Runs a script's ``main(argv)``, turning ValueErrors into a one-line error and exit code 2."""
+    try:
+        main(sys.argv[1:])
+    except ValueError as error:
+        sys.exit(f"error: {error}")
+
+
+# ----------------------------------------------------------------------------- checkpoints and data
+
+
+def load_checkpoint(path):
+    """``(checkpoint.Trained, encoders.Encoder)`` of a workdir or checkpoint folder."""
+    if not Path(path).exists():
+        raise ValueError(f"`--checkpoint` {path} does not exist")
+    trained = checkpoint.load_trained(path)
+    return trained, evaluate.encoder_for(trained)
+
+
+@functools.lru_cache(maxsize=4)
+def load_test_objects(data: str, split: str, crop_size: int, max_objects: int | None) -> tuple:
+    """The first ``max_objects`` objects (all if None) of a data_gen folder's split, as ObjectViews."""
+    if max_objects is not None and max_objects < 1:
+        raise ValueError(f"`--max-objects` must be >= 1, got {max_objects}")
+    objects = evaluate.load_eval_objects("renders", data, split, crop_size)
+    return tuple(objects[:max_objects])
+
+
+def evaluate_checkpoint(args):
+    """``(trained, per-query errors {K: {object: {method: (Q,)}}})`` for ``args.checkpoint``,
+    ``args.data``, ``args.split``, ``args.refs``, ``args.max_objects``."""
+    refs = parse_counts(args.refs, "--refs")
+    trained, encoder = load_checkpoint(args.checkpoint)
+    objects = load_test_objects(args.data, args.split, evaluate.crop_size_of(trained), args.max_objects)
+    errors = evaluate.per_query_errors(trained, encoder, objects, refs, getattr(args, "inplane_aug", False),
+                                       progress=True)
+    return trained, errors
+
+
+def add_checkpoint_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="training workdir (latest checkpoint) or checkpoint folder")
+    parser.add_argument("--data", required=True, help="data_gen folder with the evaluation objects")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--refs", default="16,32,64", help="comma-separated reference counts")
+    parser.add_argument("--max-objects", type=int, default=None, help="evaluate only the first N objects")
+
+
+# ----------------------------------------------------------------------------- training runs
+
+
+class RunSpec(NamedTuple):
+    """A short training run: its folder name under ``--runs`` and its config overrides (dotted keys)."""
+
+    name: str
+    overrides: dict
+
+
+def run_spec(train_refs: Sequence[int], rotation_augmentation: bool = True, encoder: str | None = None) -> RunSpec:
+    """Named so that equal settings share one run folder across the ablation scripts."""
+    name = "ablation_refs" + "-".join(str(k) for k in train_refs)
+    overrides = {"train.num_refs": tuple(int(k) for k in train_refs)}
+    if not rotation_augmentation:
+        name += "_noaug"
+        overrides["train.rotation_augmentation"] = False
+    if encoder is not None:
+        name += f"_{encoder}"
+        overrides["encoder.name"] = encoder
+    return RunSpec(name, overrides)
+
+
+def experiment_config(base: str, data: str, steps: int, overrides: dict):
+    """``configs/<base>.py`` trained for ``steps`` on ``data``, with ``overrides`` applied."""
+    if base not in BASE_CONFIGS:
+        raise ValueError(f"`--base-config` must be one of {BASE_CONFIGS}, got {base!r}")
+    if steps < 1:
+        raise ValueError(f"`--steps` must be >= 1, got {steps}")
+    config = importlib.import_module(f"effgrot_jax.configs.{base}").get_config()
+    config.train.num_steps = steps
+    # A short run keeps the recipe's warmup, but never spends most of its steps warming up.
+    config.optimizer.warmup_steps = min(config.optimizer.warmup_steps, steps // 10)
+    config.data.path = str(Path(data).resolve())
+    config.update_from_flattened_dict(overrides)
+    return config
+
+
+def finished_step(workdir: Path) -> int:
+    """The step of the latest complete checkpoint in ``workdir`` (0 if none)."""
+    folder = Path(workdir) / checkpoint.CHECKPOINTS
+    steps = [int(p.name) for p in folder.iterdir() if p.name.isdigit() and (p / "metadata").exists()] if folder.is_dir() else []
+    return max(steps, default=0)
+
+
+def train_or_reuse(config, workdir) -> Path:
+    """Trains the run in ``workdir`` (resuming a partial one); a finished run is reused as is.
+
+    Raises ValueError if ``workdir`` holds a run of another config.
+    """
+    from effgrot_jax import train
+
+    workdir = Path(workdir)
+    stored_file = workdir / "config.json"
+    if stored_file.exists():
+        stored, wanted = json.loads(stored_file.read_text()), json.loads(config.to_json())
+        if stored != wanted:
+            differing = sorted(f"{section}.{key}" for section in set(stored) | set(wanted)
+                               for key in set(stored.get(section, {})) | set(wanted.get(section, {}))
+                               if isinstance(wanted.get(section), dict)
+                               and stored.get(section, {}).get(key) != wanted[section].get(key))
+            raise ValueError(f"{workdir} holds a run with another config (differs in {differing or 'its sections'}); "
+                             "delete it or pass another --runs folder")
+    if finished_step(workdir) >= config.train.num_steps:
+        print(f"reusing the finished run {workdir}", file=sys.stderr)
+        return workdir
+    print(f"training {workdir} ({config.train.num_steps} steps)", file=sys.stderr)
+    train.train_and_evaluate(config, workdir)
+    return workdir
+
+
+def train_and_evaluate_run(args, spec: RunSpec) -> dict:
+    """Trains or reuses run ``spec`` (``args``: base_config, data, steps, runs; folder
+    ``runs/<spec.name>_s<steps>``) and evaluates it on
+    ``args.test_data`` (split test, first ``args.max_objects``) at ``args.test_refs``.
+
+    Returns ``evaluate.evaluate_objects`` output plus ``workdir`` and ``step``.
+    """
+    config = experiment_config(args.base_config, args.data, args.steps, spec.overrides)
+    workdir = train_or_reuse(config, Path(args.runs) / f"{spec.name}_s{args.steps}")
+    trained, encoder = load_checkpoint(workdir)
+    objects = load_test_objects(args.test_data, "test", evaluate.crop_size_of(trained), args.max_objects)
+    results = evaluate.evaluate_objects(trained, encoder, objects, parse_counts(args.test_refs, "--test-refs"))
+    return {**results, "workdir": str(workdir), "step": trained.step}
+
+
+def add_run_args(parser: argparse.ArgumentParser, default_steps: int = 3000) -> None:
+    parser.add_argument("--data", required=True, help="data_gen folder with train/val splits")
+    parser.add_argument("--test-data", required=True, help="data_gen folder with the test split")
+    parser.add_argument("--steps", type=int, default=default_steps, help="training steps of every run (same budget)")
+    parser.add_argument("--base-config", default="cpu", help=f"config the runs derive from: {', '.join(BASE_CONFIGS)}")
+    parser.add_argument("--runs", default="runs", help="folder of the run workdirs (ablation_*)")
+    parser.add_argument("--test-refs", default="16,32,64", help="test-time reference counts")
+    parser.add_argument("--max-objects", type=int, default=None, help="evaluate only the first N test objects")
+
+
+def check_run_args(args) -> None:
+    for name in ("data", "test_data"):
+        if not Path(getattr(args, name)).is_dir():
+            raise ValueError(f"`--{name.replace('_', '-')}` {getattr(args, name)} is not a directory")
+    parse_counts(args.test_refs, "--test-refs")
+    if args.base_config not in BASE_CONFIGS:
+        raise ValueError(f"`--base-config` must be one of {BASE_CONFIGS}, got {args.base_config!r}")
+
+
+def acc15_row(label: str, results: dict, method: str = "model") -> list:
+    """``[label, Acc@15 at each K..., median error at each K...]`` of ``evaluate_objects`` output."""
+    entries = results["refs"].values()
+    return [label, *(e[method]["acc15"] for e in entries), *(e[method]["median_err"] for e in entries)]
+
+
+def acc15_header(first: str, results: dict) -> list[str]:
+    ks = list(results["refs"])
+    return [first, *(f"Acc@15, K={k}" for k in ks), *(f"median err (deg), K={k}" for k in ks)]
+
+
+# ----------------------------------------------------------------------------- rendering chosen views
+
+
+def render_settings(crop_size: int):
+    """data_gen's default settings for procedural objects at ``crop_size``."""
+    from data_gen import job
+
+    return job.Settings(size=crop_size, procedural=1)
+
+
+def unseen_objects(count: int, seed: int = 0) -> list:
+    """``count`` procedural objects (lists of Part) from streams no data_gen render uses."""
+    from data_gen import procedural
+
+    return [procedural.make_object(np.random.default_rng([seed, UNSEEN_STREAM, i])) for i in range(count)]
+
+
+def view_rotations(azimuth_deg, elevation_deg, distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cameras at the given azimuths/elevations (V,) (z up, as data_gen's procedural objects), roll 0,
+    looking at the origin: (R (V, 3, 3), t (V, 3))."""
+    from data_gen import cameras
+
+    az, el = np.deg2rad(np.asarray(azimuth_deg, float)), np.deg2rad(np.asarray(elevation_deg, float))
+    centres = distance * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
+    R = cameras.look_at(centres, np.array([0.0, 0.0, 1.0]))
+    return R, -np.einsum("vij,vj->vi", R, centres)
+
+
+class Views(NamedTuple):
+    images: np.ndarray  # (V, S, S, 3) uint8 on black
+    rotations: np.ndarray  # (V, 3, 3) float32
+
+
+def render_at(geometry, azimuth_deg, elevation_deg, crop_size: int, rng: np.random.Generator) -> Views:
+    """Renders ``geometry`` (data_gen procedural parts) at these azimuths/elevations (V,) and crops
+    each view as data_gen does (its camera distance, intrinsics, random lighting and crop box)."""
+    from data_gen import cameras, render, writer
+
+    settings = render_settings(crop_size)
+    R, t = view_rotations(azimuth_deg, elevation_deg, settings.distance)
+    size = settings.full_render_size
+    K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
+    rgb, mask = render.render_views(render.to_pyrender_mesh(geometry), R, t, K, render.sample_lights(rng, len(R)), size)
+    boxes = writer.crop_boxes(mask, settings.margin)
+    crops = np.stack([writer.crop_rgba(rgb[v], mask[v], boxes[v], crop_size) for v in range(len(R))])
+    return Views(np.ascontiguousarray(crops[..., :3]), R.astype(np.float32))
+
+
+# ----------------------------------------------------------------------------- predictions
+
+
+_onboard = jax.jit(model.onboard, static_argnums=0)
+_predict_with_attention = jax.jit(functools.partial(model.predict, return_attention=True), static_argnums=0)
+
+
+def predict_latents(trained, ref_latents, ref_rotations, query_latents) -> tuple[np.ndarray, np.ndarray]:
+    """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from latents."""
+    onboarded = _onboard(trained.net, trained.variables, ref_latents, np.asarray(ref_rotations, np.float32))
+    R, attention = _predict_with_attention(trained.net, trained.variables, onboarded, query_latents)
+    return np.asarray(R), np.asarray(attention)
+
+
+def predict(trained, encoder, refs: Views, query_images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from images."""
+    return predict_latents(trained, evaluate.encode_images(encoder, refs.images), refs.rotations,
+                           evaluate.encode_images(encoder, query_images))
+
+
+def angle_deg(R1, R2) -> np.ndarray:
+    """Geodesic angles (degrees) between broadcast rotations (..., 3, 3), float64."""
+    return np.asarray(rotations.geodesic_angle_deg(np.asarray(R1, np.float32), np.asarray(R2, np.float32)), np.float64)

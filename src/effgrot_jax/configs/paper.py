@@ -1,0 +1,51 @@
+"""The paper's training recipe (Eff-GRot, WACV 2026, section 4.1).
+
+ViT-S (d=384, 12 blocks, 6 heads), 10 objects a batch with 64 references and 30 queries each,
+AdamW at a constant 1e-5, 64x64 crops, 2,000 steps, TAESD latents, background augmentation.
+The paper starts from DINOv2 weights: set ``--config.init.dinov2_path=...`` when you have them.
+
+    python -m effgrot_jax.train --config configs/paper.py --config.data.path data/renders --workdir runs/paper
+"""
+
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+
+    config.model = ml_collections.ConfigDict(
+        dict(embed_dim=384, depth=12, num_heads=6, mlp_ratio=4.0, layerscale_init=1.0,
+             attention="query_isolation", dtype="float32")
+    )
+    # Optional DINOv2 checkpoint loaded into the freshly initialised transformer.
+    config.init = ml_collections.ConfigDict(dict(dinov2_path=ml_collections.FieldReference(None, field_type=str)))
+
+    config.train = ml_collections.ConfigDict(
+        dict(num_steps=2000, batch_objects=10, num_queries=30, num_refs=(64,), rotation_augmentation=True)
+    )
+    config.optimizer = ml_collections.ConfigDict(
+        dict(lr=1e-5, warmup_steps=0, end_lr=1e-5, weight_decay=0.01, grad_clip=1.0)
+    )
+    config.encoder = ml_collections.ConfigDict(
+        dict(
+            name="taesd",
+            path=ml_collections.FieldReference(None, field_type=str),
+            # Tests and benchmarks: a randomly initialised encoder of this architecture (no weights file).
+            random_init=False,
+        )
+    )
+    config.data = ml_collections.ConfigDict(
+        dict(
+            path=ml_collections.FieldReference(None, field_type=str),
+            crop_size=64,
+            backgrounds="builtin",  # 'none' | 'builtin' | a folder of background images
+            background_variants=4,  # cached latents per view, each on a different background
+            on_the_fly_encoding=False,  # encode every batch with fresh backgrounds instead of the cache
+            encode_batch_size=64,
+        )
+    )
+    config.checkpoint = ml_collections.ConfigDict(dict(every_steps=500, keep=3))
+    config.eval = ml_collections.ConfigDict(dict(every_steps=500, refs=(16, 32, 64), max_objects=20))
+    config.log = ml_collections.ConfigDict(dict(every_steps=10))
+    return config

@@ -1,0 +1,21 @@
+"""The record every dataset loader yields."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class ObjectViews(NamedTuple):
+    """All views of one object.
+
+    ``images`` (V, S, S, 3) uint8 RGB; ``rotations`` (V, 3, 3) float32 object-to-camera rotations
+    in OpenCV camera axes (BOP's ``cam_R_m2c``); ``masks`` (V, S, S) bool, or None when the
+    dataset has none.
+    """
+
+    name: str
+    images: np.ndarray
+    rotations: np.ndarray
+    masks: np.ndarray | None

@@ -1,0 +1,139 @@
+"""The whole job on an offline default: unseen objects in, rotations out, beside the oracle.
+
+    python -m effgrot_jax.demo [--checkpoint DIR] [--out demo_out] [--objects 4] [--views 100]
+
+1. Renders a few procedural objects with data_gen (test split only, a seed no training set uses).
+2. Loads the trained model: ``--checkpoint``, else the one shipped in
+   ``effgrot_jax/pretrained/cpu/``; with neither, renders a small training set and trains a
+   small model (``demo_train_config``) for ``--train-steps`` steps (a few minutes on a CPU).
+3. Evaluates (``effgrot_jax.evaluate``: FPS references, the other views are queries), prints the
+   accuracy table with the oracle and the latent nearest neighbour beside the model, and writes
+   ``OUT/results.json`` and ``OUT/viewing_sphere.png`` (references, ground truth and predictions
+   of the first object).
+
+The encoder weights (TAEF2 for the shipped and the fallback model) are found as
+``effgrot_jax.encoders.resolve_weights`` does: ``$EFFGROT_WEIGHTS_DIR``, the user cache, ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import ml_collections
+import numpy as np
+
+from effgrot_jax import evaluate, viz
+
+PRETRAINED = Path(__file__).parent / "pretrained" / "cpu"
+DEMO_SEED = 20260611  # test objects: geometry follows the seed, so these differ from any seed-0 training set
+TRAIN_SEED = 0
+
+
+def demo_train_config(data_path, steps: int) -> ml_collections.ConfigDict:
+    """The fallback when no model is shipped: the tiny config, widened a little, on TAEF2 latents."""
+    from effgrot_jax.configs import tiny
+
+    config = tiny.get_config()
+    config.model.update(embed_dim=128, depth=4, num_heads=4, mlp_ratio=2.0)
+    config.train.update(num_steps=steps, batch_objects=8, num_queries=16, num_refs=(8, 16, 32))
+    config.optimizer.update(lr=1e-3, warmup_steps=min(100, steps // 10), end_lr=1e-5, weight_decay=0.01)
+    config.encoder.update(name="taef2", random_init=False)
+    config.checkpoint.update(every_steps=steps, keep=1)
+    config.eval.update(every_steps=steps, refs=(16, 32), max_objects=4)
+    config.log.every_steps = max(1, steps // 20)
+    config.data.path = str(data_path)
+    return config
+
+
+def render(out_dir: Path, num_objects: int, views: int, size: int, seed: int, split: str) -> Path:
+    """Procedural objects of one split (data_gen format) in ``out_dir``; resumes a partial render."""
+    from data_gen.job import Settings, run
+
+    fractions = {"train": (1.0, 0.0, 0.0), "test": (0.0, 0.0, 1.0)}[split]
+    settings = Settings(size=size, views=views, procedural=num_objects, split_fractions=fractions)
+    manifest = run(settings, seed, out_dir, progress=True)
+    if not manifest["objects"]:
+        raise RuntimeError(f"data_gen rendered no objects into {out_dir}: {manifest['failed'][:1]}")
+    return out_dir
+
+
+def find_checkpoint(explicit: str | None) -> Path | None:
+    """``--checkpoint`` if given (must exist), else the shipped model if there is one."""
+    if explicit:
+        if not Path(explicit).exists():
+            raise ValueError(f"`--checkpoint` {explicit} does not exist")
+        return Path(explicit)
+    return PRETRAINED if PRETRAINED.is_dir() and any(PRETRAINED.iterdir()) else None
+
+
+def train_fallback(out: Path, steps: int) -> Path:
+    """Renders a training set and trains the demo config in ``out/run``; returns the workdir."""
+    from effgrot_jax import encoders, train
+
+    config = demo_train_config(out / "train_renders", steps)
+    encoders.resolve_weights(config.encoder.name)  # fail before rendering and training, not after
+    render(out / "train_renders", num_objects=64, views=48, size=32, seed=TRAIN_SEED, split="train")
+    workdir = out / "run"
+    print(f"no trained model shipped: training a small one for {steps} steps in {workdir}", file=sys.stderr)
+    train.train_and_evaluate(config, workdir)
+    return workdir
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m effgrot_jax.demo", description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", default=None, help="training workdir or checkpoint folder (default: shipped)")
+    parser.add_argument("--out", default="demo_out", help="output folder")
+    parser.add_argument("--objects", type=int, default=4, help="unseen objects to render")
+    parser.add_argument("--views", type=int, default=100, help="views per unseen object")
+    parser.add_argument("--refs", default="16,32,64", help="comma-separated reference counts")
+    parser.add_argument("--train-steps", type=int, default=1500, help="fallback training steps")
+    return parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from effgrot_jax import checkpoint
+
+    refs_list = evaluate.parse_refs(args.refs)
+    if args.views <= max(refs_list):
+        raise ValueError(f"`--views` ({args.views}) must exceed the largest reference count ({max(refs_list)})")
+    if args.objects < 1:
+        raise ValueError(f"`--objects` must be >= 1, got {args.objects}")
+    out = Path(args.out)
+    found = find_checkpoint(args.checkpoint) or train_fallback(out, args.train_steps)
+    trained = checkpoint.load_trained(found)
+    encoder = evaluate.encoder_for(trained)
+    size = evaluate.crop_size_of(trained)
+    test_dir = render(out / f"test_renders_{size}px_{args.views}v", args.objects, args.views, size, DEMO_SEED, "test")
+    objects = evaluate.load_eval_objects("renders", str(test_dir), "test", size)
+    print(f"model: {found} (step {trained.step}, encoder {encoder.name}); {len(objects)} unseen objects",
+          file=sys.stderr)
+    results = {"checkpoint": str(found), "data": str(test_dir), "format": "renders", "split": "test",
+               **evaluate.evaluate_objects(trained, encoder, objects, refs_list, progress=True)}
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    print(evaluate.format_table(results))
+
+    k = refs_list[len(refs_list) // 2]
+    shown = evaluate.object_predictions(trained, encoder, objects[0], k)
+    errors = np.asarray(evaluate.angular_errors_deg(shown["model"], shown["query_rotations"]))
+    figure = viz.plot_viewing_sphere(
+        shown["ref_rotations"], shown["query_rotations"], shown["model"], out / "viewing_sphere.png",
+        title=f"{objects[0].name}: {k} references, model Acc@15 {100 * np.mean(errors < 15):.0f}%",
+    )
+    print(f"wrote {out / 'results.json'} and {figure}", file=sys.stderr)
+    return results
+
+
+def main(argv=None) -> dict:
+    from effgrot_jax.encoders import WeightsNotFoundError
+
+    try:
+        return run(parse_args(argv))
+    except (ValueError, WeightsNotFoundError) as error:
+        sys.exit(f"error: {error}")
+
+
+if __name__ == "__main__":
+    main()

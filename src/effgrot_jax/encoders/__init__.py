@@ -1,0 +1,94 @@
+"""Frozen image encoders: images (B, H, W, 3) in [0, 1] -> latents (B, H/8, W/8, C).
+
+`load_encoder('taef2')` finds and loads published weights (TAESD `.pth` files, diffusers safetensors);
+`random_encoder(name, key)` builds one with PyTorch-default random weights; `encode(encoder, images)`
+validates and encodes in batches.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+from typing import Any, Callable, NamedTuple
+
+import jax
+import numpy as np
+
+from effgrot_jax.encoders import sdvae, taesd
+from effgrot_jax.encoders.torch_pickle import load_torch_state_dict
+from effgrot_jax.encoders.weights import WEIGHT_FILES, WeightsNotFoundError, resolve_weights, sha256_of
+from effgrot_jax.validation import check_images
+
+NAMES = tuple(WEIGHT_FILES)
+DOWNSAMPLING = 8
+
+
+class Encoder(NamedTuple):
+    name: str
+    params: Any
+    apply: Callable  # (params, images (B, H, W, 3) in [0, 1]) -> (B, H/8, W/8, C); jitted, pure
+    latent_channels: int
+    fingerprint: str  # identifies the weights; the latent-cache key
+
+
+def _check_name(name: str) -> None:
+    if name not in NAMES:
+        raise ValueError(f"`name` must be one of {list(NAMES)}, got {name!r}")
+
+
+def load_state_dict(path) -> dict[str, np.ndarray]:
+    """A `torch.save` zip file or a safetensors file -> `{key: np.ndarray}` (numpy dtypes; bfloat16 via ml_dtypes)."""
+    path = Path(path)
+    if zipfile.is_zipfile(path):
+        return load_torch_state_dict(path)
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="flax") as file:
+            return {key: np.asarray(file.get_tensor(key)) for key in file.keys()}
+    except Exception as error:  # safetensors raises its own error types
+        raise ValueError(f"`path` {path} is neither a torch.save zip nor a safetensors file: {error}") from error
+
+
+def _from_state_dict(name: str, state_dict) -> tuple[Any, Callable, int]:
+    if name == "sdvae":
+        return sdvae.params_from_state_dict(state_dict), sdvae.apply, sdvae.LATENT_CHANNELS
+    channels, pool = taesd.infer_variant(state_dict)
+    if (channels, pool) != taesd.VARIANTS[name]:
+        raise ValueError(f"weights have {channels} latent channels (pool branch: {pool}), but {name!r} has "
+                         f"{taesd.VARIANTS[name][0]} (pool branch: {taesd.VARIANTS[name][1]}): wrong file for {name!r}?")
+    return taesd.params_from_state_dict(state_dict), taesd.apply, channels
+
+
+def load_encoder(name: str = "taef2", path=None, download_missing: bool = True) -> Encoder:
+    """Loads encoder `name` from `path` or wherever `resolve_weights` finds (or downloads) its file."""
+    _check_name(name)
+    path = resolve_weights(name, path, download_missing)
+    params, apply, channels = _from_state_dict(name, load_state_dict(path))
+    return Encoder(name, params, apply, channels, f"{name}-{sha256_of(path)[:12]}")
+
+
+def random_encoder(name: str, key) -> Encoder:
+    """Encoder `name` with PyTorch-default random weights; `key` is a jax PRNG key or an int seed."""
+    _check_name(name)
+    seed = key if isinstance(key, int) else "".join(f"{int(w):08x}" for w in np.ravel(jax.random.key_data(key)))
+    key = jax.random.key(key) if isinstance(key, int) else key
+    if name == "sdvae":
+        return Encoder(name, sdvae.random_params(key), sdvae.apply, sdvae.LATENT_CHANNELS, f"{name}-random-{seed}")
+    channels, pool = taesd.VARIANTS[name]
+    return Encoder(name, taesd.random_params(key, channels, pool), taesd.apply, channels, f"{name}-random-{seed}")
+
+
+def encode(encoder: Encoder, images, batch_size: int = 64) -> np.ndarray:
+    """images (B, H, W, 3), uint8 or float in [0, 1], H and W multiples of 8 -> latents (B, H/8, W/8, C) float32."""
+    images = check_images(images)
+    if images.shape[1] % DOWNSAMPLING or images.shape[2] % DOWNSAMPLING:
+        raise ValueError(f"`images` height and width must be multiples of {DOWNSAMPLING}, got shape {images.shape}")
+    if batch_size < 1:
+        raise ValueError(f"`batch_size` must be >= 1, got {batch_size}")
+    chunks = [encoder.apply(encoder.params, images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
+    return np.concatenate([np.asarray(c) for c in chunks])
+
+
+__all__ = ["Encoder", "NAMES", "WeightsNotFoundError", "encode", "load_encoder", "load_state_dict",
+           "random_encoder", "resolve_weights"]

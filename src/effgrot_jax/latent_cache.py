@@ -1,0 +1,218 @@
+"""Latents of every stored view, computed once with the frozen encoder and cached beside the dataset.
+
+Layout: ``DATA/latents/<encoder fingerprint>-<crop>-<backgrounds>/``
+    cache.json          what made the cache (encoder name and fingerprint, crop, backgrounds)
+    <object>.npz        latents (V, variants, h, w, C) float16, rotations (V, 3, 3) float32,
+                        source_digest (sha1 of the object's cameras.npz, to notice a re-render)
+
+Every file is written to a temporary name and renamed, so a run killed mid-way leaves only whole
+files and the next run resumes with the objects still missing. With backgrounds, each view gets
+``variants`` composites, each on a different background drawn deterministically from the object name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import zlib
+from pathlib import Path
+from typing import Callable, NamedTuple, Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+CACHE_FORMAT_VERSION = 1
+_BACKGROUND_SEED = 20260101  # fixed, so a cache does not depend on the training seed
+
+BackgroundSource = Callable[[np.random.Generator, int, int], np.ndarray]  # (rng, n, size) -> (n, size, size, 3) uint8
+
+
+class CachedLatents(NamedTuple):
+    """Latents of some objects, in RAM: lists with one entry per object.
+
+    latents[o]: (V_o, variants, h, w, C) float16; rotations[o]: (V_o, 3, 3) float32.
+    """
+
+    names: list[str]
+    latents: list[np.ndarray]
+    rotations: list[np.ndarray]
+
+
+def background_source(backgrounds: str) -> BackgroundSource | None:
+    """``'none'`` -> None; ``'builtin'`` -> procedural backgrounds; a folder -> random crops of its images."""
+    from effgrot_jax import backgrounds as bg
+
+    if backgrounds == "none":
+        return None
+    if backgrounds == "builtin":
+        return bg.builtin_backgrounds
+    folder = Path(backgrounds)
+    if not folder.is_dir():
+        raise ValueError(f"`config.data.backgrounds` must be 'none', 'builtin' or a folder of images, got {backgrounds!r}")
+    pool = bg.load_backgrounds(folder)
+    return lambda rng, n, size: bg.random_crops(rng, pool, n, size)
+
+
+def background_key(backgrounds: str, variants: int) -> str:
+    """Short name of a background setting for the cache folder: ``none``, ``builtin4``, ``dir<hash>4``."""
+    if backgrounds == "none":
+        return "none"
+    if variants < 1:
+        raise ValueError(f"`config.data.background_variants` must be >= 1, got {variants}")
+    if backgrounds == "builtin":
+        return f"builtin{variants}"
+    folder = Path(backgrounds)
+    listing = sorted((p.name, p.stat().st_size) for p in folder.iterdir()) if folder.is_dir() else []
+    return f"dir{hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:10]}{variants}"
+
+
+def cache_dir(data_path, fingerprint: str, crop_size: int, backgrounds: str, variants: int) -> Path:
+    safe_fingerprint = re.sub(r"[^A-Za-z0-9._-]+", "_", fingerprint)
+    return Path(data_path) / "latents" / f"{safe_fingerprint}-{crop_size}-{background_key(backgrounds, variants)}"
+
+
+def prepare_views(images: np.ndarray, masks: np.ndarray | None, crop_size: int, source: BackgroundSource | None,
+                  variants: int, rng: np.random.Generator) -> np.ndarray:
+    """Composites and resizes views: uint8 (V, S, S, 3), masks (V, S, S) -> float32 (V, variants, c, c, 3) in [0, 1].
+
+    Without a background source the views are used as stored (``variants`` must then be 1).
+    """
+    from effgrot_jax import backgrounds as bg
+
+    num_views, size = images.shape[0], images.shape[1]
+    if source is None:
+        composites = images[:, None]
+    else:
+        if masks is None:
+            raise ValueError("background augmentation needs object masks, but the dataset has none")
+        backgrounds = source(rng, num_views * variants, size).reshape(num_views, variants, size, size, 3)
+        composites = np.stack([bg.composite(images, masks, backgrounds[:, j]) for j in range(variants)], axis=1)
+    if size != crop_size:
+        flat = composites.reshape((-1, size, size, 3))
+        flat = np.stack([cv2.resize(im, (crop_size, crop_size), interpolation=cv2.INTER_AREA) for im in flat])
+        composites = flat.reshape(composites.shape[:2] + (crop_size, crop_size, 3))
+    return composites.astype(np.float32) / 255.0
+
+
+def make_batched_encode(encoder, batch_size: int) -> Callable[[np.ndarray], np.ndarray]:
+    """Encodes float images (N, c, c, 3) in chunks of min(N, batch_size), the last one padded, so the
+    encoder compiles once for equal-sized objects."""
+    apply = jax.jit(encoder.apply)
+
+    def encode(images: np.ndarray) -> np.ndarray:
+        out, size = [], min(batch_size, len(images))
+        for start in range(0, len(images), size):
+            chunk = images[start:start + size]
+            padded = np.concatenate([chunk, np.zeros((size - len(chunk),) + chunk.shape[1:], chunk.dtype)])
+            out.append(np.asarray(apply(encoder.params, jnp.asarray(padded)))[: len(chunk)])
+        return np.concatenate(out)
+
+    return encode
+
+
+def _source_digest(data_path: Path, name: str) -> str:
+    return hashlib.sha1((data_path / "objects" / name / "cameras.npz").read_bytes()).hexdigest()
+
+
+def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def _savez(path: Path, arrays: dict) -> None:
+    with path.open("wb") as f:  # a file object: np.savez would append ".npz" to the temporary name
+        np.savez(f, **arrays)
+
+
+def _is_current(file: Path, digest: str) -> bool:
+    if not file.exists():
+        return False
+    try:
+        with np.load(file) as stored:
+            return str(stored["source_digest"]) == digest
+    except (OSError, ValueError, KeyError):  # truncated by a crash outside our atomic rename: rebuild
+        return False
+
+
+def _check_or_write_info(directory: Path, info: dict) -> None:
+    info_file = directory / "cache.json"
+    if info_file.exists():
+        stored = json.loads(info_file.read_text())
+        if stored.get("encoder_fingerprint") != info["encoder_fingerprint"]:
+            raise ValueError(
+                f"latent cache {directory} was computed with encoder {stored.get('encoder_name')!r} "
+                f"(fingerprint {stored.get('encoder_fingerprint')!r}), not with the configured encoder "
+                f"{info['encoder_name']!r} (fingerprint {info['encoder_fingerprint']!r}); delete the folder to rebuild it"
+            )
+        if stored != info:
+            raise ValueError(f"latent cache {directory} was made with other settings: {stored} != {info}; delete it")
+        return
+    directory.mkdir(parents=True, exist_ok=True)
+    _write_atomic(info_file, lambda p: p.write_text(json.dumps(info, indent=1)))
+
+
+def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, backgrounds: str = "none",
+          variants: int = 1, batch_size: int = 64, progress: bool = True) -> Path:
+    """Encodes the views of ``names`` that are not cached yet (or whose renders changed); returns the folder.
+
+    ``dataset``: an opened renders dataset (``.load(name) -> ObjectViews``). Raises ValueError if the
+    folder holds latents of another encoder.
+    """
+    data_path = Path(data_path)
+    variants = 1 if backgrounds == "none" else variants
+    directory = cache_dir(data_path, encoder.fingerprint, crop_size, backgrounds, variants)
+    _check_or_write_info(directory, {
+        "cache_format_version": CACHE_FORMAT_VERSION, "encoder_name": encoder.name,
+        "encoder_fingerprint": encoder.fingerprint, "crop_size": crop_size,
+        "backgrounds": background_key(backgrounds, variants), "variants": variants,
+    })
+    digests = {name: _source_digest(data_path, name) for name in names}
+    todo = [name for name in names if not _is_current(directory / f"{name}.npz", digests[name])]
+    if not todo:
+        return directory
+    source = background_source(backgrounds)
+    encode = make_batched_encode(encoder, batch_size)
+    for name in tqdm(todo, desc=f"encoding views ({encoder.name})", unit="object", disable=not progress):
+        views = dataset.load(name)
+        rng = np.random.default_rng([_BACKGROUND_SEED, zlib.crc32(name.encode())])
+        images = prepare_views(views.images, views.masks, crop_size, source, variants, rng)
+        latents = encode(images.reshape((-1,) + images.shape[2:]))
+        latents = latents.reshape(images.shape[:2] + latents.shape[1:]).astype(np.float16)
+        arrays = dict(latents=latents, rotations=np.asarray(views.rotations, np.float32),
+                      source_digest=np.asarray(digests[name]))
+        _write_atomic(directory / f"{name}.npz", lambda p: _savez(p, arrays))
+    return directory
+
+
+def load(directory, names: Sequence[str]) -> CachedLatents:
+    """Reads the cached latents of ``names`` into RAM."""
+    directory = Path(directory)
+    latents, rots = [], []
+    for name in names:
+        file = directory / f"{name}.npz"
+        if not file.exists():
+            raise ValueError(f"latent cache {directory} has no entry for object {name!r}; build it first")
+        with np.load(file) as stored:
+            latents.append(stored["latents"])
+            rots.append(stored["rotations"])
+    return CachedLatents(list(names), latents, rots)
+
+
+def latent_stats(latents: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+    """Per-channel mean and std (C,) float32 over every view and variant of ``latents`` (..., C)."""
+    channels = latents[0].shape[-1]
+    total, total_sq, count = np.zeros(channels), np.zeros(channels), 0
+    for x in latents:
+        flat = x.reshape(-1, channels).astype(np.float64)
+        total += flat.sum(0)
+        total_sq += np.square(flat).sum(0)
+        count += flat.shape[0]
+    mean = total / count
+    std = np.sqrt(np.maximum(total_sq / count - mean**2, 0.0))
+    return {"mean": mean.astype(np.float32), "std": np.maximum(std, 1e-6).astype(np.float32)}

@@ -1,0 +1,361 @@
+"""Training: ``python -m effgrot_jax.train --config configs/cpu.py --config.data.path DIR --workdir runs/x``.
+
+Rerunning the same command resumes from the workdir's latest checkpoint (params, optimiser
+state, step, rng; the data position is the step, see input_pipeline). Several local devices:
+the step runs as one jitted ``shard_map`` over a ``'batch'`` mesh axis, objects split over
+devices, gradients and metrics averaged with ``pmean``. Several hosts: start the same command
+on every host with ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` set
+(or under SLURM / Open MPI, which jax detects itself); every host builds the same global batch
+and feeds its own devices' slice.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from effgrot_jax import checkpoint, input_pipeline, latent_cache, model, rotations
+
+AXIS = "batch"
+
+
+class TrainState(NamedTuple):
+    step: jax.Array  # () int32
+    params: dict
+    opt_state: optax.OptState
+    latent_stats: dict  # {'mean': (C,), 'std': (C,)}, fixed
+    rng: jax.Array  # (2,) uint32 raw key; step i uses fold_in(rng, i)
+
+
+# ----------------------------------------------------------------------------- the step
+
+
+def make_optimizer(opt_config, num_steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    """AdamW with linear warmup to ``lr`` and cosine decay to ``end_lr``; decay on weight matrices only."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0, peak_value=opt_config.lr, warmup_steps=opt_config.warmup_steps,
+        decay_steps=max(num_steps, opt_config.warmup_steps + 1), end_value=opt_config.end_lr)
+    decay_mask = lambda params: jax.tree.map(lambda p: p.ndim >= 2, params)  # noqa: E731
+    adamw = optax.adamw(schedule, weight_decay=opt_config.weight_decay, mask=decay_mask)
+    clip = optax.clip_by_global_norm(opt_config.grad_clip) if opt_config.grad_clip > 0 else optax.identity()
+    return optax.chain(clip, adamw), schedule
+
+
+def init_state(net, optimizer, key: jax.Array, latent_shape, latent_stats) -> TrainState:
+    """Fresh state for latents of shape (h, w, C); ``key`` a raw (2,) uint32 PRNG key."""
+    init_key, step_key = jax.random.split(key)
+    params = model.init_variables(net, init_key, latent_shape)["params"]
+    stats = {k: jnp.asarray(v, jnp.float32) for k, v in latent_stats.items()}
+    return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), stats, step_key)
+
+
+def augment_rotations(key: jax.Array, ref_rotations: jax.Array, query_rotations: jax.Array):
+    """One object's rotations (K, 3, 3), (Q, 3, 3), all right-multiplied by one random R_o (paper eq. 8).
+
+    R' = R R_o changes every label but keeps every relative rotation R_i^T R_j.
+    """
+    r_o = rotations.random_rotations(key)
+    return ref_rotations @ r_o, query_rotations @ r_o
+
+
+def object_loss(net, variables, ref_latents, ref_rotations, query_latents, query_rotations):
+    """L2 on 6D for one object: sum over the 6 dims, mean over queries; also Acc@15 of its queries."""
+    pred = model.forward_6d(net, variables, ref_latents, ref_rotations, query_latents)
+    loss = jnp.mean(jnp.sum(jnp.square(pred - rotations.matrix_to_rot6d(query_rotations)), axis=-1))
+    errors = rotations.geodesic_angle_deg(rotations.rot6d_to_matrix(pred), query_rotations)
+    return loss, jnp.mean(errors < 15.0) * 100.0
+
+
+def train_step(state: TrainState, batch: dict, object_keys: jax.Array, *, net, optimizer, schedule,
+               rotation_augmentation: bool):
+    """One optimisation step on this device's objects; call inside a mapping over axis ``'batch'``.
+
+    batch: see input_pipeline (B_local objects); object_keys (B_local,) PRNG keys, one per object.
+    Returns the new state and metrics averaged over all devices (identical on every device).
+    """
+    ref_rot, query_rot = batch["ref_rotations"], batch["query_rotations"]
+    if rotation_augmentation:
+        ref_rot, query_rot = jax.vmap(augment_rotations)(object_keys, ref_rot, query_rot)
+
+    def loss_fn(params):
+        variables = {"params": params, "latent_stats": state.latent_stats}
+        per_object = functools.partial(object_loss, net, variables)
+        losses, accs = jax.vmap(per_object)(batch["ref_latents"], ref_rot, batch["query_latents"], query_rot)
+        return jax.lax.pmean(jnp.mean(losses), AXIS), jax.lax.pmean(jnp.mean(accs), AXIS)
+
+    # The params are replicated (device-invariant) inside shard_map, so their gradient is reduced
+    # over the axis by autodiff itself; differentiating the pmean'd loss makes that reduction the
+    # average of the devices' gradients (a pmean of the gradients afterwards would be a no-op).
+    (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": loss, "train_acc15": acc, "grad_norm": optax.global_norm(grads), "lr": schedule(state.step)}
+    return state._replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+
+def make_mesh(devices=None) -> Mesh:
+    devices = jax.devices() if devices is None else devices
+    return Mesh(np.asarray(devices), (AXIS,))
+
+
+def make_train_step(net, optimizer, schedule, mesh: Mesh, rotation_augmentation: bool = True):
+    """``step(state, batch, rng) -> (state, metrics)``: jitted, objects sharded over ``mesh``.
+
+    Per-object augmentation keys are split from ``rng`` for the global batch before sharding, so
+    the result does not depend on the number of devices.
+    """
+    per_device = functools.partial(train_step, net=net, optimizer=optimizer, schedule=schedule,
+                                   rotation_augmentation=rotation_augmentation)
+    sharded = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS)), out_specs=(P(), P()))
+
+    @functools.partial(jax.jit, donate_argnums=0)
+    def step(state, batch, rng):
+        object_keys = jax.random.split(rng, batch["ref_latents"].shape[0])
+        return sharded(state, batch, object_keys)
+
+    return step
+
+
+def shard_batch(batch: dict, mesh: Mesh) -> dict:
+    """Global numpy batch (identical on every host) -> jax arrays split over the mesh's devices by object."""
+    sharding = NamedSharding(mesh, P(AXIS))
+    return {k: jax.make_array_from_callback(v.shape, sharding, lambda index, v=v: v[index]) for k, v in batch.items()}
+
+
+def replicate(tree, mesh: Mesh):
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+_forward_6d = jax.jit(model.forward_6d, static_argnums=0)
+
+
+def evaluate(net, variables, data: latent_cache.CachedLatents, refs, max_objects: int) -> dict[str, float]:
+    """Acc@15 on held-out objects: FPS references over each object's rotations, every other view a query.
+
+    Uses each view's first background variant. Also the nearest-reference oracle (the query gets the
+    rotation of its geodesically nearest reference). Keys ``val/acc15@K``, ``val/oracle_acc15@K``.
+    """
+    results = {}
+    for k in refs:
+        errors, oracle = [], []
+        for latents, rots in list(zip(data.latents, data.rotations))[:max_objects]:
+            ref_idx = rotations.farthest_point_sampling(rots, k)
+            query_idx = np.setdiff1d(np.arange(len(rots)), ref_idx)
+            pred6d = _forward_6d(net, variables, latents[ref_idx, 0], rots[ref_idx], latents[query_idx, 0])
+            pred = rotations.rot6d_to_matrix(pred6d)
+            errors.append(np.asarray(rotations.geodesic_angle_deg(pred, rots[query_idx])))
+            oracle.append(np.rad2deg(rotations.pairwise_angles_np(rots[query_idx], rots[ref_idx]).min(axis=1)))
+        results[f"val/acc15@{k}"] = rotations.accuracy_at(np.concatenate(errors), 15.0)
+        results[f"val/oracle_acc15@{k}"] = rotations.accuracy_at(np.concatenate(oracle), 15.0)
+    return results
+
+
+# ----------------------------------------------------------------------------- the run
+
+
+def _load_encoder(enc_config):
+    from effgrot_jax import encoders
+
+    if enc_config.random_init:
+        return encoders.random_encoder(enc_config.name, 0)
+    return encoders.load_encoder(enc_config.name, enc_config.path)
+
+
+def _check_config(config) -> None:
+    if not config.data.path:
+        raise ValueError("`config.data.path` is not set: pass --config.data.path=DATASET_DIR")
+    if config.train.num_steps < 1:
+        raise ValueError(f"`config.train.num_steps` must be >= 1, got {config.train.num_steps}")
+    if config.data.crop_size % 8:
+        raise ValueError(f"`config.data.crop_size` must be a multiple of 8, got {config.data.crop_size}")
+    if config.train.batch_objects % jax.device_count():
+        raise ValueError(f"`config.train.batch_objects`={config.train.batch_objects} must be divisible by the "
+                         f"number of devices ({jax.device_count()})")
+
+
+def _check_workdir(workdir: Path, encoder) -> None:
+    """A workdir started with another encoder must not be resumed with this one."""
+    info_file = workdir / "encoder.json"
+    if info_file.exists():
+        stored = json.loads(info_file.read_text())
+        if stored["fingerprint"] != encoder.fingerprint:
+            raise ValueError(f"workdir {workdir} was trained with encoder {stored['fingerprint']!r}, "
+                             f"but the config gives {encoder.fingerprint!r}; use another --workdir")
+
+
+def _open_data(config, encoder, progress: bool):
+    """Validates the dataset and returns (training batches, validation latents, latent stats)."""
+    from effgrot_jax.datasets import renders
+
+    data_path = Path(config.data.path)
+    if not data_path.is_dir():
+        raise ValueError(f"`config.data.path` {str(data_path)!r} does not exist or is not a directory")
+    dataset = renders.open_renders(data_path)
+    train_names, val_names = list(dataset.object_names("train")), list(dataset.object_names("val"))
+    if not train_names:
+        raise ValueError(f"dataset {data_path} has no objects in its 'train' split")
+    views = {o["name"]: int(o["num_views"]) for o in dataset.manifest["objects"]}
+    t = config.train
+    input_pipeline.check_sampling([views[n] for n in train_names], train_names, t.batch_objects, t.num_refs, t.num_queries)
+    val_names = [n for n in val_names if views[n] > max(config.eval.refs)][: config.eval.max_objects]
+
+    d = config.data
+    build = functools.partial(latent_cache.build, dataset, data_path, encoder, crop_size=d.crop_size,
+                              backgrounds=d.backgrounds, variants=d.background_variants,
+                              batch_size=d.encode_batch_size, progress=progress)
+    val_data = latent_cache.load(build(val_names), val_names) if val_names else None
+    if d.on_the_fly_encoding:
+        objects = [dataset.load(n) for n in train_names]
+        encode = latent_cache.make_batched_encode(encoder, d.encode_batch_size)
+        batches = input_pipeline.OnTheFlyBatches(objects, encode, config.seed, t.batch_objects, t.num_refs,
+                                                 t.num_queries, d.crop_size, d.backgrounds)
+        # Statistics from every training view on one fixed background draw.
+        stats_data = latent_cache.load(build(train_names), train_names)
+    else:
+        stats_data = latent_cache.load(build(train_names), train_names)
+        batches = input_pipeline.LatentBatches(stats_data, config.seed, t.batch_objects, t.num_refs, t.num_queries)
+    return batches, val_data, latent_cache.latent_stats(stats_data.latents), stats_data.latents[0].shape[2:]
+
+
+class MetricsLog:
+    """metrics.jsonl + TensorBoard; on resume, drops entries past the restored step."""
+
+    def __init__(self, workdir: Path, start_step: int, enabled: bool):
+        self.enabled = enabled
+        self.path = workdir / "metrics.jsonl"
+        if not enabled:
+            return
+        if self.path.exists():
+            kept = [line for line in self.path.read_text().splitlines() if line and json.loads(line)["step"] <= start_step]
+            self.path.write_text("".join(line + "\n" for line in kept))
+        from tensorboardX import SummaryWriter
+
+        self.writer = SummaryWriter(str(workdir / "tensorboard"), purge_step=start_step + 1 if start_step else None)
+
+    def write(self, step: int, metrics: dict) -> None:
+        if not self.enabled:
+            return
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, **metrics}) + "\n")
+        for name, value in metrics.items():
+            self.writer.add_scalar(name, value, step)
+        self.writer.flush()
+
+
+def train_and_evaluate(config, workdir, progress: bool = True) -> TrainState:
+    """Trains (or resumes) the run in ``workdir``; returns the final state."""
+    workdir = Path(workdir).absolute()
+    _check_config(config)
+    encoder = _load_encoder(config.encoder)
+    _check_workdir(workdir, encoder)
+    batches, val_data, stats, latent_shape = _open_data(config, encoder, progress)
+    is_main = jax.process_index() == 0
+    workdir.mkdir(parents=True, exist_ok=True)
+    if is_main:
+        (workdir / "config.json").write_text(config.to_json(indent=1))
+        (workdir / "encoder.json").write_text(json.dumps({"name": encoder.name, "fingerprint": encoder.fingerprint}))
+
+    net = model.net_from_config(config.model)
+    optimizer, schedule = make_optimizer(config.optimizer, config.train.num_steps)
+    mesh = make_mesh()
+    init = jax.jit(init_state, static_argnums=(0, 1, 3))
+    state = replicate(init(net, optimizer, jax.random.PRNGKey(config.seed), tuple(latent_shape), stats), mesh)
+    if config.init.dinov2_path:
+        from effgrot_jax import dinov2
+
+        variables = dinov2.load_dinov2(config.init.dinov2_path, {"params": state.params, "latent_stats": stats})
+        state = replicate(state._replace(params=variables["params"], opt_state=optimizer.init(variables["params"])), mesh)
+    mgr = checkpoint.manager(workdir, keep=config.checkpoint.keep)
+    if mgr.latest_step() is not None:
+        state = checkpoint.restore_state(mgr, mgr.latest_step(), state)
+    metadata = {"config": json.loads(config.to_json()), "encoder_name": encoder.name,
+                "encoder_fingerprint": encoder.fingerprint, "latent_shape": list(latent_shape)}
+    step_fn = make_train_step(net, optimizer, schedule, mesh, config.train.rotation_augmentation)
+    state = train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metadata, workdir,
+                       progress and is_main)
+    mgr.wait_until_finished()
+    return state
+
+
+def train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metadata, workdir, progress) -> TrainState:
+    """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
+    from tqdm import tqdm
+
+    start, num_steps = int(state.step), config.train.num_steps
+    log = MetricsLog(workdir, start, jax.process_index() == 0)
+    pending, last_time, last_step = [], time.perf_counter(), start
+    bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
+    for step in range(start, num_steps):
+        rng = jax.random.fold_in(state.rng, step)
+        state, metrics = step_fn(state, shard_batch(batches(step), mesh), rng)
+        pending.append(metrics)
+        done = step + 1
+        bar.update(1)
+        if done % config.log.every_steps == 0 or done == num_steps:
+            averaged = {k: float(np.mean([float(m[k]) for m in pending])) for k in pending[0]}
+            now = time.perf_counter()
+            averaged["steps_per_s"] = (done - last_step) / max(now - last_time, 1e-9)
+            pending, last_time, last_step = [], now, done
+            bar.set_postfix(loss=f"{averaged['loss']:.4f}", acc15=f"{averaged['train_acc15']:.1f}")
+            log.write(done, averaged)
+        if val_data is not None and (done % config.eval.every_steps == 0 or done == num_steps):
+            variables = {"params": state.params, "latent_stats": state.latent_stats}
+            results = evaluate(net, variables, val_data, config.eval.refs, config.eval.max_objects)
+            log.write(done, results)
+            bar.write(f"step {done}: " + ", ".join(f"{k} {v:.1f}" for k, v in results.items()))
+        if done % config.checkpoint.every_steps == 0 or done == num_steps:
+            checkpoint.save(mgr, done, state, metadata)
+    bar.close()
+    if jax.process_index() == 0 and log.path.exists():
+        from effgrot_jax import plotting
+
+        plotting.plot_curves(log.path, workdir / "curves.png")
+    return state
+
+
+def maybe_initialize_distributed() -> None:
+    """``jax.distributed.initialize()`` under a multi-host launcher (explicit JAX_* variables, SLURM, Open MPI)."""
+    env = os.environ
+    if env.get("JAX_COORDINATOR_ADDRESS") or env.get("COORDINATOR_ADDRESS"):
+        jax.distributed.initialize(
+            coordinator_address=env.get("JAX_COORDINATOR_ADDRESS") or env["COORDINATOR_ADDRESS"],
+            num_processes=int(env["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in env else None,
+            process_id=int(env["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in env else None)
+    elif int(env.get("SLURM_NTASKS", "1")) > 1 or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1:
+        jax.distributed.initialize()
+
+
+def main(argv=None) -> None:
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flag = config_flags.DEFINE_config_file("config", None, "training config file", lock_config=True)
+    workdir_flag = flags.DEFINE_string("workdir", None, "run folder (checkpoints, logs); rerun to resume")
+    flags.mark_flags_as_required(["config", "workdir"])
+
+    def run(_):
+        maybe_initialize_distributed()
+        try:
+            train_and_evaluate(config_flag.value, workdir_flag.value)
+        except ValueError as error:
+            sys.exit(f"error: {error}")
+
+    app.run(run, argv=argv)
+
+
+if __name__ == "__main__":
+    main()

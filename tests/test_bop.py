@@ -1,0 +1,136 @@
+"""BOP loader on a tiny fixture written in the BOP on-disk format (as LINEMOD is distributed)."""
+
+import json
+from pathlib import Path
+
+import chex
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from effgrot_jax import evaluate, rotations
+from effgrot_jax.datasets import bop
+from effgrot_jax.datasets.crops import crop_square, mask_box, square_box
+
+HEIGHT, WIDTH = 120, 160
+COLOURS = {1: (255, 0, 0), 2: (0, 255, 0)}
+
+
+def _box(obj_id: int, im_id: int) -> list[int]:
+    return [10 + 15 * im_id + 70 * (obj_id - 1), 20 + 5 * im_id, 30, 20]  # x, y, w, h
+
+
+def write_bop(root: Path, split: str, scene_id: int, num_images: int, seed: int) -> dict:
+    """One scene with objects 1 and 2 in every image; returns the rotations {(obj, im): R}."""
+    scene = root / split / f"{scene_id:06d}"
+    (scene / "rgb").mkdir(parents=True)
+    (scene / "mask_visib").mkdir()
+    R_all = np.asarray(rotations.random_rotations(jax.random.key(seed), (num_images, 2)), np.float64)
+    gt, info, camera, truth = {}, {}, {}, {}
+    for im_id in range(num_images):
+        image = np.zeros((HEIGHT, WIDTH, 3), np.uint8)
+        gt[str(im_id)], info[str(im_id)] = [], []
+        for gt_index, obj_id in enumerate((1, 2)):
+            x, y, w, h = _box(obj_id, im_id)
+            image[y : y + h, x : x + w] = COLOURS[obj_id]
+            mask = np.zeros((HEIGHT, WIDTH), np.uint8)
+            mask[y : y + h, x : x + w] = 255
+            cv2.imwrite(str(scene / "mask_visib" / f"{im_id:06d}_{gt_index:06d}.png"), mask)
+            R = R_all[im_id, gt_index]
+            truth[(obj_id, im_id)] = R
+            gt[str(im_id)].append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": [0.0, 0.0, 800.0], "obj_id": obj_id})
+            info[str(im_id)].append({"bbox_obj": [x, y, w, h], "bbox_visib": [x, y, w, h], "px_count_visib": w * h,
+                                     "visib_fract": 1.0})
+        cv2.imwrite(str(scene / "rgb" / f"{im_id:06d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+        camera[str(im_id)] = {"cam_K": [500.0, 0, WIDTH / 2, 0, 500.0, HEIGHT / 2, 0, 0, 1], "depth_scale": 1.0}
+    for name, data in (("scene_gt", gt), ("scene_gt_info", info), ("scene_camera", camera)):
+        (scene / f"{name}.json").write_text(json.dumps(data))
+    return truth
+
+
+@pytest.fixture
+def bop_root(tmp_path):
+    root = tmp_path / "lm"
+    (root / "models").mkdir(parents=True)
+    (root / "models" / "models_info.json").write_text(json.dumps({"1": {"diameter": 100.0}, "2": {"diameter": 120.0}}))
+    truth = {"train": write_bop(root, "train", 0, 4, seed=0), "test": write_bop(root, "test", 1, 3, seed=1)}
+    return root, truth
+
+
+def test_square_crop_geometry():
+    image = np.zeros((50, 60, 3), np.uint8)
+    image[10:20, 30:50] = 200  # a 20 x 10 box at x=30, y=10
+    assert square_box([30, 10, 20, 10], margin=0.0) == (30, 5, 20)
+    assert square_box([30, 10, 20, 10], margin=0.25) == (25, 0, 30)
+    crop = crop_square(image, [30, 10, 20, 10], size=20, margin=0.0)
+    chex.assert_shape(crop, (20, 20, 3))
+    assert crop[10, 10, 0] == 200 and crop[0, 10, 0] == 0 and crop[19, 10, 0] == 0
+    assert crop[5:15, :, 0].min() == 200
+    # A box over the image border: the outside is black, the inside kept.
+    edge = crop_square(image, [50, 10, 20, 10], size=20, margin=0.0)
+    assert edge[10, 0, 0] == 0 and edge[:, 10:].max() == 0
+    mask = crop_square(image[..., 0] > 0, [30, 10, 20, 10], size=20, margin=0.0)
+    assert mask.dtype == np.bool_ and mask.sum() == 200
+    assert mask_box(image[..., 0] > 0) == [30.0, 10.0, 20.0, 10.0]
+    assert mask_box(np.zeros((4, 4), bool)) is None
+    with pytest.raises(ValueError, match="box_xywh"):
+        crop_square(image, [0, 0, 0, 5], 8)
+
+
+def test_views_rotations_are_row_major_cam_R_m2c(bop_root):
+    root, truth = bop_root
+    views = bop.load_bop_views(root, 2, "train", crop_size=16, margin=0.0)
+    assert views.name == "obj_000002"
+    chex.assert_shape(views.images, (4, 16, 16, 3))
+    chex.assert_shape(views.masks, (4, 16, 16))
+    expected = np.stack([truth["train"][(2, i)] for i in range(4)])
+    np.testing.assert_allclose(views.rotations, expected, atol=1e-6)
+    assert not np.allclose(views.rotations, np.swapaxes(expected, 1, 2), atol=1e-2)
+    # The crop is the object's box: its centre has the object's colour; the box fills the middle rows.
+    np.testing.assert_array_equal(views.images[:, 8, 8], np.tile(COLOURS[2], (4, 1)))
+    assert views.masks[:, 4:12].all() and not views.masks[:, 0].any()
+
+
+def test_detections_pick_the_best_box_and_skip_undetected(bop_root, tmp_path):
+    root, truth = bop_root
+    wrong = [0, 0, 12, 12]
+    dets = [
+        {"scene_id": 1, "image_id": 0, "category_id": 1, "bbox": _box(1, 0), "score": 0.9},
+        {"scene_id": 1, "image_id": 0, "category_id": 1, "bbox": wrong, "score": 0.2},
+        {"scene_id": 1, "image_id": 2, "category_id": 1, "bbox": wrong, "score": 0.8},
+        {"scene_id": 1, "image_id": 1, "category_id": 2, "bbox": _box(2, 1), "score": 0.8},
+    ]
+    path = tmp_path / "dets.json"
+    path.write_text(json.dumps(dets))
+    views = bop.load_bop_views(root, 1, "test", crop_size=16, margin=0.0, detections=bop.load_detections(path))
+    assert len(views.images) == 2  # image 1 has no detection of object 1
+    np.testing.assert_array_equal(views.images[0, 8, 8], COLOURS[1])  # best-scoring box
+    assert views.images[1, 8, 8].max() == 0  # the wrong box holds background
+    np.testing.assert_allclose(views.rotations, np.stack([truth["test"][(1, 0)], truth["test"][(1, 2)]]), atol=1e-6)
+
+
+def test_eval_objects_take_references_from_train_and_queries_from_test(bop_root):
+    root, truth = bop_root
+    objects = bop.load_bop_eval_objects(root, crop_size=16)
+    assert [o.name for o in objects] == ["obj_000001", "obj_000002"]
+    assert isinstance(objects[0], evaluate.EvalObject)
+    assert len(objects[0].references.images) == 4 and len(objects[0].queries.images) == 3
+    np.testing.assert_allclose(objects[1].queries.rotations[2], truth["test"][(2, 2)], atol=1e-6)
+
+
+def test_bad_inputs(bop_root, tmp_path):
+    root, _ = bop_root
+    with pytest.raises(ValueError, match="obj_id"):
+        bop.load_bop_views(root, 7, "train")
+    with pytest.raises(ValueError, match="split folder"):
+        bop.load_bop_views(root, 1, "val")
+    (root / "test" / "000001" / "scene_gt_info.json").unlink()
+    with pytest.raises(ValueError, match="scene_gt_info.json"):
+        bop.load_bop_views(root, 1, "test")
+    with pytest.raises(ValueError, match="detections"):
+        bop.load_detections(tmp_path / "missing.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps([{"scene_id": 1, "bbox": [0, 0, 1, 1]}]))
+    with pytest.raises(ValueError, match="lacks"):
+        bop.load_detections(bad)

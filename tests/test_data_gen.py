@@ -1,0 +1,248 @@
+"""data_gen: conventions, crops, determinism, resume after kill -9, failed meshes, mesh layouts."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import chex
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+from data_gen import cameras, job, meshes  # noqa: E402
+from data_gen.__main__ import main, parser, settings_from_args  # noqa: E402
+from effgrot_jax.datasets.renders import open_renders  # noqa: E402
+from effgrot_jax.rotations import check_rotations  # noqa: E402
+
+SEED = 3
+SETTINGS = job.Settings(procedural=4, views=8, size=64, split_fractions=(0.5, 0.25, 0.25))
+KILL_SETTINGS = ["--procedural", "8", "--views", "6", "--size", "32", "--seed", "5"]
+
+
+def _all_files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _hits(uv: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """(V, N) bool: does the rounded crop pixel of each projected point lie on the mask (V, S, S)?"""
+    size = masks.shape[-1]
+    ij = np.round(uv).astype(int)
+    inside = np.all((ij >= 0) & (ij < size), axis=-1)
+    view = np.broadcast_to(np.arange(len(uv))[:, None], inside.shape)
+    hits = np.zeros(inside.shape, bool)
+    hits[inside] = masks[view[inside], ij[..., 1][inside], ij[..., 0][inside]]
+    return hits
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("renders")
+    job.run(SETTINGS, SEED, out, workers=1, progress=False)
+    return out
+
+
+def test_manifest_lists_what_was_made(rendered):
+    manifest = json.loads((rendered / "manifest.json").read_text())
+    assert manifest["format"] == "effgrot-renders" and manifest["format_version"] == 1
+    assert manifest["seed"] == SEED and manifest["complete"] is True and manifest["failed"] == []
+    assert manifest["settings"]["render_size"] == 128 and manifest["settings"]["elevation"] == [-10.0, 80.0]
+    names = [o["name"] for o in manifest["objects"]]
+    assert names == [f"proc_{i:06d}" for i in range(4)]
+    assert sorted(o["split"] for o in manifest["objects"]) == ["test", "train", "train", "val"]
+    assert sorted(p.name for p in (rendered / "objects").iterdir()) == names
+    for name in names:
+        views = sorted(p.name for p in (rendered / "objects" / name / "views").iterdir())
+        assert views == [f"{v:04d}.png" for v in range(8)]
+        png = cv2.imread(str(rendered / "objects" / name / "views" / "0000.png"), cv2.IMREAD_UNCHANGED)
+        assert png.shape == (64, 64, 4)
+
+
+def test_stored_cameras(rendered):
+    cams = open_renders(rendered).cameras("proc_000001")
+    R = check_rotations(cams["R"])  # raises if not rotations
+    chex.assert_shape(R, (8, 3, 3))
+    np.testing.assert_allclose(np.linalg.det(cams["R"]), 1.0, atol=1e-9)
+    distance = np.linalg.norm(cams["t"], axis=-1)  # the object's centre is the origin
+    assert np.all((distance >= 2.7 - 1e-9) & (distance <= 3.3 + 1e-9))
+    centres = -np.einsum("vji,vj->vi", cams["R"], cams["t"])  # camera centres in object axes (z up)
+    elevation = np.degrees(np.arcsin(centres[:, 2] / distance))
+    assert np.all((elevation >= -10 - 1e-6) & (elevation <= 80 + 1e-6))
+    assert np.all(cams["R"][:, 1, 2] <= 1e-9)  # roll 0: the object's up axis points up in the image
+    assert int(cams["render_size"]) == 128
+    chex.assert_shape(cams["K"], (8, 3, 3))
+    side = cams["crop_box"][:, 2] - cams["crop_box"][:, 0]
+    np.testing.assert_array_equal(side, cams["crop_box"][:, 3] - cams["crop_box"][:, 1])
+
+
+def test_object_centred_in_crop(rendered):
+    ds = open_renders(rendered)
+    for name in ds.object_names():
+        masks = ds.load(name).masks
+        area = masks.mean(axis=(1, 2))
+        assert np.all((area > 0.1) & (area < 0.8)), area
+        yy, xx = np.mgrid[:64, :64]
+        centroid = np.stack([(masks * xx).sum((1, 2)), (masks * yy).sum((1, 2))], -1) / masks.sum((1, 2))[:, None]
+        assert np.abs(centroid - 31.5).max() < 0.1 * 64
+        rows, cols = np.any(masks, axis=2), np.any(masks, axis=1)
+        for v in range(len(masks)):  # tight box centred to within a crop pixel
+            ys, xs = np.nonzero(rows[v])[0], np.nonzero(cols[v])[0]
+            assert abs((xs[0] + xs[-1]) / 2 - 31.5) <= 1.5 and abs((ys[0] + ys[-1]) / 2 - 31.5) <= 1.5
+
+
+def test_convention_projected_vertices_fall_on_mask(rendered):
+    ds = open_renders(rendered)
+    for spec in job.list_objects(SETTINGS):
+        geometry, _, _ = job.load_object(SETTINGS, SEED, spec)
+        points = np.concatenate([p.positions for p in geometry]).astype(np.float64)
+        cams, views = ds.cameras(spec.name), ds.load(spec.name)
+        # Silhouette vertices sit on the mask's edge: allow one crop pixel.
+        masks = np.stack([cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 for m in views.masks])
+
+        def on_mask(R):
+            uv = cameras.to_crop(cameras.project(points, R, cams["t"], cams["K"]), cams["crop_box"], 64)
+            return _hits(uv, masks).mean()
+
+        assert on_mask(cams["R"]) >= 0.95
+        assert on_mask(np.swapaxes(cams["R"], 1, 2)) < 0.9  # a wrong convention would be caught
+
+
+def test_same_seed_same_bytes_other_seed_differs(rendered, tmp_path):
+    job.run(SETTINGS, SEED, tmp_path / "again", workers=1, progress=False)
+    assert _all_files(tmp_path / "again") == _all_files(rendered)
+    other = job.run(job.Settings(procedural=1, views=8, size=64), SEED + 1, tmp_path / "other", progress=False)
+    assert other["objects"]
+    assert (tmp_path / "other/objects/proc_000000/views/0000.png").read_bytes() != \
+        (rendered / "objects/proc_000000/views/0000.png").read_bytes()
+
+
+@pytest.mark.slow
+def test_resume_after_kill_gives_the_same_bytes(tmp_path):
+    clean, resumed = tmp_path / "clean", tmp_path / "resumed"
+    command = [sys.executable, "-m", "data_gen", "render", "--no-progress", *KILL_SETTINGS]
+    main(["render", "--out", str(clean), "--no-progress", *KILL_SETTINGS])  # in-process, 1 worker
+    run = subprocess.Popen([*command, "--out", str(resumed), "--workers", "2"], start_new_session=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while not any((resumed / "objects").glob("proc_*")) and time.monotonic() < deadline and run.poll() is None:
+        time.sleep(0.02)
+    os.killpg(run.pid, signal.SIGKILL)  # the job and its workers, mid-run
+    run.wait()
+    done = [p for p in (resumed / "objects").glob("proc_*")]
+    assert 1 <= len(done) < 8, "the kill came too late to test resuming"
+    subprocess.run([*command, "--out", str(resumed), "--workers", "2"], check=True, timeout=300)
+    assert _all_files(resumed) == _all_files(clean)  # same bytes, other worker count, no leftovers
+
+
+def _write_mesh_folder(root: Path) -> None:
+    (root / "plain").mkdir(parents=True)
+    trimesh.creation.icosphere(subdivisions=1).export(root / "plain" / "ball.ply")
+    cone = trimesh.creation.cone(radius=0.5, height=1.0)
+    cone.visual.face_colors = [0, 255, 0, 255]
+    cone.export(root / "plain" / "green_faces.ply")
+    (root / "plain" / "corrupt.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\x00\xff")
+    (root / "plain" / "empty.obj").write_text("# no faces\nv 0 0 0\nv 1 0 0\n")
+    textured = root / "shapenet" / "02691156" / "abc123" / "models"
+    textured.mkdir(parents=True)
+    box = trimesh.creation.box()
+    box = trimesh.Trimesh(box.vertices[box.faces].reshape(-1, 3), np.arange(36).reshape(-1, 3), process=False)
+    red = np.zeros((8, 8, 3), np.uint8)
+    red[..., 0] = 255
+    from PIL import Image
+
+    box.visual = trimesh.visual.TextureVisuals(uv=np.random.default_rng(0).uniform(0, 1, (36, 2)), image=Image.fromarray(red))
+    box.export(textured / "model_normalized.obj")
+    gso = root / "gso" / "Toy" / "meshes"
+    gso.mkdir(parents=True)
+    trimesh.creation.cylinder(radius=0.3, height=2.0).export(gso / "model.obj")
+
+
+def test_mesh_layouts_are_found(tmp_path):
+    _write_mesh_folder(tmp_path)
+    found = dict(meshes.find_meshes(tmp_path))
+    assert sorted(found) == ["gso_Toy", "plain_ball", "plain_corrupt", "plain_empty", "plain_green_faces",
+                            "shapenet_02691156_abc123"]
+    assert found["shapenet_02691156_abc123"].name == "model_normalized.obj"
+    normalised, centre, radius = meshes.load_mesh(found["gso_Toy"])
+    vertices = np.concatenate([m.vertices for m in normalised])
+    np.testing.assert_allclose(np.linalg.norm(vertices, axis=-1).max(), 1.0, rtol=1e-6)
+    assert radius == pytest.approx(np.hypot(0.3, 1.0), rel=1e-3)
+
+
+def test_bad_meshes_are_skipped_and_recorded(tmp_path):
+    _write_mesh_folder(tmp_path / "meshes")
+    code = main(["render", "--out", str(tmp_path / "out"), "--meshes", str(tmp_path / "meshes"), "--views", "3",
+                 "--size", "32", "--no-progress", "--split-fractions", "0", "0", "1"])
+    assert code == 0
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert [o["name"] for o in manifest["objects"]] == ["gso_Toy", "plain_ball", "plain_green_faces",
+                                                      "shapenet_02691156_abc123"]
+    assert {o["split"] for o in manifest["objects"]} == {"test"}
+    failed = {f["name"]: f["error"] for f in manifest["failed"]}
+    assert sorted(failed) == ["plain_corrupt", "plain_empty"] and all(failed.values())
+    textured = open_renders(tmp_path / "out").load("shapenet_02691156_abc123")
+    pixels = textured.images[textured.masks].astype(int)
+    assert np.mean(pixels[:, 0] > pixels[:, 1] + 30) > 0.9  # the red texture made it through
+    green = open_renders(tmp_path / "out").load("plain_green_faces")
+    pixels = green.images[green.masks].astype(int)
+    assert np.mean(pixels[:, 1] > pixels[:, 0] + 30) > 0.9  # and the face colours
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--procedural", "2", "--elevation", "50", "10"], "--elevation"),
+    (["--procedural", "2", "--split-fractions", "0.5", "0.5", "0.5"], "--split-fractions"),
+    (["--procedural", "0"], "exactly one"),
+    (["--procedural", "2", "--distance", "1.05"], "--distance"),
+])
+def test_bad_options_are_reported(tmp_path, args, message):
+    with pytest.raises(ValueError, match=message):
+        job.run(_settings_from(args), 0, tmp_path, progress=False)
+
+
+def _settings_from(args: list[str]) -> job.Settings:
+    return settings_from_args(parser().parse_args(["render", "--out", "x", *args]))
+
+
+@pytest.mark.parametrize("option", ["--builtin-backgrounds", "--backgrounds"])
+def test_composited_copies(tmp_path, option):
+    args = [option]
+    if option == "--backgrounds":
+        (tmp_path / "bg").mkdir()
+        cv2.imwrite(str(tmp_path / "bg" / "white.png"), np.full((50, 70, 3), 255, np.uint8))
+        args.append(str(tmp_path / "bg"))
+    assert main(["render", "--out", str(tmp_path / "out"), "--procedural", "1", "--views", "3", "--size", "32",
+                 "--no-progress", *args]) == 0
+    ds = open_renders(tmp_path / "out")
+    plain, composited = ds.load("proc_000000"), ds.load("proc_000000", composited=True)
+    np.testing.assert_array_equal(plain.masks, composited.masks)
+    alpha = cv2.imread(str(tmp_path / "out/objects/proc_000000/views/0000.png"), cv2.IMREAD_UNCHANGED)[..., 3]
+    np.testing.assert_array_equal(composited.images[0][alpha == 255], plain.images[0][alpha == 255])
+    background = composited.images[0][alpha == 0]
+    assert background.mean() > 20  # no longer black
+    if option == "--backgrounds":
+        assert np.all(background == 255)
+
+
+def test_sample_views_geometry():
+    R, t = cameras.sample_views(np.random.default_rng(0), 4000, elevation_deg=(-90, 90), roll_deg=30, distance=3.0)
+    check_rotations(R)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+    np.testing.assert_allclose(t[:, :2], 0.0, atol=1e-9)  # the object's centre is on the optical axis
+    assert np.all((t[:, 2] >= 2.7 - 1e-9) & (t[:, 2] <= 3.3 + 1e-9))
+    centres = -np.einsum("vji,vj->vi", R, t)
+    heights = centres[:, 2] / np.linalg.norm(centres, axis=-1)
+    assert abs(np.mean(heights > 0.5) - 0.25) < 0.03  # uniform on the sphere's area: z uniform
+    roll = np.degrees(np.arctan2(-R[:, 0, 2], -R[:, 1, 2]))  # image angle of the object's up axis
+    assert np.abs(roll).max() <= 30 + 1e-6 and np.abs(roll).max() > 25
+    pose = cameras.gl_camera_pose(R[0], t[0])  # pyrender: camera looks down its -z axis, y up
+    np.testing.assert_allclose(pose[:3, 3], centres[0], atol=1e-9)
+    np.testing.assert_allclose(-pose[:3, 2], -centres[0] / np.linalg.norm(centres[0]), atol=1e-9)
+    np.testing.assert_allclose(pose[:3, 1], -R[0, 1], atol=1e-9)

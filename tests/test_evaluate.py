@@ -1,0 +1,202 @@
+import json
+import types
+
+import chex
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from effgrot_jax import encoders, evaluate, model, rotations
+from effgrot_jax.configs import tiny
+from effgrot_jax.datasets.types import ObjectViews
+
+from conftest import _random_rotations_np, render_blobs
+
+
+def _blob_object(name: str, num_views: int, size: int = 32, seed: int = 0) -> ObjectViews:
+    rng = np.random.default_rng(seed)
+    points, colours, radii = rng.uniform(-1, 1, (5, 3)), rng.integers(40, 256, (5, 3)), rng.uniform(0.05, 0.12, 5)
+    R = _random_rotations_np(rng, num_views).astype(np.float32)
+    rgba = np.stack([render_blobs(points, colours, radii, r, size) for r in R])
+    return ObjectViews(name=name, images=rgba[..., :3], rotations=R, masks=rgba[..., 3] > 0)
+
+
+def _pool_encoder(fingerprint: str = "pool-8") -> encoders.Encoder:
+    """A fast stand-in encoder: 8x8 average pooling, (B, S, S, 3) -> (B, S/8, S/8, 3)."""
+
+    def apply(params, images):
+        b, h, w, c = images.shape
+        return images.reshape(b, h // 8, 8, w // 8, 8, c).mean(axis=(2, 4)) * params["scale"]
+
+    return encoders.Encoder("pool", {"scale": np.float32(1.0)}, jax.jit(apply), 3, fingerprint)
+
+
+@pytest.fixture(scope="module")
+def tiny_setup():
+    config = tiny.get_config()
+    encoder = _pool_encoder()
+    net = model.net_from_config(config.model)
+    variables = model.init_variables(net, jax.random.key(0), (4, 4, encoder.latent_channels))
+    trained = types.SimpleNamespace(
+        config=config, net=net, variables=variables, encoder_name=encoder.name,
+        encoder_fingerprint=encoder.fingerprint, step=0,
+    )
+    objects = [_blob_object(f"obj{i}", 20, seed=i) for i in range(2)]
+    return trained, encoder, objects
+
+
+def test_metrics_on_constructed_errors():
+    m = evaluate.metrics([1.0, 4.9, 5.0, 9.0, 14.0, 30.0])
+    assert m["acc5"] == pytest.approx(100 * 2 / 6)
+    assert m["acc10"] == pytest.approx(100 * 4 / 6)
+    assert m["acc15"] == pytest.approx(100 * 5 / 6)
+    assert m["mean_err"] == pytest.approx(63.9 / 6)
+    assert m["median_err"] == pytest.approx(7.0)
+    avg = evaluate.average_metrics([m, {k: 0.0 for k in evaluate.METRICS}])
+    assert avg["acc15"] == pytest.approx(50 * 5 / 6)
+    with pytest.raises(ValueError, match="errors_deg"):
+        evaluate.metrics([])
+
+
+def test_split_references_is_fps_and_the_rest_are_queries():
+    R = np.asarray(rotations.random_rotations(jax.random.key(5), (30,)))
+    ref_idx, query_idx = evaluate.split_references(R, 6)
+    np.testing.assert_array_equal(ref_idx, rotations.farthest_point_sampling(R, 6, start=0))
+    assert ref_idx[0] == 0
+    assert set(ref_idx).isdisjoint(query_idx) and len(ref_idx) + len(query_idx) == 30
+    np.testing.assert_array_equal(query_idx, np.sort(query_idx))
+    np.testing.assert_array_equal(evaluate.split_references(R, 6)[0], ref_idx)  # deterministic
+
+
+def _project(R, point, size, focal=40.0, depth=4.0):
+    centre = (size - 1) / 2.0
+    x = R @ point + np.array([0.0, 0.0, depth])
+    return np.array([focal * x[0] / x[2] + centre, focal * x[1] / x[2] + centre])
+
+
+@pytest.mark.parametrize("angle", [-40.0, 25.0, 90.0])
+def test_inplane_rotation_of_image_and_rotation_agree(angle):
+    """A dot drawn at a 3D point's projection lands, after the image roll, where the rolled R projects it."""
+    size, point = 64, np.array([1.6, -1.2, 0.3])
+    R = np.asarray(rotations.random_rotations(jax.random.key(7), ()), np.float64)
+    u, v = _project(R, point, size)
+    yy, xx = np.mgrid[:size, :size]
+    blob = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.5**2))
+    image = np.repeat((255 * blob).astype(np.uint8)[..., None], 3, axis=-1)[None]
+    rolled_image, rolled_R = evaluate.rotate_inplane(image, R[None].astype(np.float32), angle)
+    weight = rolled_image[0, ..., 0].astype(np.float64)
+    found = np.array([(weight * xx).sum(), (weight * yy).sum()]) / weight.sum()
+    expected = _project(rolled_R[0].astype(np.float64), point, size)
+    assert np.linalg.norm(found - expected) < 0.5, (found, expected, (u, v))
+    assert np.linalg.norm(expected - (u, v)) > 5  # the dot really moved
+
+
+def test_augment_inplane_stacks_every_angle():
+    obj = _blob_object("a", 3)
+    images, R = evaluate.augment_inplane(obj.images, obj.rotations)
+    chex.assert_shape(images, (15, 32, 32, 3))
+    chex.assert_shape(R, (15, 3, 3))
+    zero = evaluate.INPLANE_ANGLES_DEG.index(0.0)
+    np.testing.assert_array_equal(images[3 * zero : 3 * zero + 3], obj.images)
+    np.testing.assert_allclose(R[3 * zero : 3 * zero + 3], obj.rotations, atol=1e-6)
+
+
+def test_evaluate_objects_schema_and_values(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    results = evaluate.evaluate_objects(trained, encoder, objects, [4, 8])
+    assert results["objects"] == 2 and results["encoder"] == "pool"
+    assert set(results["refs"]) == {"4", "8"}
+    for k, entry in results["refs"].items():
+        assert set(entry) == {"model", "oracle", "latent_nn", "per_object"}
+        assert set(entry["per_object"]) == {"obj0", "obj1"}
+        for method in evaluate.METHODS:
+            assert set(entry[method]) == set(evaluate.METRICS)
+            per = [entry["per_object"][n][method]["acc15"] for n in ("obj0", "obj1")]
+            assert entry[method]["acc15"] == pytest.approx(np.mean(per))
+        assert entry["per_object"]["obj0"]["queries"] == 20 - int(k)
+    # More references can only bring the nearest one closer.
+    assert results["refs"]["8"]["oracle"]["mean_err"] <= results["refs"]["4"]["oracle"]["mean_err"]
+    json.dumps(results)  # JSON-able
+    print(evaluate.format_table(results))
+
+
+def test_per_query_errors_match_oracle_definition(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    errors = evaluate.per_query_errors(trained, encoder, objects[:1], [4])
+    obj = objects[0]
+    ref_idx, query_idx = evaluate.split_references(obj.rotations, 4)
+    best = np.rad2deg(rotations.pairwise_angles_np(obj.rotations[query_idx], obj.rotations[ref_idx]).min(axis=1))
+    np.testing.assert_allclose(errors[4]["obj0"]["oracle"], best, atol=0.05)
+    assert errors[4]["obj0"]["model"].shape == (16,)
+
+
+def test_inplane_aug_only_adds_references(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    plain = evaluate.per_query_errors(trained, encoder, objects[:1], [4])
+    aug = evaluate.per_query_errors(trained, encoder, objects[:1], [4], inplane_aug=True)
+    assert np.all(aug[4]["obj0"]["oracle"] <= plain[4]["obj0"]["oracle"] + 1e-3)
+    assert np.any(aug[4]["obj0"]["oracle"] < plain[4]["obj0"]["oracle"] - 1.0)
+
+
+def test_eval_object_with_separate_queries(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    pool, queries = objects[0], _blob_object("q", 7, seed=0)
+    results = evaluate.evaluate_objects(trained, encoder, [evaluate.EvalObject("x", pool, queries)], [20])
+    assert results["refs"]["20"]["per_object"]["x"]["queries"] == 7
+
+
+def test_bad_inputs_fail_before_evaluation(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    with pytest.raises(ValueError, match="fewer than"):
+        evaluate.check_inputs(trained, encoder, objects, [20])
+    other = _pool_encoder("pool-other")
+    with pytest.raises(ValueError, match="encoder mismatch"):
+        evaluate.check_inputs(trained, other, objects, [4])
+    big = [_blob_object("big", 10, size=64)]
+    with pytest.raises(ValueError, match="crop size"):
+        evaluate.check_inputs(trained, encoder, big, [4])
+    with pytest.raises(ValueError, match="unknown dataset format"):
+        evaluate.load_eval_objects("shapenet", ".", "test", 32)
+    with pytest.raises(ValueError, match="not a directory"):
+        evaluate.load_eval_objects("renders", "/nonexistent/dir", "test", 32)
+    with pytest.raises(ValueError, match="--refs"):
+        evaluate.parse_refs("16,x")
+
+
+@pytest.fixture
+def cli(tiny_setup, make_renders, monkeypatch, tmp_path):
+    """The command line on a data_gen folder, with the checkpoint loader giving the tiny model."""
+    from effgrot_jax import checkpoint
+
+    trained, encoder, _ = tiny_setup
+    data = make_renders(splits={"train": 1, "test": 2}, num_views=12, size=32)
+    monkeypatch.setattr(checkpoint, "load_trained", lambda path: trained)
+    monkeypatch.setattr(evaluate, "encoder_for", lambda t: encoder)
+    (tmp_path / "ckpt").mkdir()
+    return lambda *extra: evaluate.main(["--checkpoint", str(tmp_path / "ckpt"), "--data", str(data),
+                                         "--out", str(tmp_path / "results.json"), *extra]), tmp_path
+
+
+def test_command_line_writes_the_documented_schema(cli, capsys):
+    run, tmp_path = cli
+    run("--refs", "4,8")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert {"checkpoint", "data", "encoder", "objects", "refs"} <= set(results)
+    assert results["objects"] == 2 and results["split"] == "test" and results["format"] == "renders"
+    assert set(results["refs"]) == {"4", "8"}
+    assert set(results["refs"]["8"]["per_object"]) == {"test_000", "test_001"}
+    assert results["refs"]["8"]["per_object"]["test_000"]["queries"] == 4
+    assert "latent_nn" in capsys.readouterr().out  # the table
+
+
+def test_command_line_bad_inputs(cli):
+    run, _ = cli
+    with pytest.raises(SystemExit, match="fewer than"):
+        run("--refs", "4,12")
+    with pytest.raises(SystemExit, match="unknown dataset format"):
+        run("--format", "shapenet")
+    with pytest.raises(SystemExit, match="not in split"):
+        run("--objects", "train_000")
+    with pytest.raises(SystemExit, match="--category"):
+        run("--format", "co3d")

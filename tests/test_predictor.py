@@ -1,0 +1,121 @@
+"""Predictor: images in, rotations out; resizing, validation, save/load."""
+
+import collections
+import json
+
+import chex
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from effgrot_jax import model, rotations
+from effgrot_jax.predictor import Predictor
+
+CROP = 16
+CHANNELS = 4
+# A stand-in with the `effgrot_jax.encoders.Encoder` fields, so these tests do not need real weights.
+FakeEncoder = collections.namedtuple("FakeEncoder", "name params apply latent_channels fingerprint")
+
+
+def _pool_encoder_apply(params, images):
+    """(B, H, W, 3) -> 8x8 average pool -> 1x1 conv -> (B, H/8, W/8, C)."""
+    b, h, w, _ = images.shape
+    pooled = images.reshape(b, h // 8, 8, w // 8, 8, 3).mean(axis=(2, 4))
+    return jnp.tanh(pooled @ params["w"] + params["b"])
+
+
+def _encoder(seed=0):
+    key_w, key_b = jax.random.split(jax.random.key(seed))
+    params = {"w": jax.random.normal(key_w, (3, CHANNELS)) * 3.0, "b": jax.random.normal(key_b, (CHANNELS,))}
+    return FakeEncoder("fake", params, _pool_encoder_apply, CHANNELS, f"fake-{seed}")
+
+
+def _predictor(attention="query_isolation"):
+    net = model.EffGRot(embed_dim=32, depth=2, num_heads=4, attention=attention)
+    variables = model.init_variables(net, jax.random.key(0), (CROP // 8, CROP // 8, CHANNELS))
+    return Predictor(net, variables, _encoder(), crop_size=CROP)
+
+
+def _images(n, size=24, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+@pytest.fixture(scope="module")
+def onboarded():
+    predictor = _predictor()
+    ref_R = np.asarray(rotations.random_rotations(jax.random.key(1), (6,)))
+    return predictor.onboard(_images(6), ref_R), ref_R
+
+
+def test_predict_matches_model_on_resized_latents(onboarded):
+    predictor, ref_R = onboarded
+    queries = _images(3, seed=1)
+    R = predictor.predict(queries)
+    assert isinstance(R, np.ndarray) and R.dtype == np.float32 and R.shape == (3, 3, 3)
+    rotations.check_rotations(R, "R")
+
+    def latents(images):
+        images = images.astype(np.float32) / 255.0
+        resized = np.stack([cv2.resize(im, (CROP, CROP), interpolation=cv2.INTER_AREA) for im in images])
+        return _pool_encoder_apply(predictor.encoder.params, resized)
+
+    refs = model.onboard(predictor.net, predictor.variables, latents(_images(6)), ref_R)
+    expected = model.predict(predictor.net, predictor.variables, refs, latents(queries))
+    chex.assert_trees_all_close(R, np.asarray(expected), atol=1e-4)
+    # Float input in [0, 1] gives the same as uint8.
+    chex.assert_trees_all_close(predictor.predict(queries.astype(np.float32) / 255.0), R, atol=1e-4)
+
+
+def test_attention_output(onboarded):
+    predictor, _ = onboarded
+    R, attention = predictor.predict(_images(2, size=CROP, seed=2), return_attention=True)
+    assert R.shape == (2, 3, 3) and attention.shape == (2, 6)
+    np.testing.assert_allclose(attention.sum(-1), 1.0, atol=1e-5)
+
+
+@pytest.mark.parametrize("attention", model.ATTENTION_MODES)
+def test_save_load_round_trip(tmp_path, attention):
+    predictor = _predictor(attention).onboard(_images(5), np.asarray(rotations.random_rotations(jax.random.key(2), (5,))))
+    queries = _images(4, seed=3)
+    predictor.save(tmp_path / "p")
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["predictor.json", "references.safetensors", "variables.safetensors"]
+    meta = json.loads((tmp_path / "p" / "predictor.json").read_text())
+    assert meta["net"]["attention"] == attention and meta["crop_size"] == CROP and meta["num_references"] == 5
+    loaded = Predictor.load(tmp_path / "p", _encoder())
+    assert loaded.net == predictor.net
+    np.testing.assert_array_equal(loaded.predict(queries), predictor.predict(queries))
+    with pytest.raises(ValueError, match="fingerprint.*fake-1.*fake-0"):
+        Predictor.load(tmp_path / "p", _encoder(seed=1))
+    with pytest.raises(ValueError, match="no predictor.json"):
+        Predictor.load(tmp_path / "missing", _encoder())
+
+
+def test_bad_inputs_raise(onboarded):
+    predictor, ref_R = onboarded
+    images = _images(6)
+    nan_images = images.astype(np.float32) / 255.0
+    nan_images[0, 0, 0, 0] = np.nan
+    cases = [
+        ((images[0], ref_R), "`images` must have rank 4"),
+        ((images[..., :2], ref_R), "`images` must have 3"),
+        ((images.astype(np.int32), ref_R), "`images` must be uint8 or float"),
+        ((nan_images, ref_R), "`images` contains NaN"),
+        ((images.astype(np.float32), ref_R), r"`images` must lie in \[0, 1\]"),
+        ((images, ref_R * 1.01), "`rotations` are not rotations"),
+        ((images, -ref_R), "`rotations` contains reflections"),
+        ((images[:0], ref_R[:0]), "`images` is empty"),
+        ((images, ref_R[:5]), "same count"),
+    ]
+    for args, message in cases:
+        with pytest.raises(ValueError, match=message):
+            predictor.onboard(*args)
+    with pytest.raises(ValueError, match="`images` must have rank 4"):
+        predictor.predict(images[0])
+    with pytest.raises(ValueError, match="call `onboard"):
+        _predictor().predict(images)
+    with pytest.raises(ValueError, match="crop_size"):
+        Predictor(predictor.net, predictor.variables, predictor.encoder, crop_size=20)
+    with pytest.raises(ValueError, match="built for 4 channels"):
+        Predictor(predictor.net, predictor.variables, predictor.encoder, crop_size=32)

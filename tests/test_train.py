@@ -1,0 +1,238 @@
+"""Training: the step, a tiny end-to-end run, kill/resume, several devices, bad input."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from effgrot_jax import checkpoint, configs, rotations, train
+from effgrot_jax.configs import tiny
+
+TINY_CONFIG = str(Path(configs.__file__).parent / "tiny.py")
+
+
+def _env(tmp_root: Path, **extra) -> dict:
+    # A persistent compilation cache shared by this file's subprocesses: later runs skip compiling.
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    return dict(env, JAX_COMPILATION_CACHE_DIR=str(tmp_root / "jax_cache"), JAX_PLATFORMS="cpu", **extra)
+
+
+def _train_command(data: Path, workdir: Path) -> list[str]:
+    return [sys.executable, "-m", "effgrot_jax.train", f"--config={TINY_CONFIG}",
+            f"--config.data.path={data}", f"--workdir={workdir}"]
+
+
+@pytest.fixture(scope="module")
+def tmp_root(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("train")
+
+
+@pytest.fixture(scope="module")
+def reference_run(tiny_renders, tmp_root) -> Path:
+    """The tiny config trained uninterrupted through the command line."""
+    workdir = tmp_root / "reference"
+    result = subprocess.run(_train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return workdir
+
+
+def _metrics(workdir: Path) -> list[dict]:
+    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+# ----------------------------------------------------------------------------- augmentation
+
+
+def test_augmentation_changes_labels_but_keeps_relative_rotations():
+    key = jax.random.PRNGKey(0)
+    refs = rotations.random_rotations(jax.random.PRNGKey(1), (3, 5))
+    queries = rotations.random_rotations(jax.random.PRNGKey(2), (3, 4))
+    keys = jax.random.split(key, 3)
+    new_refs, new_queries = jax.jit(jax.vmap(train.augment_rotations))(keys, refs, queries)
+    chex.assert_shape(new_refs, (3, 5, 3, 3))
+    before = jnp.concatenate([refs, queries], axis=1)
+    after = jnp.concatenate([new_refs, new_queries], axis=1)
+    assert float(jnp.min(rotations.geodesic_angle_deg(before, after))) > 1.0  # every label moved
+    # With object-to-camera R and R' = R R_o (a new object frame), the relative rotation between two
+    # views in camera axes, R_i R_j^T, is invariant, and so is their geodesic distance. (R_i^T R_j,
+    # the relative rotation in object axes, is conjugated by R_o instead.)
+    relative = lambda r: r[:, :, None] @ jnp.swapaxes(r[:, None, :], -1, -2)  # noqa: E731  R_i R_j^T
+    np.testing.assert_allclose(relative(after), relative(before), atol=1e-5)
+    angles = lambda r: rotations.geodesic_angle(r[:, :, None], r[:, None, :])  # noqa: E731
+    np.testing.assert_allclose(angles(after), angles(before), atol=1e-4)
+    # One R_o per object: the same for all of that object's views, different across objects.
+    r_o = jnp.swapaxes(before, -1, -2) @ after
+    np.testing.assert_allclose(r_o, jnp.broadcast_to(r_o[:, :1], r_o.shape), atol=1e-5)
+    assert float(rotations.geodesic_angle_deg(r_o[0, 0], r_o[1, 0])) > 1.0
+
+
+# ----------------------------------------------------------------------------- the tiny run
+
+
+def test_tiny_run_learns_and_writes_its_outputs(reference_run):
+    records = _metrics(reference_run)
+    losses = [r["loss"] for r in records if "loss" in r]
+    assert len(losses) == tiny.get_config().train.num_steps
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:3]), losses
+    assert any("val/acc15@8" in r and "val/oracle_acc15@8" in r for r in records)
+    for name in ("curves.png", "config.json", "encoder.json"):
+        assert (reference_run / name).is_file(), name
+    assert list((reference_run / "tensorboard").iterdir())
+    kept = sorted(int(p.name) for p in (reference_run / "checkpoints").iterdir() if p.name.isdigit())
+    assert kept == [30, 40]  # keep=2, every 10 steps and at the end
+
+
+def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
+    trained = checkpoint.load_trained(reference_run)
+    assert trained.step == 40 and trained.encoder_name == "taesd"
+    assert trained.encoder_fingerprint == json.loads((reference_run / "encoder.json").read_text())["fingerprint"]
+    assert trained.config.train.num_refs == (4, 8) and trained.net.embed_dim == 32
+    earlier = checkpoint.load_trained(reference_run / "checkpoints" / "30")
+    assert earlier.step == 30
+    diff = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+                        trained.variables["params"], earlier.variables["params"])
+    assert max(jax.tree.leaves(diff)) > 0
+    std = trained.variables["latent_stats"]["std"]
+    chex.assert_shape(std, (4,))
+    assert np.all(std > 0) and not np.allclose(std, 1.0)
+    with pytest.raises(ValueError, match="neither a training workdir nor a checkpoint"):
+        checkpoint.load_trained(reference_run / "tensorboard")
+
+
+def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_renders, tmp_root):
+    workdir = tmp_root / "killed"
+    process = subprocess.Popen(_train_command(tiny_renders, workdir), env=_env(tmp_root),
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = workdir / "metrics.jsonl"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and process.poll() is None:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 13:  # past the step-10 checkpoint
+            break
+        time.sleep(0.005)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps and steps[-1] < 40, steps
+
+    result = subprocess.run(_train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    resumed, reference = checkpoint.load_trained(workdir), checkpoint.load_trained(reference_run)
+    assert resumed.step == reference.step == 40
+    chex.assert_trees_all_close(resumed.variables["params"], reference.variables["params"], atol=1e-6, rtol=0)
+    logged = [r["step"] for r in _metrics(workdir) if "loss" in r]
+    assert logged == list(range(1, 41))  # entries past the restored step were dropped, not duplicated
+
+
+# ----------------------------------------------------------------------------- several devices
+
+_MULTI_DEVICE_SCRIPT = """
+import json, jax, numpy as np, optax
+from effgrot_jax import model, rotations, train
+from effgrot_jax.configs import tiny
+assert jax.local_device_count() == 4, jax.devices()
+config = tiny.get_config()
+net = model.net_from_config(config.model)
+# Plain SGD: Adam's first step, lr * g / (|g| + eps), turns float rounding in tiny gradients into
+# differences of order lr, which would hide what is tested here (the cross-device averaging).
+optimizer, schedule = optax.sgd(0.1), optax.constant_schedule(0.1)
+stats = {"mean": np.full(4, 0.1, np.float32), "std": np.full(4, 2.0, np.float32)}
+rng = np.random.default_rng(0)
+lat = rng.normal(size=(4, 10, 4, 4, 4)).astype(np.float16)
+R = np.asarray(rotations.random_rotations(jax.random.PRNGKey(1), (4, 10)))
+batch = {"ref_latents": lat[:, :6], "ref_rotations": R[:, :6], "query_latents": lat[:, 6:], "query_rotations": R[:, 6:]}
+init = jax.jit(train.init_state, static_argnums=(0, 1, 3))
+results = []
+for devices in (jax.devices()[:1], jax.devices()):
+    mesh = train.make_mesh(devices)
+    state = train.replicate(init(net, optimizer, jax.random.PRNGKey(0), (4, 4, 4), stats), mesh)
+    step = train.make_train_step(net, optimizer, schedule, mesh)
+    initial = jax.tree.map(np.asarray, state.params)
+    state, metrics = step(state, train.shard_batch(batch, mesh), jax.random.PRNGKey(7))
+    results.append((jax.tree.map(np.asarray, state.params), float(metrics["loss"]),
+                    len(state.params["latent_proj"]["kernel"].sharding.device_set)))
+(p1, l1, n1), (p4, l4, n4) = results
+diff = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(p4)))
+moved = max(float(np.abs(a - b).max()) for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(initial)))
+print(json.dumps({"diff": diff, "moved": moved, "loss1": l1, "loss4": l4, "devices": [n1, n4]}))
+"""
+
+
+def test_four_devices_match_one_device(tmp_root):
+    env = _env(tmp_root, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    result = subprocess.run([sys.executable, "-c", _MULTI_DEVICE_SCRIPT], env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    assert out["devices"] == [1, 4]
+    assert out["diff"] <= 1e-5 and out["moved"] > 1e-2, out
+    assert abs(out["loss1"] - out["loss4"]) <= 1e-5, out
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _config(data_path) -> "ml_collections.ConfigDict":  # noqa: F821
+    config = tiny.get_config()
+    config.data.path = str(data_path)
+    return config
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "does not exist"),
+    ("empty", "no manifest.json"),
+    ("version", "format_version 2 is not supported"),
+    ("few_views", "fewer views than K \\+ Q = 8 \\+ 4 = 12"),
+])
+def test_bad_dataset_is_refused_before_training(case, message, make_renders, tmp_path):
+    if case == "missing":
+        data = tmp_path / "nowhere"
+    elif case == "empty":
+        data = tmp_path / "empty"
+        data.mkdir()
+    elif case == "version":
+        data = make_renders(splits={"train": 4}, num_views=12, format_version=2)
+    else:
+        data = make_renders(splits={"train": 4}, num_views=10)
+    workdir = tmp_path / "run"
+    with pytest.raises(ValueError, match=message):
+        train.train_and_evaluate(_config(data), workdir, progress=False)
+    assert not workdir.exists()
+
+
+def test_cache_from_another_encoder_is_refused(make_renders, tmp_path):
+    data = make_renders(splits={"train": 4}, num_views=12)
+    config = _config(data)
+    from effgrot_jax import encoders, latent_cache
+
+    encoder = encoders.random_encoder("taesd", 0)
+    folder = latent_cache.cache_dir(data, encoder.fingerprint, config.data.crop_size, "none", 1)
+    folder.mkdir(parents=True)
+    info = {"cache_format_version": 1, "encoder_name": "taef2", "encoder_fingerprint": "taef2-0123456789ab",
+            "crop_size": 32, "backgrounds": "none", "variants": 1}
+    (folder / "cache.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="computed with encoder 'taef2'"):
+        train.train_and_evaluate(config, tmp_path / "run", progress=False)
+
+
+def test_unset_data_path_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="config.data.path"):
+        train.train_and_evaluate(tiny.get_config(), tmp_path / "run", progress=False)
+
+
+def test_command_line_reports_bad_input_without_a_traceback(tmp_path, tmp_root):
+    result = subprocess.run(_train_command(tmp_path / "nowhere", tmp_path / "run"), env=_env(tmp_root),
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode != 0
+    assert "error: `config.data.path`" in result.stderr and "Traceback" not in result.stderr
