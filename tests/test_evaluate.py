@@ -4,6 +4,7 @@ import types
 import chex
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -22,14 +23,15 @@ def _blob_object(name: str, num_views: int, size: int = 32, seed: int = 0) -> Ob
     return ObjectViews(name=name, images=rgba[..., :3], rotations=R, masks=rgba[..., 3] > 0)
 
 
-def _pool_encoder(fingerprint: str = "pool-8") -> encoders.Encoder:
-    """A fast stand-in encoder: 8x8 average pooling, (B, S, S, 3) -> (B, S/8, S/8, 3)."""
+def _pool_encoder(fingerprint: str = "pool-8", channels: int = 3) -> encoders.Encoder:
+    """A fast stand-in encoder: 8x8 average pooling, (B, S, S, 3) -> (B, S/8, S/8, channels)."""
 
     def apply(params, images):
         b, h, w, c = images.shape
-        return images.reshape(b, h // 8, 8, w // 8, 8, c).mean(axis=(2, 4)) * params["scale"]
+        pooled = images.reshape(b, h // 8, 8, w // 8, 8, c).mean(axis=(2, 4)) * params["scale"]
+        return jnp.concatenate([pooled] * (channels // 3) + [pooled[..., : channels % 3]], axis=-1)
 
-    return encoders.Encoder("pool", {"scale": np.float32(1.0)}, jax.jit(apply), 3, fingerprint)
+    return encoders.Encoder("pool", {"scale": np.float32(1.0)}, jax.jit(apply), channels, fingerprint)
 
 
 @pytest.fixture(scope="module")
@@ -146,6 +148,16 @@ def test_eval_object_with_separate_queries(tiny_setup):
     assert results["refs"]["20"]["per_object"]["x"]["queries"] == 7
 
 
+def test_views_of_another_size_are_resized_to_the_crop_size(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    obj = objects[0]
+    big = obj._replace(images=np.stack([cv2.resize(im, (64, 64), interpolation=cv2.INTER_LINEAR) for im in obj.images]))
+    np.testing.assert_allclose(evaluate.encode_images(encoder, big.images, 32),
+                               evaluate.encode_images(encoder, obj.images, 32), atol=0.03)
+    errors = evaluate.per_query_errors(trained, encoder, [big], [4])
+    assert errors[4]["obj0"]["model"].shape == (16,)
+
+
 def test_bad_inputs_fail_before_evaluation(tiny_setup):
     trained, encoder, objects = tiny_setup
     with pytest.raises(ValueError, match="fewer than"):
@@ -153,9 +165,9 @@ def test_bad_inputs_fail_before_evaluation(tiny_setup):
     other = _pool_encoder("pool-other")
     with pytest.raises(ValueError, match="encoder mismatch"):
         evaluate.check_inputs(trained, other, objects, [4])
-    big = [_blob_object("big", 10, size=64)]
-    with pytest.raises(ValueError, match="crop size"):
-        evaluate.check_inputs(trained, encoder, big, [4])
+    wide = _pool_encoder(channels=4)
+    with pytest.raises(ValueError, match="encoder and crop size"):
+        evaluate.check_inputs(trained, wide, objects, [4])
     with pytest.raises(ValueError, match="unknown dataset format"):
         evaluate.load_eval_objects("shapenet", ".", "test", 32)
     with pytest.raises(ValueError, match="not a directory"):
@@ -200,3 +212,17 @@ def test_command_line_bad_inputs(cli):
         run("--objects", "train_000")
     with pytest.raises(SystemExit, match="--category"):
         run("--format", "co3d")
+
+
+def test_command_line_on_a_bop_dataset(cli, tmp_path):
+    from test_bop import write_bop
+
+    run, _ = cli
+    root = tmp_path / "lm"
+    (root / "models").mkdir(parents=True)
+    (root / "models" / "models_info.json").write_text(json.dumps({"1": {}, "2": {}}))
+    write_bop(root, "train", 0, 4, seed=0)
+    write_bop(root, "test", 1, 3, seed=1)
+    results = run("--format", "bop", "--data", str(root), "--refs", "2,4", "--objects", "2")
+    assert results["objects"] == 1 and results["split"] == "test"
+    assert results["refs"]["4"]["per_object"]["obj_000002"]["queries"] == 3

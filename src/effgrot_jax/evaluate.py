@@ -136,17 +136,13 @@ def augment_inplane(images: np.ndarray, rotations_: np.ndarray, angles_deg=INPLA
 # ----------------------------------------------------------------------------- encoding, prediction
 
 
-def encode_images(encoder, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
-    """Latents (N, S/8, S/8, C) of uint8 images (N, S, S, 3), encoded in fixed-size batches."""
-    images = np.asarray(images)
-    out = []
-    for start in range(0, len(images), batch_size):
-        chunk = images[start : start + batch_size].astype(np.float32) / 255.0
-        n = len(chunk)
-        if n < batch_size:  # pad so every batch has one shape (one compilation)
-            chunk = np.concatenate([chunk, np.zeros((batch_size - n,) + chunk.shape[1:], np.float32)])
-        out.append(np.asarray(encoder.apply(encoder.params, chunk))[:n])
-    return np.concatenate(out)
+def encode_images(encoder, images: np.ndarray, crop_size: int, batch_size: int = 64) -> np.ndarray:
+    """Latents (N, c/8, c/8, C) of uint8 views (N, S, S, 3), resized to ``crop_size`` = c and
+    encoded in fixed-size batches exactly as training encodes its views (``latent_cache``)."""
+    from effgrot_jax import latent_cache
+
+    prepared = latent_cache.prepare_views(np.asarray(images), None, crop_size, None, 1, None)[:, 0]
+    return latent_cache.make_batched_encode(encoder, batch_size)(prepared)
 
 
 angular_errors_deg = jax.jit(rotations.geodesic_angle_deg)  # (..., 3, 3) x (..., 3, 3) -> (...) degrees
@@ -206,16 +202,18 @@ def check_inputs(trained, encoder, objects, refs_list) -> list[int]:
         )
     in_features = trained.variables["params"]["latent_proj"]["kernel"].shape[0]
     channels = trained.variables["latent_stats"]["mean"].shape[0]
+    size = crop_size_of(trained)
+    latent_features = (size // 8) ** 2 * encoder.latent_channels
+    if encoder.latent_channels != channels or latent_features != in_features:
+        raise ValueError(
+            f"{size}x{size} crops through encoder {encoder.name!r} give latents of {latent_features} features "
+            f"({encoder.latent_channels} channels), but the model expects {in_features} ({channels} channels): "
+            "use the encoder and crop size it was trained with"
+        )
     for obj in objects:
         name, pool, queries = _pool_and_queries(obj)
-        size = pool.images.shape[1]
-        latent_features = (size // 8) ** 2 * encoder.latent_channels
-        if encoder.latent_channels != channels or latent_features != in_features:
-            raise ValueError(
-                f"object {name!r}: {size}x{size} crops through encoder {encoder.name!r} give latents of "
-                f"{latent_features} features ({encoder.latent_channels} channels), but the model expects "
-                f"{in_features} ({channels} channels): use the crop size and encoder it was trained with"
-            )
+        if pool.images.ndim != 4 or pool.images.shape[1] != pool.images.shape[2]:
+            raise ValueError(f"object {name!r}: images must be square crops (V, S, S, 3), got {pool.images.shape}")
         if queries is not None and queries.images.shape[1:] != pool.images.shape[1:]:
             raise ValueError(f"object {name!r}: query crops {queries.images.shape[1:]} differ from references {pool.images.shape[1:]}")
         needed = refs_list[-1] + (1 if queries is None else 0)
@@ -238,8 +236,10 @@ def object_predictions(trained, encoder, obj, k: int, inplane_aug: bool = False,
     with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` with ``inplane_aug``.
     """
     _, pool, queries = _pool_and_queries(obj)
+    size = crop_size_of(trained)
     if latents is None:
-        latents = (encode_images(encoder, pool.images), None if queries is None else encode_images(encoder, queries.images))
+        latents = (encode_images(encoder, pool.images, size),
+                   None if queries is None else encode_images(encoder, queries.images, size))
     pool_latents, query_latents = latents
     if queries is None:
         ref_idx, query_idx = split_references(pool.rotations, k)
@@ -250,7 +250,7 @@ def object_predictions(trained, encoder, obj, k: int, inplane_aug: bool = False,
     ref_latents, ref_rotations = pool_latents[ref_idx], np.asarray(pool.rotations[ref_idx], np.float32)
     if inplane_aug:
         ref_images, ref_rotations = augment_inplane(pool.images[ref_idx], ref_rotations)
-        ref_latents = encode_images(encoder, ref_images)
+        ref_latents = encode_images(encoder, ref_images, size)
     query_rotations = np.asarray(query_rotations, np.float32)
     stats = trained.variables["latent_stats"]
     return {
@@ -271,9 +271,11 @@ def per_query_errors(trained, encoder, objects, refs_list, inplane_aug: bool = F
     """
     refs_list = check_inputs(trained, encoder, objects, refs_list)
     errors = {k: {} for k in refs_list}
+    size = crop_size_of(trained)
     for number, obj in enumerate(objects):
         name, pool, queries = _pool_and_queries(obj)
-        latents = (encode_images(encoder, pool.images), None if queries is None else encode_images(encoder, queries.images))
+        latents = (encode_images(encoder, pool.images, size),
+                   None if queries is None else encode_images(encoder, queries.images, size))
         for k in refs_list:
             out = object_predictions(trained, encoder, obj, k, inplane_aug, latents)
             errors[k][name] = {m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64) for m in METHODS}
@@ -352,12 +354,7 @@ def load_eval_objects(fmt: str, data: str, split: str, crop_size: int, args=None
             names = [n for n in names if n in wanted]
         if not names:
             raise ValueError(f"`--data` {data}: no objects in split {split!r}")
-        objects = [dataset.load(n) for n in names]
-        if objects[0].images.shape[1] != crop_size:
-            raise ValueError(
-                f"`--data` {data} has {objects[0].images.shape[1]}px crops, the checkpoint expects {crop_size}px"
-            )
-        return objects
+        return [dataset.load(n) for n in names]  # resized to crop_size when encoded, as in training
     if fmt == "bop":
         from effgrot_jax.datasets import bop
 
