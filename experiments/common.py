@@ -11,6 +11,7 @@ import datetime
 import functools
 import importlib
 import json
+import os
 import re
 import shlex
 import sys
@@ -100,8 +101,6 @@ def parse_markdown_tables(text: str) -> list[list[list[str]]]:
 
 def figure_markdown(figure: Path, results_path, caption: str) -> str:
     """An image link to ``figure`` relative to the RESULTS.md that shows it."""
-    import os
-
     relative = os.path.relpath(Path(figure).resolve(), Path(results_path).resolve().parent)
     return f"![{caption}]({Path(relative).as_posix()})"
 
@@ -214,6 +213,14 @@ def finished_step(workdir: Path) -> int:
     return max(steps, default=0)
 
 
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    """Nested dicts -> ``{"a.b": leaf}``."""
+    flat = {}
+    for key, value in tree.items():
+        flat.update(_flatten(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+    return flat
+
+
 def train_or_reuse(config, workdir) -> Path:
     """Trains the run in ``workdir`` (resuming a partial one); a finished run is reused as is.
 
@@ -224,13 +231,10 @@ def train_or_reuse(config, workdir) -> Path:
     workdir = Path(workdir)
     stored_file = workdir / "config.json"
     if stored_file.exists():
-        stored, wanted = json.loads(stored_file.read_text()), json.loads(config.to_json())
-        if stored != wanted:
-            differing = sorted(f"{section}.{key}" for section in set(stored) | set(wanted)
-                               for key in set(stored.get(section, {})) | set(wanted.get(section, {}))
-                               if isinstance(wanted.get(section), dict)
-                               and stored.get(section, {}).get(key) != wanted[section].get(key))
-            raise ValueError(f"{workdir} holds a run with another config (differs in {differing or 'its sections'}); "
+        stored, wanted = (_flatten(json.loads(text)) for text in (stored_file.read_text(), config.to_json()))
+        differing = sorted(key for key in set(stored) | set(wanted) if stored.get(key) != wanted.get(key))
+        if differing:
+            raise ValueError(f"{workdir} holds a run with another config (differs in {', '.join(differing)}); "
                              "delete it or pass another --runs folder")
     if finished_step(workdir) >= config.train.num_steps:
         print(f"reusing the finished run {workdir}", file=sys.stderr)
@@ -347,10 +351,15 @@ def predict_latents(trained, ref_latents, ref_rotations, query_latents) -> tuple
     return np.asarray(R), np.asarray(attention)
 
 
+def encode(trained, encoder, images: np.ndarray) -> np.ndarray:
+    """Latents of uint8 views (N, S, S, 3), prepared as the checkpoint's training prepared its views."""
+    return evaluate.encode_images(encoder, images, evaluate.crop_size_of(trained))
+
+
 def predict(trained, encoder, refs: Views, query_images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from images."""
-    return predict_latents(trained, evaluate.encode_images(encoder, refs.images), refs.rotations,
-                           evaluate.encode_images(encoder, query_images))
+    return predict_latents(trained, encode(trained, encoder, refs.images), refs.rotations,
+                           encode(trained, encoder, query_images))
 
 
 def angle_deg(R1, R2) -> np.ndarray:

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 import common
-from effgrot_jax import evaluate
 
 NAME = "fig_separation"
 FIGURE = "error_vs_separation.png"
@@ -66,7 +65,7 @@ def main(argv: list[str]) -> np.ndarray:
     for number, geometry in enumerate(common.unseen_objects(args.objects, args.seed)):
         views = common.render_at(geometry, azimuths, np.full(len(azimuths), args.elevation), crop,
                                  np.random.default_rng([args.seed, number]))
-        latents = evaluate.encode_images(encoder, views.images)
+        latents = common.encode(trained, encoder, views.images)
         ref_latents = latents[len(query_az):].reshape(len(query_az), len(separations), 2, *latents.shape[1:])
         ref_rotations = views.rotations[len(query_az):].reshape(len(query_az), len(separations), 2, 3, 3)
         for q in range(len(query_az)):

@@ -2,16 +2,18 @@
 
     python experiments/runtime_table.py --encoders taesd,taef2,sdvae --refs 16,32,64 --queries 1,30
 
-Runs ``python -m effgrot_jax.benchmark --encoder E --refs ... --queries ... --json`` once per
-encoder (random weights where the real ones are absent: latency does not depend on them) and
-tabulates its JSON lines; ``--from-json FILE`` tabulates saved lines instead (e.g. measured on
-another machine); ``--save-json FILE`` keeps the measured lines.
+Runs ``python -m effgrot_jax.benchmark --encoder E --refs K --queries Q --json`` (random weights
+where the real ones are absent: latency does not depend on them) in one process per setting, so
+each peak memory (a process high-water mark) is that setting's own, and tabulates its JSON lines.
+``--from-json FILE`` tabulates saved lines instead (e.g. measured on another machine);
+``--save-json FILE`` keeps the measured lines.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -22,6 +24,7 @@ import common
 NAME = "runtime_table"
 FIGURE = "runtime_vs_refs.png"
 REQUIRED = ("encoder", "refs", "queries", "ms_per_query", "peak_mem_mb")
+EXTRA_COLUMNS = {"min_ms_per_query": "min ms per query", "weights": "weights", "device": "device"}
 
 
 def parse_records(lines) -> list[dict]:
@@ -36,9 +39,10 @@ def parse_records(lines) -> list[dict]:
     return records
 
 
-def run_benchmark(encoder: str, refs: str, queries: str, extra: list[str]) -> list[dict]:
-    command = [sys.executable, "-m", "effgrot_jax.benchmark", "--encoder", encoder, "--refs", refs,
-               "--queries", queries, "--json", *extra]
+def run_benchmark(encoder: str, refs: int, queries: int, extra: list[str]) -> list[dict]:
+    """One benchmark process per setting: its peak memory (a process high-water mark) is then this setting's."""
+    command = [sys.executable, "-m", "effgrot_jax.benchmark", "--encoder", encoder, "--refs", str(refs),
+               "--queries", str(queries), "--json", *extra]
     print("running", " ".join(command), file=sys.stderr)
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode:
@@ -84,28 +88,28 @@ def main(argv: list[str]) -> list[dict]:
     parser.add_argument("--benchmark-args", default="", help="extra arguments passed to the benchmark, one string")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
-    common.parse_counts(args.refs, "--refs")
-    common.parse_counts(args.queries, "--queries")
+    refs, queries = common.parse_counts(args.refs, "--refs"), common.parse_counts(args.queries, "--queries")
     if args.from_json:
         if not Path(args.from_json).is_file():
             raise ValueError(f"`--from-json` {args.from_json} is not a file")
         records = parse_records(Path(args.from_json).read_text().splitlines())
         source = f"benchmark lines from `{args.from_json}`"
     else:
-        records = [r for e in args.encoders.split(",") if e.strip()
-                   for r in run_benchmark(e.strip(), args.refs, args.queries, args.benchmark_args.split())]
-        source = f"measured here ({platform.machine()}, {platform.processor() or 'unknown CPU'})"
+        records = [r for e in args.encoders.split(",") if e.strip() for k in refs for q in queries
+                   for r in run_benchmark(e.strip(), k, q, args.benchmark_args.split())]
+        source = f"measured here ({platform.machine()}, {os.cpu_count()} CPU cores)"
     if args.save_json:
         Path(args.save_json).write_text("".join(json.dumps(r) + "\n" for r in records))
     records.sort(key=lambda r: (r["encoder"], int(r["queries"]), int(r["refs"])))
-    extra = [key for key in ("device", "weights") if any(key in r for r in records)]
+    extra = [key for key in EXTRA_COLUMNS if any(key in r for r in records)]
     table = common.markdown_table(
-        ["encoder", "queries", "K", "ms per query", "peak memory (MB)", *extra],
+        ["encoder", "queries", "K", "ms per query", "peak memory (MB)", *(EXTRA_COLUMNS[key] for key in extra)],
         [[r["encoder"], r["queries"], r["refs"], float(r["ms_per_query"]), float(r["peak_mem_mb"]),
           *(r.get(key, "") for key in extra)] for r in records])
     figure = plot(records, Path(args.figures) / FIGURE)
     body = (f"Image to rotation per query (query encoding included, references onboarded beforehand), median "
-            f"after warm-up; {source}.\n\n{table}\n\n"
+            f"after warm-up (and the minimum, least disturbed by other processes); peak memory of a process "
+            f"measuring only that setting; {source}.\n\n{table}\n\n"
             + common.figure_markdown(figure, args.results, "runtime and peak memory vs number of references"))
     common.write_section(args.results, NAME, "Runtime and peak memory vs number of references (paper Figure 8)",
                          body, common.command_line(NAME, argv))

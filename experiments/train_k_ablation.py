@@ -23,6 +23,11 @@ def parse_train_refs(text: str) -> list[list[int]]:
     return sets
 
 
+def label(train_refs: list[int]) -> str:
+    """[16] -> "16"; [16, 32, 64] -> "{16, 32, 64}"."""
+    return str(train_refs[0]) if len(train_refs) == 1 else "{" + ", ".join(map(str, train_refs)) + "}"
+
+
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     common.add_run_args(parser)
@@ -31,10 +36,8 @@ def main(argv: list[str]) -> dict:
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     common.check_run_args(args)
-    runs = {}
-    for train_refs in parse_train_refs(args.train_refs):
-        runs["{" + ", ".join(map(str, train_refs)) + "}" if len(train_refs) > 1 else str(train_refs[0])] = \
-            common.train_and_evaluate_run(args, common.run_spec(train_refs))
+    runs = {label(train_refs): common.train_and_evaluate_run(args, common.run_spec(train_refs))
+            for train_refs in parse_train_refs(args.train_refs)}
     first = next(iter(runs.values()))
     rows = [common.acc15_row(label, results) for label, results in runs.items()]
     rows += [common.acc15_row("nearest-reference oracle", first, "oracle"),

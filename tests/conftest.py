@@ -85,6 +85,28 @@ def write_renders(
     return root
 
 
+def make_stub_encoder(fingerprint: str = "stub-1", channels: int = 4):
+    """A fast stand-in encoder: 8x8 average pooling then a fixed channel projection,
+    (B, H, W, 3) -> (B, H/8, W/8, C)."""
+    import jax.numpy as jnp
+
+    from effgrot_jax.encoders import Encoder
+
+    projection = jnp.asarray(np.random.default_rng(len(fingerprint)).normal(size=(3, channels)), jnp.float32)
+
+    def apply(params, images):
+        b, h, w, _ = images.shape
+        return images.reshape(b, h // 8, 8, w // 8, 8, 3).mean(axis=(2, 4)) @ params
+
+    return Encoder("stub", projection, apply, channels, fingerprint)
+
+
+@pytest.fixture
+def stub_encoder():
+    """Factory: ``stub_encoder(fingerprint='stub-1', channels=4) -> Encoder``."""
+    return make_stub_encoder
+
+
 @pytest.fixture(scope="session")
 def tiny_renders(tmp_path_factory) -> Path:
     """10 training + 3 validation objects x 24 views at 32x32 (shared: its latent cache is reused)."""

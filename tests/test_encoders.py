@@ -47,6 +47,15 @@ def test_random_encoder_shapes_and_determinism(name, channels):
     assert not np.allclose(encoders.encode(other, _images(batch=3, size=32)), latents)
 
 
+@pytest.mark.parametrize("name", ["taesd", "sdvae"])
+def test_batches_encoded_in_chunks_match_single_images(name):
+    enc = encoders.random_encoder(name, 1)
+    images = _images(batch=10, size=16)  # chunks of 2, run sequentially
+    singles = np.concatenate([encoders.encode(enc, image[None]) for image in images])
+    np.testing.assert_allclose(encoders.encode(enc, images), singles, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(encoders.encode(enc, images, batch_size=3), singles, atol=1e-5, rtol=1e-5)
+
+
 def test_encode_rejects_bad_images():
     enc = encoders.random_encoder("taesd", 0)
     with pytest.raises(ValueError, match="rank 4"):

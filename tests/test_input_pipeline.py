@@ -66,3 +66,26 @@ def test_latent_batches_pick_the_indexed_entries():
 def test_check_sampling_errors(views, batch_objects, num_refs, num_queries, message):
     with pytest.raises(ValueError, match=message):
         input_pipeline.check_sampling(views, [f"o{i}" for i in range(len(views))], batch_objects, num_refs, num_queries)
+
+
+def test_on_the_fly_batches_are_deterministic_with_fresh_backgrounds(make_renders, stub_encoder, monkeypatch):
+    from effgrot_jax.datasets import renders
+
+    path = make_renders(splits={"train": 3}, num_views=10, size=32)
+    ds = renders.open_renders(path)
+    objects = [ds.load(n) for n in ds.object_names("train")]
+    encode = latent_cache.make_batched_encode(stub_encoder(), batch_size=16)
+    batches = input_pipeline.OnTheFlyBatches(objects, encode, seed=0, batch_objects=2, num_refs=(3,), num_queries=2,
+                                             crop_size=16, backgrounds="builtin")
+    first, again = batches(5), batches(5)
+    chex.assert_shape(first["ref_latents"], (2, 3, 2, 2, 4))
+    chex.assert_shape(first["query_rotations"], (2, 2, 3, 3))
+    for key in first:
+        np.testing.assert_array_equal(first[key], again[key])
+    idx = input_pipeline.sample_indices(0, 5, [10] * 3, 2, (3,), 2)
+    np.testing.assert_allclose(first["ref_rotations"][0], objects[idx.objects[0]].rotations[idx.views[0, :3]], atol=1e-6)
+    # The same views at another step lie on other backgrounds, so their latents differ.
+    monkeypatch.setattr(input_pipeline, "sample_indices", lambda *args, **kwargs: idx)
+    later = batches(6)
+    np.testing.assert_array_equal(later["ref_rotations"], first["ref_rotations"])
+    assert np.abs(later["ref_latents"].astype(np.float32) - first["ref_latents"]).max() > 1e-3

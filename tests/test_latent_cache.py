@@ -3,25 +3,12 @@
 import json
 
 import chex
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from effgrot_jax import latent_cache
+from conftest import make_stub_encoder
 from effgrot_jax.datasets import renders
-from effgrot_jax.encoders import Encoder
-
-
-def stub_encoder(fingerprint: str = "stub-1", channels: int = 4) -> Encoder:
-    """8x8 average pooling then a fixed channel projection: (B, H, W, 3) -> (B, H/8, W/8, C)."""
-    projection = jnp.asarray(np.random.default_rng(len(fingerprint)).normal(size=(3, channels)), jnp.float32)
-
-    def apply(params, images):
-        b, h, w, _ = images.shape
-        pooled = images.reshape(b, h // 8, 8, w // 8, 8, 3).mean(axis=(2, 4))
-        return pooled @ params
-
-    return Encoder("stub", projection, apply, channels, fingerprint)
 
 
 @pytest.fixture
@@ -34,7 +21,7 @@ def _build(dataset, encoder=None, **kwargs):
     path, ds = dataset
     names = ds.object_names()
     kwargs = dict(dict(crop_size=16, backgrounds="none", variants=1, batch_size=8, progress=False), **kwargs)
-    directory = latent_cache.build(ds, path, encoder or stub_encoder(), names, **kwargs)
+    directory = latent_cache.build(ds, path, encoder or make_stub_encoder(), names, **kwargs)
     return directory, names
 
 
@@ -78,13 +65,13 @@ def test_changed_renders_are_reencoded(dataset):
 
 def test_other_encoder_gets_its_own_folder_and_never_reads_another(dataset):
     first, _ = _build(dataset)
-    second, _ = _build(dataset, stub_encoder("stub-2"))
+    second, _ = _build(dataset, make_stub_encoder("stub-2"))
     assert first != second
     # A folder whose name says "stub-3" but whose latents came from stub-1 is refused.
     (first.parent / "stub-3-16-none").mkdir()
     (first / "cache.json").rename(first.parent / "stub-3-16-none" / "cache.json")
     with pytest.raises(ValueError, match="computed with encoder .*stub-1.*not with the configured encoder"):
-        _build(dataset, stub_encoder("stub-3"))
+        _build(dataset, make_stub_encoder("stub-3"))
 
 
 def test_backgrounds_give_distinct_deterministic_variants(dataset, make_renders):

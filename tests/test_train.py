@@ -92,6 +92,18 @@ def test_tiny_run_learns_and_writes_its_outputs(reference_run):
     assert kept == [30, 40]  # keep=2, every 10 steps and at the end
 
 
+def test_step_learns_without_augmentation(tiny_renders, stub_encoder, tmp_path):
+    """With a stand-in encoder that keeps appearance (random TAESD latents barely vary between
+    views) and no rotation augmentation, the loss falls well below 2, the loss of predicting 0."""
+    config = tiny.get_config()
+    config.data.path = str(tiny_renders)
+    config.train.update(num_steps=150, rotation_augmentation=False)
+    config.eval.every_steps = config.checkpoint.every_steps = 1000
+    train.train_and_evaluate(config, tmp_path / "run", progress=False, encoder=stub_encoder(channels=8))
+    losses = [r["loss"] for r in _metrics(tmp_path / "run") if "loss" in r]
+    assert np.mean(losses[-20:]) < 1.7, losses[-20:]
+
+
 def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
     trained = checkpoint.load_trained(reference_run)
     assert trained.step == 40 and trained.encoder_name == "taesd"

@@ -4,7 +4,7 @@
 
 Per (refs, queries): after warm-up, the median over `--repeats` calls of one jitted call that encodes
 the query images and predicts their rotations (input validation included), divided by the number of
-queries. The encoder alone is timed the same way. Memory is the process RSS high-water mark
+queries (the minimum is reported too). The encoder alone is timed the same way. Memory is the process RSS high-water mark
 (`resource.getrusage`), so it is the peak *so far* and only grows from row to row. Weights: real
 ones where found locally (never downloaded here), else random; latency does not depend on them.
 """
@@ -35,7 +35,9 @@ def _int_list(text: str) -> list[int]:
     return values
 
 
-def _median_ms(fn, repeats: int, warmup: int) -> float:
+def _timings_ms(fn, repeats: int, warmup: int) -> tuple[float, float]:
+    """(median, min) milliseconds of `fn()` over `repeats` calls after `warmup` calls. The minimum is
+    the least disturbed by other processes on a shared CPU."""
     for _ in range(warmup):
         jax.block_until_ready(fn())
     times = []
@@ -43,7 +45,7 @@ def _median_ms(fn, repeats: int, warmup: int) -> float:
         start = time.perf_counter()
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+    return 1e3 * float(np.median(times)), 1e3 * float(np.min(times))
 
 
 def _peak_rss_mb() -> float:
@@ -78,7 +80,7 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
     encode_ms = {}
     for num_queries in queries:
         images = jnp.asarray(rng.random((num_queries, CROP, CROP, 3), np.float32))
-        encode_ms[num_queries] = _median_ms(lambda: encoder.apply(encoder.params, images), repeats, warmup)
+        encode_ms[num_queries], _ = _timings_ms(lambda: encoder.apply(encoder.params, images), repeats, warmup)
     for num_refs in refs:
         ref_images = rng.random((num_refs, CROP, CROP, 3), np.float32)
         ref_rotations = rotations.random_rotations(jax.random.fold_in(key_rot, num_refs), (num_refs,))
@@ -87,10 +89,11 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
         for num_queries in queries:
             images = rng.random((num_queries, CROP, CROP, 3), np.float32)
             call = lambda: image_to_rotation(encoder.params, variables, references, check_images(images))
-            total_ms = _median_ms(call, repeats, warmup)
+            total_ms, best_ms = _timings_ms(call, repeats, warmup)
             yield {
                 "encoder": encoder_name, "weights": weights_kind, "refs": num_refs, "queries": num_queries,
                 "ms_per_query": round(total_ms / num_queries, 3), "ms_per_call": round(total_ms, 3),
+                "min_ms_per_query": round(best_ms / num_queries, 3),
                 "encode_ms_per_query": round(encode_ms[num_queries] / num_queries, 3),
                 "peak_mem_mb": round(_peak_rss_mb(), 1), "peak_mem_source": "ru_maxrss (process RSS high-water mark)",
                 "attention": net.attention, "repeats": repeats, "load_avg_1min": round(os.getloadavg()[0], 2),
@@ -110,12 +113,12 @@ def main(argv=None) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
     if not args.json:
-        print(f"{'encoder':8} {'weights':7} {'refs':>5} {'queries':>7} {'ms/query':>9} {'encode ms/q':>11} {'peak RSS MB':>11}")
+        print(f"{'encoder':8} {'weights':7} {'refs':>5} {'queries':>7} {'ms/query':>9} {'min ms/q':>8} {'encode ms/q':>11} {'peak RSS MB':>11}")
     for row in run(args.encoder, args.refs, args.queries, args.repeats, args.warmup, args.random_weights, args.attention):
         if args.json:
             print(json.dumps(row), flush=True)
         else:
-            print(f"{row['encoder']:8} {row['weights']:7} {row['refs']:5d} {row['queries']:7d} {row['ms_per_query']:9.2f} "
+            print(f"{row['encoder']:8} {row['weights']:7} {row['refs']:5d} {row['queries']:7d} {row['ms_per_query']:9.2f} {row['min_ms_per_query']:8.2f} "
                   f"{row['encode_ms_per_query']:11.2f} {row['peak_mem_mb']:11.1f}", flush=True)
 
 

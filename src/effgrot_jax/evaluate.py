@@ -336,9 +336,12 @@ def encoder_for(trained):
 
 
 def load_eval_objects(fmt: str, data: str, split: str, crop_size: int, args=None) -> list:
-    """Objects of a data_gen folder (``renders``), a BOP dataset or a CO3D dataset."""
+    """Objects of a data_gen folder (``renders``), a BOP dataset or a CO3D dataset; ``args``: the
+    parsed command line (``--objects`` and the bop/co3d options; required for those formats)."""
     if fmt not in FORMATS:
         raise ValueError(f"unknown dataset format {fmt!r}; known: {', '.join(FORMATS)}")
+    if args is None and fmt != "renders":
+        raise ValueError(f"format {fmt!r} needs the command-line options `args` (or call datasets.{fmt} directly)")
     if not Path(data).is_dir():
         raise ValueError(f"`--data` {data!r} is not a directory")
     wanted = None if args is None or not args.objects else args.objects.split(",")

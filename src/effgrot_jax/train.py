@@ -100,7 +100,7 @@ def train_step(state: TrainState, batch: dict, object_keys: jax.Array, *, net, o
     (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, "train_acc15": acc, "grad_norm": optax.global_norm(grads), "lr": schedule(state.step)}
+    metrics = {"loss": loss, "train_acc15": acc, "grad_norm": optax.tree.norm(grads), "lr": schedule(state.step)}
     return state._replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
@@ -135,6 +135,11 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
 
 def replicate(tree, mesh: Mesh):
     return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def local_copy(tree):
+    """This host's copy of replicated arrays (a global array may span devices of other hosts)."""
+    return jax.tree.map(lambda x: x.addressable_data(0), tree)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -198,7 +203,7 @@ def _check_workdir(workdir: Path, encoder) -> None:
 
 
 def _open_data(config, encoder, progress: bool):
-    """Validates the dataset and returns (training batches, validation latents, latent stats)."""
+    """Validates the dataset; returns (training batches, validation latents or None, latent stats, (h, w, C))."""
     from effgrot_jax.datasets import renders
 
     data_path = Path(config.data.path)
@@ -256,11 +261,15 @@ class MetricsLog:
         self.writer.flush()
 
 
-def train_and_evaluate(config, workdir, progress: bool = True) -> TrainState:
-    """Trains (or resumes) the run in ``workdir``; returns the final state."""
+def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> TrainState:
+    """Trains (or resumes) the run in ``workdir``; returns the final state.
+
+    ``encoder``: an ``encoders.Encoder`` to use instead of the one ``config.encoder`` names (tests,
+    custom encoders); its fingerprint keys the latent cache and is saved with the checkpoints.
+    """
     workdir = Path(workdir).absolute()
     _check_config(config)
-    encoder = _load_encoder(config.encoder)
+    encoder = _load_encoder(config.encoder) if encoder is None else encoder
     _check_workdir(workdir, encoder)
     batches, val_data, stats, latent_shape = _open_data(config, encoder, progress)
     is_main = jax.process_index() == 0
@@ -295,14 +304,14 @@ def train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metada
     """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
     from tqdm import tqdm
 
-    start, num_steps = int(state.step), config.train.num_steps
+    start, num_steps = int(local_copy(state.step)), config.train.num_steps
     log = MetricsLog(workdir, start, jax.process_index() == 0)
     pending, last_time, last_step = [], time.perf_counter(), start
     bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
     for step in range(start, num_steps):
         rng = jax.random.fold_in(state.rng, step)
         state, metrics = step_fn(state, shard_batch(batches(step), mesh), rng)
-        pending.append(metrics)
+        pending.append(local_copy(metrics))
         done = step + 1
         bar.update(1)
         if done % config.log.every_steps == 0 or done == num_steps:
@@ -313,7 +322,7 @@ def train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metada
             bar.set_postfix(loss=f"{averaged['loss']:.4f}", acc15=f"{averaged['train_acc15']:.1f}")
             log.write(done, averaged)
         if val_data is not None and (done % config.eval.every_steps == 0 or done == num_steps):
-            variables = {"params": state.params, "latent_stats": state.latent_stats}
+            variables = local_copy({"params": state.params, "latent_stats": state.latent_stats})
             results = evaluate(net, variables, val_data, config.eval.refs, config.eval.max_objects)
             log.write(done, results)
             bar.write(f"step {done}: " + ", ".join(f"{k} {v:.1f}" for k, v in results.items()))

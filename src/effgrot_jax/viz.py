@@ -48,7 +48,7 @@ def plot_viewing_sphere(ref_rotations, gt_rotations, pred_rotations, path, title
     ax3d.scatter(*preds.T, c="tab:red", s=18, marker="x", label="prediction")
     for g, p in zip(gts, preds):
         ax3d.plot(*np.stack([g, p]).T, color="tab:red", linewidth=0.6, alpha=0.6)
-    ax3d.set_box_aspect((1, 1, 1))
+    ax3d.set_box_aspect((1, 1, 1), zoom=1.4)
     ax3d.set_axis_off()
     ax3d.legend(loc="upper left", fontsize=8)
 

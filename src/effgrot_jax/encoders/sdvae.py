@@ -8,7 +8,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from effgrot_jax.encoders.layers import check_state_dict, conv2d, group_norm, random_state_dict, to_jax_layout
+from effgrot_jax.encoders.layers import (check_state_dict, conv2d, group_norm, map_in_chunks, random_state_dict,
+                                         to_jax_layout)
 
 BLOCK_CHANNELS = (128, 256, 512, 512)
 LAYERS_PER_BLOCK = 2
@@ -70,9 +71,7 @@ def _attention(x, params):
     return x + out.reshape(b, h, w, c)
 
 
-@jax.jit
-def apply(params, images):
-    """images (B, H, W, 3) in [0, 1] -> scaled posterior mean (B, H/8, W/8, 4)."""
+def _encode(params, images):
     x = conv2d(2.0 * images - 1.0, params, "encoder.conv_in")
     for i in range(len(BLOCK_CHANNELS)):
         for j in range(LAYERS_PER_BLOCK):
@@ -86,6 +85,12 @@ def apply(params, images):
     x = jax.nn.silu(group_norm(x, params, "encoder.conv_norm_out", GROUPS, EPS))
     moments = conv2d(conv2d(x, params, "encoder.conv_out"), params, "quant_conv")
     return moments[..., :LATENT_CHANNELS] * SCALING_FACTOR
+
+
+@jax.jit
+def apply(params, images):
+    """images (B, H, W, 3) in [0, 1] -> scaled posterior mean (B, H/8, W/8, 4)."""
+    return map_in_chunks(lambda chunk: _encode(params, chunk), images)
 
 
 def _normalise_keys(state_dict):

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import jax
 
-from effgrot_jax.encoders.layers import check_state_dict, conv2d, group_norm, random_state_dict, to_jax_layout
+from effgrot_jax.encoders.layers import (check_state_dict, conv2d, group_norm, map_in_chunks, random_state_dict,
+                                         to_jax_layout)
 
 WIDTH = 64
 POOL_GROUPS, POOL_EXPANSION, POOL_EPS = 4, 4, 1e-5
@@ -48,13 +49,17 @@ def _block(x, params, i: int):
     return jax.nn.relu(conv2d(h, params, f"{i}.conv.4") + x)
 
 
-@jax.jit
-def apply(params, images):
-    """images (B, H, W, 3) in [0, 1] -> latents (B, H/8, W/8, C). The variant is read off `params`."""
+def _encode(params, images):
     x = conv2d(images, params, "0")
     for i in range(1, _OUT):
         x = conv2d(x, params, str(i), stride=2) if i in _DOWNSAMPLE else _block(x, params, i)
     return conv2d(x, params, str(_OUT))
+
+
+@jax.jit
+def apply(params, images):
+    """images (B, H, W, 3) in [0, 1] -> latents (B, H/8, W/8, C). The variant is read off `params`."""
+    return map_in_chunks(lambda chunk: _encode(params, chunk), images)
 
 
 def _strip_diffusers_prefix(state_dict):

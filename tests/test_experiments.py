@@ -1,0 +1,263 @@
+"""Smoke tests of experiments/: every script end to end on a tiny dataset and a tiny model,
+writing into a temporary copy of RESULTS.md."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import chex
+import numpy as np
+import pytest
+
+from conftest import write_renders
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
+sys.path.insert(0, str(EXPERIMENTS))
+common = importlib.import_module("common")
+
+
+def script(name: str):
+    return importlib.import_module(name)
+
+
+@pytest.fixture(scope="session")
+def workspace(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiments")
+    results = root / "RESULTS.md"
+    shutil.copy(EXPERIMENTS / "RESULTS.md", results)
+    return {
+        "train": write_renders(root / "train", {"train": 4, "val": 1}, num_views=24, size=32),
+        "test": write_renders(root / "test", {"test": 2}, num_views=24, size=32, seed=1),
+        "runs": root / "runs", "results": results, "figures": root / "figures",
+    }
+
+
+def outputs(ws) -> list[str]:
+    return ["--results", str(ws["results"]), "--figures", str(ws["figures"])]
+
+
+def run_args(ws, steps: int = 1) -> list[str]:
+    return ["--data", str(ws["train"]), "--test-data", str(ws["test"]), "--steps", str(steps), "--base-config", "tiny",
+            "--runs", str(ws["runs"]), "--test-refs", "4,8", *outputs(ws)]
+
+
+def section_tables(ws, name: str) -> list[list[list[str]]]:
+    return common.parse_markdown_tables(common.read_section(ws["results"], name))
+
+
+@pytest.fixture(scope="session")
+def trained(workspace):
+    """The {4, 8} ablation run, trained by train_k_ablation.py for one step: the checkpoint of the other tests."""
+    script("train_k_ablation").main([*run_args(workspace), "--train-refs", "4,8"])
+    return workspace["runs"] / "ablation_refs4-8_s1"
+
+
+# ----------------------------------------------------------------------------- RESULTS.md
+
+
+def test_write_section_rewrites_only_its_section(tmp_path):
+    path = tmp_path / "RESULTS.md"
+    path.write_text("# title\n\nkeep this\n\n<!-- begin b -->\nold b\n<!-- end b -->\n\ntail\n")
+    common.write_section(path, "a", "Section A", "first", "python experiments/a.py")
+    common.write_section(path, "a", "Section A", "| x | y |\n| --- | --- |\n| 1 | 2.5 |", "python experiments/a.py --n 2")
+    common.write_section(path, "b", "Section B", "new b", "python experiments/b.py")
+    text = path.read_text()
+    assert text.count("<!-- begin a -->") == 1 and text.count("<!-- end a -->") == 1
+    assert "first" not in text and "old b" not in text and "new b" in text
+    assert text.startswith("# title\n\nkeep this\n\n<!-- begin b -->") and "\ntail\n" in text
+    assert "Command: `python experiments/a.py --n 2`" in common.read_section(path, "a")
+    assert common.parse_markdown_tables(common.read_section(path, "a")) == [[["x", "y"], ["1", "2.5"]]]
+    with pytest.raises(ValueError, match="not found"):
+        common.read_section(path, "c")
+
+
+def test_real_results_file_has_every_section():
+    for name in ("refs_table", "train_k_ablation", "pose_aug_ablation", "encoders_table", "runtime_table",
+                 "fig_sphere", "fig_attention", "fig_separation", "fig_threshold"):
+        assert (EXPERIMENTS / f"{name}.py").is_file()
+        common.read_section(EXPERIMENTS / "RESULTS.md", name)
+
+
+# ----------------------------------------------------------------------------- runs and tables
+
+
+def test_train_k_ablation_table_and_reuse(workspace, trained, monkeypatch):
+    (header, *rows), = section_tables(workspace, "train_k_ablation")
+    assert header == ["train K", "Acc@15, K=4", "Acc@15, K=8", "median err (deg), K=4", "median err (deg), K=8"]
+    assert [r[0] for r in rows] == ["{4, 8}", "nearest-reference oracle", "latent nearest neighbour"]
+    values = np.array([[float(c) for c in r[1:]] for r in rows])
+    assert np.all((values[:, :2] >= 0) & (values[:, :2] <= 100)) and np.all((values[:, 2:] >= 0) & (values[:, 2:] <= 180))
+    assert common.finished_step(trained) == 1
+
+    from effgrot_jax import train
+
+    def no_training(*_, **__):
+        raise AssertionError("a finished run must be reused, not retrained")
+
+    monkeypatch.setattr(train, "train_and_evaluate", no_training)
+    script("train_k_ablation").main([*run_args(workspace), "--train-refs", "4,8"])
+
+
+def test_run_folder_of_another_config_is_an_error(workspace, trained):
+    config = common.experiment_config("tiny", str(workspace["train"]), 1, {"train.num_refs": (4,)})
+    with pytest.raises(ValueError, match="another config.*train.num_refs"):
+        common.train_or_reuse(config, trained)
+    with pytest.raises(ValueError, match="--base-config"):
+        common.experiment_config("huge", str(workspace["train"]), 1, {})
+
+
+def test_pose_aug_ablation(workspace, trained):
+    runs = script("pose_aug_ablation").main([*run_args(workspace), "--train-refs", "4,8"])
+    assert Path(runs["with"]["workdir"]) == trained
+    assert Path(runs["without"]["workdir"]).name == "ablation_refs4-8_noaug_s1"
+    (header, *rows), = section_tables(workspace, "pose_aug_ablation")
+    assert [r[0] for r in rows] == ["without", "with"] and len(header) == 5
+
+
+def test_encoders_table_trains_or_reuses_each_encoder(workspace, trained):
+    runs = script("encoders_table").main([*run_args(workspace), "--train-refs", "4,8", "--encoders", "taesd"])
+    assert Path(runs["taesd"]["workdir"]) == trained  # tiny's own encoder: the shared run
+    (header, row), = section_tables(workspace, "encoders_table")
+    assert row[0] == "TAESD (SD1.5 distilled), 1.22 M" and len(row) == len(header) == 5
+
+
+def test_encoders_table_marks_missing_weights(workspace, tmp_path, monkeypatch):
+    monkeypatch.setenv("EFFGROT_WEIGHTS_DIR", str(tmp_path / "empty"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    args = [a if a != "tiny" else "cpu" for a in run_args(workspace)]
+    args[args.index("--runs") + 1] = str(tmp_path / "runs")
+    assert script("encoders_table").main([*args, "--encoders", "taesd,sdvae"]) == {}
+    assert not (tmp_path / "runs").exists()
+    (_, *rows), = section_tables(workspace, "encoders_table")
+    assert [r[1] for r in rows] == [script("encoders_table").NOT_RUN] * 2
+
+
+def test_refs_table(workspace, trained, tmp_path):
+    out = tmp_path / "results.json"
+    results = script("refs_table").main(["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8",
+                                         "--out-json", str(out), *outputs(workspace)])
+    assert json.loads(out.read_text())["objects"] == 2
+    acc15, detail = section_tables(workspace, "refs_table")
+    assert acc15[0] == ["method", "K=4", "K=8"] and len(acc15) == 4 and len(detail) == 1 + 2 * 3
+    oracle = [float(c) for c in acc15[1][1:]]
+    np.testing.assert_allclose(oracle, [results["refs"][k]["oracle"]["acc15"] for k in ("4", "8")], atol=0.051)
+
+
+def test_fig_threshold(workspace, trained):
+    script("fig_threshold").main(["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8",
+                                  *outputs(workspace)])
+    assert (workspace["figures"] / "accuracy_vs_threshold.png").stat().st_size > 0
+    (header, *rows), = section_tables(workspace, "fig_threshold")
+    assert header[2:] == ["Acc@5", "Acc@10", "Acc@15", "Acc@20", "Acc@25", "Acc@30"] and len(rows) == 4
+    for row in rows:
+        values = [float(c) for c in row[2:]]
+        assert values == sorted(values)  # accuracy cannot fall as the threshold grows
+
+
+def test_accuracy_curve_averages_objects():
+    fig_threshold = script("fig_threshold")
+    errors = {"a": {"model": np.array([1.0, 20.0])}, "b": {"model": np.array([1.0, 1.0, 1.0, 40.0])}}
+    np.testing.assert_allclose(fig_threshold.accuracy_curve(errors, "model", [0.5, 10.0, 30.0]), [0.0, 62.5, 87.5])
+
+
+# ----------------------------------------------------------------------------- live renders and figures
+
+
+def test_view_rotations_look_from_the_given_angles():
+    from effgrot_jax import viz
+
+    R, t = common.view_rotations([0.0, 90.0, 200.0], [20.0, -10.0, 75.0], 3.0)
+    azimuth, elevation = viz.azimuth_elevation(viz.viewpoints(R))
+    np.testing.assert_allclose(np.mod(azimuth, 360.0), [0.0, 90.0, 200.0], atol=1e-9)
+    np.testing.assert_allclose(elevation, [20.0, -10.0, 75.0], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(t, axis=1), 3.0)
+    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-12)
+
+
+def test_render_at_crops_the_object():
+    views = common.render_at(common.unseen_objects(1)[0], [0.0, 120.0], [20.0, 40.0], 32, np.random.default_rng(0))
+    chex.assert_shape(views.images, (2, 32, 32, 3))
+    assert views.images.dtype == np.uint8
+    lit = (views.images.max(axis=-1) > 0).mean(axis=(1, 2))
+    assert np.all(lit > 0.2) and np.all(lit < 0.95)  # the object fills the crop, with a margin
+    assert not np.array_equal(views.images[0], views.images[1])
+
+
+def test_fig_sphere(workspace, trained):
+    script("fig_sphere").main(["--checkpoint", str(trained), "--objects", "1", *outputs(workspace)])
+    for layout in "ABCD":
+        assert (workspace["figures"] / f"sphere_{layout}_object0.png").stat().st_size > 0
+    (header, *rows), = section_tables(workspace, "fig_sphere")
+    assert [r[0][0] for r in rows] == list("ABCD")
+    oracle_median = {r[0][0]: float(r[header.index("oracle median err (deg)")]) for r in rows}
+    assert oracle_median["A"] == pytest.approx(18.0, abs=0.1)  # queries halfway between refs 36 deg apart
+    assert oracle_median["B"] == pytest.approx(7.5, abs=0.1)
+    assert oracle_median["D"] > 60.0  # outside the coverage
+
+
+def test_fig_attention(workspace, trained):
+    out = script("fig_attention").main(["--checkpoint", str(trained), *outputs(workspace)])
+    chex.assert_shape(out["attention"], (16,))
+    np.testing.assert_allclose(out["attention"].sum(), 1.0, rtol=1e-5)
+    assert np.all(out["distances"] > 0) and np.all(out["distances"] < 180)
+    assert (workspace["figures"] / "attention.png").stat().st_size > 0
+    (header, *rows), = section_tables(workspace, "fig_attention")
+    assert len(rows) == 16 and [float(r[-1]) for r in rows] == sorted((float(r[-1]) for r in rows), reverse=True)
+
+
+def test_fig_separation(workspace, trained):
+    errors = script("fig_separation").main(["--checkpoint", str(trained), "--objects", "1", "--query-azimuths", "2",
+                                            "--separations", "10,40", *outputs(workspace)])
+    chex.assert_shape(errors, (1, 2, 2))
+    assert np.all((errors >= 0) & (errors <= 180))
+    assert (workspace["figures"] / "error_vs_separation.png").stat().st_size > 0
+    (header, *rows), = section_tables(workspace, "fig_separation")
+    assert [r[0] for r in rows] == ["10", "40"] and [float(r[-1]) for r in rows] == [10.0, 40.0]
+
+
+# ----------------------------------------------------------------------------- runtime
+
+
+def test_runtime_table_from_saved_benchmark_lines(workspace, tmp_path):
+    lines = tmp_path / "bench.jsonl"
+    records = [{"encoder": "taesd", "refs": k, "queries": q, "ms_per_query": 5.0 + k / 16 - q / 30, "peak_mem_mb": 200.0 + k}
+               for k in (16, 64) for q in (1, 30)]
+    lines.write_text("benchmark: random weights\n" + "".join(json.dumps(r) + "\n" for r in records))
+    script("runtime_table").main(["--from-json", str(lines), *outputs(workspace)])
+    assert (workspace["figures"] / "runtime_vs_refs.png").stat().st_size > 0
+    (header, *rows), = section_tables(workspace, "runtime_table")
+    assert header[:5] == ["encoder", "queries", "K", "ms per query", "peak memory (MB)"] and len(rows) == 4
+    assert [float(r[4]) for r in rows] == [216.0, 264.0, 216.0, 264.0]
+
+
+def test_runtime_table_rejects_incomplete_records(tmp_path):
+    runtime_table = script("runtime_table")
+    with pytest.raises(ValueError, match="lacks"):
+        runtime_table.parse_records(['{"encoder": "taesd", "refs": 16}'])
+    with pytest.raises(ValueError, match="no JSON"):
+        runtime_table.parse_records(["nothing here"])
+
+
+def test_runtime_table_runs_one_benchmark_process_per_setting(workspace, monkeypatch):
+    runtime_table = script("runtime_table")
+    commands = []
+
+    def fake_run(command, **_):
+        commands.append(command)
+        k, q = int(command[command.index("--refs") + 1]), int(command[command.index("--queries") + 1])
+        line = json.dumps({"encoder": command[command.index("--encoder") + 1], "refs": k, "queries": q,
+                           "ms_per_query": 1.0, "peak_mem_mb": 100.0 + k, "device": "cpu"})
+        return runtime_table.subprocess.CompletedProcess(command, 0, stdout=line + "\n", stderr="")
+
+    monkeypatch.setattr(runtime_table.subprocess, "run", fake_run)
+    records = runtime_table.main(["--encoders", "taesd,taef2", "--refs", "16,64", "--queries", "1",
+                                  "--benchmark-args", "--repeats 20", *outputs(workspace)])
+    assert len(commands) == 4 and all(c[1:3] == ["-m", "effgrot_jax.benchmark"] and "--json" in c for c in commands)
+    assert commands[0][-2:] == ["--repeats", "20"]
+    assert [(r["encoder"], r["refs"]) for r in records] == [("taef2", 16), ("taef2", 64), ("taesd", 16), ("taesd", 64)]
+    (header, *rows), = section_tables(workspace, "runtime_table")
+    assert header[-1] == "device" and [r[-1] for r in rows] == ["cpu"] * 4
