@@ -104,6 +104,17 @@ def test_step_learns_without_augmentation(tiny_renders, stub_encoder, tmp_path):
     assert np.mean(losses[-20:]) < 1.7, losses[-20:]
 
 
+def test_on_the_fly_encoding_with_backgrounds_trains(tiny_renders, stub_encoder, tmp_path):
+    config = tiny.get_config()
+    config.data.update(path=str(tiny_renders), on_the_fly_encoding=True, backgrounds="builtin", background_variants=2)
+    config.train.update(num_steps=3, num_refs=(4,))
+    config.eval.every_steps = 1000
+    state = train.train_and_evaluate(config, tmp_path / "run", progress=False, encoder=stub_encoder(channels=8))
+    assert int(state.step) == 3
+    assert np.isfinite([r["loss"] for r in _metrics(tmp_path / "run") if "loss" in r]).all()
+    assert (tiny_renders / "latents" / "stub-1-32-builtin2").is_dir()  # the statistics' cache
+
+
 def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
     trained = checkpoint.load_trained(reference_run)
     assert trained.step == 40 and trained.encoder_name == "taesd"

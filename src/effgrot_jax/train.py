@@ -210,6 +210,8 @@ def _open_data(config, encoder, progress: bool):
     if not data_path.is_dir():
         raise ValueError(f"`config.data.path` {str(data_path)!r} does not exist or is not a directory")
     dataset = renders.open_renders(data_path)
+    if not dataset.complete:
+        print(f"warning: {data_path} is still being rendered (or its render was interrupted)", file=sys.stderr)
     train_names, val_names = list(dataset.object_names("train")), list(dataset.object_names("val"))
     if not train_names:
         raise ValueError(f"dataset {data_path} has no objects in its 'train' split")
@@ -223,17 +225,16 @@ def _open_data(config, encoder, progress: bool):
                               backgrounds=d.backgrounds, variants=d.background_variants,
                               batch_size=d.encode_batch_size, progress=progress)
     val_data = latent_cache.load(build(val_names), val_names) if val_names else None
+    # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
+    train_data = latent_cache.load(build(train_names), train_names)
     if d.on_the_fly_encoding:
         objects = [dataset.load(n) for n in train_names]
         encode = latent_cache.make_batched_encode(encoder, d.encode_batch_size)
         batches = input_pipeline.OnTheFlyBatches(objects, encode, config.seed, t.batch_objects, t.num_refs,
                                                  t.num_queries, d.crop_size, d.backgrounds)
-        # Statistics from every training view on one fixed background draw.
-        stats_data = latent_cache.load(build(train_names), train_names)
     else:
-        stats_data = latent_cache.load(build(train_names), train_names)
-        batches = input_pipeline.LatentBatches(stats_data, config.seed, t.batch_objects, t.num_refs, t.num_queries)
-    return batches, val_data, latent_cache.latent_stats(stats_data.latents), stats_data.latents[0].shape[2:]
+        batches = input_pipeline.LatentBatches(train_data, config.seed, t.batch_objects, t.num_refs, t.num_queries)
+    return batches, val_data, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
 
 
 class MetricsLog:
@@ -271,8 +272,8 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     _check_config(config)
     encoder = _load_encoder(config.encoder) if encoder is None else encoder
     _check_workdir(workdir, encoder)
-    batches, val_data, stats, latent_shape = _open_data(config, encoder, progress)
     is_main = jax.process_index() == 0
+    batches, val_data, stats, latent_shape = _open_data(config, encoder, progress and is_main)
     workdir.mkdir(parents=True, exist_ok=True)
     if is_main:
         (workdir / "config.json").write_text(config.to_json(indent=1))
