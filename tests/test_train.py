@@ -206,7 +206,7 @@ def test_four_devices_match_one_device(tmp_root):
 # ----------------------------------------------------------------------------- bad input
 
 
-def _config(data_path) -> "ml_collections.ConfigDict":  # noqa: F821
+def _config(data_path):
     config = tiny.get_config()
     config.data.path = str(data_path)
     return config

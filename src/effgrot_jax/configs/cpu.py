@@ -2,7 +2,9 @@
 
 From FINDINGS.md: d=256, 6 blocks, 4 heads, MLP 1024; 8 objects x 30 queries; training
 references drawn from {16, 32, 64} each step (the model then interpolates between sparse
-references); AdamW, 200 warmup steps to 3e-4, cosine to 1e-5, weight decay 0.05; ~0.15 s a step.
+references); AdamW, 200 warmup steps to 3e-4, cosine to 1e-5, weight decay 0.05. FINDINGS ran
+6,000 steps and says precision with dense references is where the gains are, so this trains longer:
+16,000 steps at 0.15-0.23 s a step (train_benchmark, mean over K) is about an hour.
 
     python -m effgrot_jax.train --config configs/cpu.py --config.data.path data/renders --workdir runs/cpu
 """
@@ -15,7 +17,7 @@ from effgrot_jax.configs import paper
 def get_config() -> ml_collections.ConfigDict:
     config = paper.get_config()
     config.model.update(embed_dim=256, depth=6, num_heads=4, mlp_ratio=4.0)
-    config.train.update(num_steps=20000, batch_objects=8, num_queries=30, num_refs=(16, 32, 64))
+    config.train.update(num_steps=16000, batch_objects=8, num_queries=30, num_refs=(16, 32, 64))
     config.optimizer.update(lr=3e-4, warmup_steps=200, end_lr=1e-5, weight_decay=0.05, grad_clip=1.0)
     config.encoder.name = "taef2"
     config.data.update(backgrounds="none", background_variants=1)
