@@ -132,6 +132,17 @@ def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
         checkpoint.load_trained(reference_run / "tensorboard")
 
 
+def test_inference_export_round_trips(reference_run, tmp_path):
+    trained = checkpoint.load_trained(reference_run)
+    checkpoint.main(["export", str(reference_run), str(tmp_path / "export")])
+    assert sorted(p.name for p in (tmp_path / "export").iterdir()) == ["model.json", "variables.safetensors"]
+    exported = checkpoint.load_trained(tmp_path / "export")
+    assert exported.step == trained.step and exported.net == trained.net
+    assert exported.encoder_fingerprint == trained.encoder_fingerprint
+    assert exported.config.train.num_refs == trained.config.train.num_refs
+    chex.assert_trees_all_close(exported.variables, jax.tree.map(np.asarray, trained.variables), atol=0)
+
+
 def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_renders, tmp_root):
     workdir = tmp_root / "killed"
     process = subprocess.Popen(_train_command(tiny_renders, workdir), env=_env(tmp_root),
