@@ -328,11 +328,7 @@ def encoder_for(trained):
     (from the config's path where it still exists, else found as ``encoders.resolve_weights`` does)."""
     from effgrot_jax import encoders
 
-    enc = trained.config.encoder
-    if enc.random_init:
-        return encoders.random_encoder(enc.name, 0)
-    path = enc.path if enc.path and Path(enc.path).is_file() else None
-    return encoders.load_encoder(enc.name, path)
+    return encoders.from_config(trained.config.encoder, stale_path_ok=True)
 
 
 def load_eval_objects(fmt: str, data: str, split: str, crop_size: int, args=None) -> list:

@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from effgrot_jax import checkpoint, input_pipeline, latent_cache, model, rotations
+from effgrot_jax import checkpoint, encoders, input_pipeline, latent_cache, model, rotations
 
 AXIS = "batch"
 
@@ -172,14 +172,6 @@ def evaluate(net, variables, data: latent_cache.CachedLatents, refs, max_objects
 # ----------------------------------------------------------------------------- the run
 
 
-def _load_encoder(enc_config):
-    from effgrot_jax import encoders
-
-    if enc_config.random_init:
-        return encoders.random_encoder(enc_config.name, 0)
-    return encoders.load_encoder(enc_config.name, enc_config.path)
-
-
 def _check_config(config) -> None:
     if not config.data.path:
         raise ValueError("`config.data.path` is not set: pass --config.data.path=DATASET_DIR")
@@ -270,7 +262,7 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     """
     workdir = Path(workdir).absolute()
     _check_config(config)
-    encoder = _load_encoder(config.encoder) if encoder is None else encoder
+    encoder = encoders.from_config(config.encoder) if encoder is None else encoder
     _check_workdir(workdir, encoder)
     is_main = jax.process_index() == 0
     batches, val_data, stats, latent_shape = _open_data(config, encoder, progress and is_main)

@@ -79,6 +79,21 @@ def random_encoder(name: str, key) -> Encoder:
     return Encoder(name, taesd.random_params(key, channels, pool), taesd.apply, channels, f"{name}-random-{seed}")
 
 
+def from_config(encoder_config, stale_path_ok: bool = False) -> Encoder:
+    """The encoder a config's ``encoder`` section names (``name``, ``path``, ``random_init``).
+
+    ``random_init``: the seed-0 random weights of that architecture (tests, benchmarks).
+    ``stale_path_ok``: a ``path`` that no longer exists (a checkpoint trained on another machine)
+    falls back to the usual lookup instead of raising.
+    """
+    if encoder_config.random_init:
+        return random_encoder(encoder_config.name, 0)
+    path = encoder_config.path
+    if stale_path_ok and path and not Path(path).is_file():
+        path = None
+    return load_encoder(encoder_config.name, path)
+
+
 def encode(encoder: Encoder, images, batch_size: int = 64) -> np.ndarray:
     """images (B, H, W, 3), uint8 or float in [0, 1], H and W multiples of 8 -> latents (B, H/8, W/8, C) float32."""
     images = check_images(images)
@@ -90,5 +105,5 @@ def encode(encoder: Encoder, images, batch_size: int = 64) -> np.ndarray:
     return np.concatenate([np.asarray(c) for c in chunks])
 
 
-__all__ = ["Encoder", "NAMES", "WeightsNotFoundError", "encode", "load_encoder", "load_state_dict",
+__all__ = ["Encoder", "NAMES", "WeightsNotFoundError", "encode", "from_config", "load_encoder", "load_state_dict",
            "random_encoder", "resolve_weights"]
