@@ -99,6 +99,16 @@ def parse_markdown_tables(text: str) -> list[list[list[str]]]:
     return tables
 
 
+def save_figure(fig, path: Path) -> None:
+    """Writes a matplotlib figure as a PNG at ``path`` (folders made as needed) and closes it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def figure_markdown(figure: Path, results_path, caption: str) -> str:
     """An image link to ``figure`` relative to the RESULTS.md that shows it."""
     relative = os.path.relpath(Path(figure).resolve(), Path(results_path).resolve().parent)

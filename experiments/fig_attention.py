@@ -46,10 +46,7 @@ def plot(query_image, ref_images, attention, distances, error, path: Path) -> Pa
         ax.imshow((image.astype(np.float32) * brightness[i]).astype(np.uint8))
         ax.set_title(f"{a:.3f}\n{d:.0f} deg away", fontsize=8)
     fig.suptitle("last-layer attention over references (brightness and value); angle to the query", fontsize=9)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    common.save_figure(fig, path)
     return path
 
 

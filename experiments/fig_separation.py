@@ -35,10 +35,7 @@ def plot(separations, mean_errors: np.ndarray, path: Path) -> Path:
     ax.set(xlabel="angle from the query to each reference (deg, azimuth)", ylabel="angular error (deg)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    common.save_figure(fig, path)
     return path
 
 

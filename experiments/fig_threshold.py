@@ -40,10 +40,7 @@ def plot(errors: dict, path: Path) -> Path:
     ax.set(xlabel="threshold (deg)", ylabel="accuracy (%)", xlim=(0, 30), ylim=(0, 100))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    common.save_figure(fig, path)
     return path
 
 

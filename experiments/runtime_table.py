@@ -71,10 +71,7 @@ def plot(records: list[dict], path: Path) -> Path:
         ax.set(xlabel="number of references K", ylabel=label)
         ax.grid(axis="y", alpha=0.3)
     axes[1].legend(fontsize=8)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    common.save_figure(fig, path)
     return path
 
 
