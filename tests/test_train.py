@@ -251,7 +251,7 @@ def test_cache_from_another_encoder_is_refused(make_renders, tmp_path):
     from effgrot_jax import encoders, latent_cache
 
     encoder = encoders.random_encoder("taesd", 0)
-    folder = latent_cache.cache_dir(data, encoder.fingerprint, config.data.crop_size, "none", 1)
+    folder = latent_cache.cache_dir(data, encoder.fingerprint, config.data.crop_size, latent_cache.background_key("none", 1))
     folder.mkdir(parents=True)
     info = {"cache_format_version": 1, "encoder_name": "taef2", "encoder_fingerprint": "taef2-0123456789ab",
             "crop_size": 32, "backgrounds": "none", "variants": 1}

@@ -21,15 +21,19 @@ from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
 import cv2
+import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from effgrot_jax import augment
+from effgrot_jax import backgrounds as bg
+
 CACHE_FORMAT_VERSION = 1
 _BACKGROUND_SEED = 20260101  # fixed, so a cache does not depend on the training seed
 
-BackgroundSource = Callable[[np.random.Generator, int, int], np.ndarray]  # (rng, n, size) -> (n, size, size, 3) uint8
+BackgroundSource = augment.BackgroundSource
 
 
 class CachedLatents(NamedTuple):
@@ -43,49 +47,69 @@ class CachedLatents(NamedTuple):
     rotations: list[np.ndarray]
 
 
-def background_source(backgrounds: str) -> BackgroundSource | None:
-    """``'none'`` -> None; ``'builtin'`` -> procedural backgrounds; a folder -> random crops of its images."""
-    from effgrot_jax import backgrounds as bg
-
+def background_source(backgrounds: str, mix: augment.BackgroundMix | None = None) -> BackgroundSource | None:
+    """``'none'`` -> None; ``'builtin'`` -> procedural backgrounds; ``'mix'`` -> ``mix`` (black, plain,
+    procedural and photo backgrounds at random); a folder -> random crops of its images."""
     if backgrounds == "none":
         return None
     if backgrounds == "builtin":
         return bg.builtin_backgrounds
+    if backgrounds == "mix":
+        return (mix or augment.BackgroundMix()).source()
     folder = Path(backgrounds)
     if not folder.is_dir():
-        raise ValueError(f"`config.data.backgrounds` must be 'none', 'builtin' or a folder of images, got {backgrounds!r}")
+        raise ValueError(f"`config.data.backgrounds` must be 'none', 'builtin', 'mix' or a folder of images, "
+                         f"got {backgrounds!r}")
     pool = bg.load_backgrounds(folder)
     return lambda rng, n, size: bg.random_crops(rng, pool, n, size)
 
 
-def background_key(backgrounds: str, variants: int) -> str:
-    """Short name of a background setting for the cache folder: ``none``, ``builtin4``, ``dir<hash>4``."""
-    if backgrounds == "none":
-        return "none"
+def _folder_hash(folder) -> str:
+    folder = Path(folder)
+    listing = sorted((p.name, p.stat().st_size) for p in folder.iterdir()) if folder.is_dir() else []
+    return hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:10]
+
+
+def background_key(backgrounds: str, variants: int, corruption: augment.Corruption = augment.NONE,
+                   mix: augment.BackgroundMix | None = None) -> str:
+    """Short name of a view setting for the cache folder: ``none``, ``builtin4``, ``dir<hash>4``,
+    ``mix<hash>4``; with a corruption, ``-c<hash>`` of its fields is appended."""
     if variants < 1:
         raise ValueError(f"`config.data.background_variants` must be >= 1, got {variants}")
-    if backgrounds == "builtin":
-        return f"builtin{variants}"
-    folder = Path(backgrounds)
-    listing = sorted((p.name, p.stat().st_size) for p in folder.iterdir()) if folder.is_dir() else []
-    return f"dir{hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:10]}{variants}"
+    if backgrounds == "none":
+        key = "none" if variants == 1 else f"none{variants}"
+    elif backgrounds == "builtin":
+        key = f"builtin{variants}"
+    elif backgrounds == "mix":
+        mix = mix or augment.BackgroundMix()
+        fields = {**dataclasses.asdict(mix), "photos": _folder_hash(mix.photo_folder()) if mix.photo > 0 else None}
+        key = f"mix{hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]}{variants}"
+    else:
+        key = f"dir{_folder_hash(backgrounds)}{variants}"
+    if corruption != augment.NONE:
+        fields = json.dumps(dataclasses.asdict(corruption), sort_keys=True)
+        key += f"-c{hashlib.sha1(fields.encode()).hexdigest()[:8]}"
+    return key
 
 
-def cache_dir(data_path, fingerprint: str, crop_size: int, backgrounds: str, variants: int) -> Path:
+def cache_dir(data_path, fingerprint: str, crop_size: int, view_key: str) -> Path:
+    """``view_key``: :func:`background_key` of the view setting."""
     safe_fingerprint = re.sub(r"[^A-Za-z0-9._-]+", "_", fingerprint)
-    return Path(data_path) / "latents" / f"{safe_fingerprint}-{crop_size}-{background_key(backgrounds, variants)}"
+    return Path(data_path) / "latents" / f"{safe_fingerprint}-{crop_size}-{view_key}"
 
 
 def prepare_views(images: np.ndarray, masks: np.ndarray | None, crop_size: int, source: BackgroundSource | None,
-                  variants: int, rng: np.random.Generator) -> np.ndarray:
-    """Composites and resizes views: uint8 (V, S, S, 3), masks (V, S, S) -> float32 (V, variants, c, c, 3) in [0, 1].
+                  variants: int, rng: np.random.Generator, corruption: augment.Corruption = augment.NONE) -> np.ndarray:
+    """Composites, corrupts and resizes views: uint8 (V, S, S, 3), masks (V, S, S) -> float32 (V, variants, c, c, 3) in [0, 1].
 
-    Without a background source the views are used as stored (``variants`` must then be 1).
+    Without a background source and corruption the views are used as stored (``variants`` must then be 1).
+    With a corruption, every variant is :func:`augment.corrupt_views` of the views (fresh draws each).
     """
-    from effgrot_jax import backgrounds as bg
-
     num_views, size = images.shape[0], images.shape[1]
-    if source is None:
+    if corruption != augment.NONE:
+        composites = np.stack([augment.corrupt_views(images, masks, rng, corruption, source) for _ in range(variants)],
+                              axis=1)
+    elif source is None:
         composites = images[:, None]
     else:
         if masks is None:
@@ -158,30 +182,32 @@ def _check_or_write_info(directory: Path, info: dict) -> None:
 
 
 def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, backgrounds: str = "none",
-          variants: int = 1, batch_size: int = 64, progress: bool = True) -> Path:
+          variants: int = 1, batch_size: int = 64, progress: bool = True, corruption: augment.Corruption = augment.NONE,
+          mix: augment.BackgroundMix | None = None) -> Path:
     """Encodes the views of ``names`` that are not cached yet (or whose renders changed); returns the folder.
 
     ``dataset``: an opened renders dataset (``.load(name) -> ObjectViews``). Raises ValueError if the
     folder holds latents of another encoder.
     """
     data_path = Path(data_path)
-    variants = 1 if backgrounds == "none" else variants
-    directory = cache_dir(data_path, encoder.fingerprint, crop_size, backgrounds, variants)
+    variants = 1 if backgrounds == "none" and corruption == augment.NONE else variants
+    view_key = background_key(backgrounds, variants, corruption, mix)
+    directory = cache_dir(data_path, encoder.fingerprint, crop_size, view_key)
     _check_or_write_info(directory, {
         "cache_format_version": CACHE_FORMAT_VERSION, "encoder_name": encoder.name,
         "encoder_fingerprint": encoder.fingerprint, "crop_size": crop_size,
-        "backgrounds": background_key(backgrounds, variants), "variants": variants,
+        "backgrounds": view_key, "variants": variants,
     })
     digests = {name: _source_digest(data_path, name) for name in names}
     todo = [name for name in names if not _is_current(directory / f"{name}.npz", digests[name])]
     if not todo:
         return directory
-    source = background_source(backgrounds)
+    source = background_source(backgrounds, mix)
     encode = make_batched_encode(encoder, batch_size)
     for name in tqdm(todo, desc=f"encoding views ({encoder.name})", unit="object", disable=not progress):
         views = dataset.load(name)
         rng = np.random.default_rng([_BACKGROUND_SEED, zlib.crc32(name.encode())])
-        images = prepare_views(views.images, views.masks, crop_size, source, variants, rng)
+        images = prepare_views(views.images, views.masks, crop_size, source, variants, rng, corruption)
         latents = encode(images.reshape((-1,) + images.shape[2:]))
         latents = latents.reshape(images.shape[:2] + latents.shape[1:]).astype(np.float16)
         arrays = dict(latents=latents, rotations=np.asarray(views.rotations, np.float32),

@@ -25,7 +25,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from effgrot_jax import checkpoint, encoders, input_pipeline, latent_cache, model, rotations
+from effgrot_jax import augment, checkpoint, encoders, input_pipeline, latent_cache, model, rotations
 
 AXIS = "batch"
 
@@ -194,39 +194,74 @@ def _check_workdir(workdir: Path, encoder) -> None:
                              f"but the config gives {encoder.fingerprint!r}; use another --workdir")
 
 
+def data_paths(config) -> list[Path]:
+    """``config.data.path``: one dataset folder, or several separated by commas (trained on as one)."""
+    paths = [Path(p).expanduser() for p in str(config.data.path).split(",") if p.strip()]
+    for path in paths:
+        if not path.is_dir():
+            raise ValueError(f"`config.data.path` {str(path)!r} does not exist or is not a directory")
+    return paths
+
+
+def _concat(parts: list[latent_cache.CachedLatents]) -> latent_cache.CachedLatents:
+    fields = latent_cache.CachedLatents._fields
+    return latent_cache.CachedLatents(*([x for part in parts for x in getattr(part, field)] for field in fields))
+
+
 def _open_data(config, encoder, progress: bool):
-    """Validates the dataset; returns (training batches, validation latents or None, latent stats, (h, w, C))."""
+    """Validates the datasets; returns (training batches, validation latents or None, latent stats, (h, w, C))."""
     from effgrot_jax.datasets import renders
 
-    data_path = Path(config.data.path)
-    if not data_path.is_dir():
-        raise ValueError(f"`config.data.path` {str(data_path)!r} does not exist or is not a directory")
-    dataset = renders.open_renders(data_path)
-    if not dataset.complete:
-        print(f"warning: {data_path} is still being rendered (or its render was interrupted)", file=sys.stderr)
-    train_names, val_names = list(dataset.object_names("train")), list(dataset.object_names("val"))
-    if not train_names:
-        raise ValueError(f"dataset {data_path} has no objects in its 'train' split")
-    views = {o["name"]: int(o["num_views"]) for o in dataset.manifest["objects"]}
-    t = config.train
-    input_pipeline.check_sampling([views[n] for n in train_names], train_names, t.batch_objects, t.num_refs, t.num_queries)
-    val_names = [n for n in val_names if views[n] > max(config.eval.refs)][: config.eval.max_objects]
+    d, t = config.data, config.train
+    datasets = []  # (path, dataset, train names, val names)
+    for data_path in data_paths(config):
+        dataset = renders.open_renders(data_path)
+        if not dataset.complete:
+            print(f"warning: {data_path} is still being rendered (or its render was interrupted)", file=sys.stderr)
+        train_names = list(dataset.object_names("train"))
+        if not train_names:
+            raise ValueError(f"dataset {data_path} has no objects in its 'train' split")
+        views = {o["name"]: int(o["num_views"]) for o in dataset.manifest["objects"]}
+        input_pipeline.check_sampling([views[n] for n in train_names], train_names, 1, t.num_refs, t.num_queries)
+        val_names = [n for n in dataset.object_names("val") if views[n] > max(config.eval.refs)]
+        datasets.append((data_path, dataset, train_names, val_names))
+    if sum(len(train) for _, _, train, _ in datasets) < t.batch_objects:
+        raise ValueError(f"`config.train.batch_objects`={t.batch_objects} but the training splits have only "
+                         f"{sum(len(train) for _, _, train, _ in datasets)} objects")
 
-    d = config.data
-    build = functools.partial(latent_cache.build, dataset, data_path, encoder, crop_size=d.crop_size,
-                              backgrounds=d.backgrounds, variants=d.background_variants,
-                              batch_size=d.encode_batch_size, progress=progress)
-    val_data = latent_cache.load(build(val_names), val_names) if val_names else None
-    # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
-    train_data = latent_cache.load(build(train_names), train_names)
+    train_parts, val_parts = [], []
+    for data_path, dataset, train_names, val_names in datasets:
+        build = functools.partial(latent_cache.build, dataset, data_path, encoder, crop_size=d.crop_size,
+                                  backgrounds=d.backgrounds, variants=d.background_variants,
+                                  batch_size=d.encode_batch_size, progress=progress,
+                                  corruption=augment.Corruption(**d.corruption.to_dict()),
+                                  mix=augment.BackgroundMix(**d.background_mix.to_dict()))
+        val_names = val_names[: config.eval.max_objects - sum(len(v.names) for v in val_parts)]
+        if val_names:
+            val_parts.append(latent_cache.load(build(val_names), val_names))
+        # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
+        train_parts.append(latent_cache.load(build(train_names), train_names))
+    train_data, val_data = _concat(train_parts), (_concat(val_parts) if val_parts else None)
     if d.on_the_fly_encoding:
-        objects = [dataset.load(n) for n in train_names]
+        objects = [dataset.load(n) for _, dataset, train_names, _ in datasets for n in train_names]
         encode = latent_cache.make_batched_encode(encoder, d.encode_batch_size)
         batches = input_pipeline.OnTheFlyBatches(objects, encode, config.seed, t.batch_objects, t.num_refs,
                                                  t.num_queries, d.crop_size, d.backgrounds)
     else:
         batches = input_pipeline.LatentBatches(train_data, config.seed, t.batch_objects, t.num_refs, t.num_queries)
     return batches, val_data, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
+
+
+def _load_init_checkpoint(config, encoder) -> checkpoint.Trained:
+    """The trained model ``config.init.checkpoint`` names, checked against this run's encoder and network."""
+    trained = checkpoint.load_trained(config.init.checkpoint)
+    if trained.encoder_fingerprint != encoder.fingerprint:
+        raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint} was trained with encoder "
+                         f"{trained.encoder_fingerprint!r}, this run uses {encoder.fingerprint!r}")
+    if trained.net != model.net_from_config(config.model):
+        raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, "
+                         f"but `config.model` gives {model.net_from_config(config.model)}")
+    return trained
 
 
 class MetricsLog:
@@ -265,7 +300,10 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     encoder = encoders.from_config(config.encoder) if encoder is None else encoder
     _check_workdir(workdir, encoder)
     is_main = jax.process_index() == 0
+    start_from = _load_init_checkpoint(config, encoder) if config.init.checkpoint else None
     batches, val_data, stats, latent_shape = _open_data(config, encoder, progress and is_main)
+    if start_from is not None:
+        stats = start_from.variables["latent_stats"]
     workdir.mkdir(parents=True, exist_ok=True)
     if is_main:
         (workdir / "config.json").write_text(config.to_json(indent=1))
@@ -281,6 +319,9 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
 
         variables = dinov2.load_dinov2(config.init.dinov2_path, {"params": state.params, "latent_stats": stats})
         state = replicate(state._replace(params=variables["params"], opt_state=optimizer.init(variables["params"])), mesh)
+    if start_from is not None:
+        params = jax.tree.map(jnp.asarray, start_from.variables["params"])
+        state = replicate(state._replace(params=params, opt_state=optimizer.init(params)), mesh)
     mgr = checkpoint.manager(workdir, keep=config.checkpoint.keep)
     if mgr.latest_step() is not None:
         state = checkpoint.restore_state(mgr, mgr.latest_step(), state)

@@ -1,0 +1,176 @@
+"""Views made to look like real detections: crop-box jitter, backgrounds, occluders, photometric noise.
+
+Rendered crops are object-centred, on black, with a ground-truth box. A detector's crop is off by
+several percent, lies on whatever is behind the object, and comes from a camera with its own
+exposure, colour and blur. :func:`corrupt_views` turns one into the other; training applies it to
+the cached variants of every view, evaluation to its query crops (``--query-jitter``) and
+backgrounds (``--backgrounds``). Numpy/OpenCV only; randomness only through the Generator passed in.
+
+The crop-box jitter keeps the rotation label: moving or resizing a crop by a few percent is not a
+camera rotation (the perspective change it stands for is below a degree for these crops).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from effgrot_jax import backgrounds as bg
+from effgrot_jax import photos
+
+BackgroundSource = Callable[[np.random.Generator, int, int], np.ndarray]  # (rng, n, size) -> (n, size, size, 3) uint8
+
+
+@dataclasses.dataclass(frozen=True)
+class Corruption:
+    """How far views are pushed from clean renders; every field 0 / False leaves the geometry alone.
+
+    shift: the crop centre moves by up to ``shift`` x the crop side in x and y (uniform).
+    scale: the crop side is multiplied by a factor in [1 - scale, 1 + scale].
+    photometric: brightness, contrast, saturation and hue jitter, then mild blur and sensor noise.
+    occluder_prob: chance of one random patch (colour or texture) over part of the object.
+    """
+
+    shift: float = 0.1
+    scale: float = 0.1
+    photometric: bool = True
+    occluder_prob: float = 0.0
+
+    def __post_init__(self):
+        if not (0 <= self.shift <= 0.5 and 0 <= self.scale < 1 and 0 <= self.occluder_prob <= 1):
+            raise ValueError(f"Corruption needs 0 <= shift <= 0.5, 0 <= scale < 1, 0 <= occluder_prob <= 1, got {self}")
+
+
+NONE = Corruption(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0)
+
+
+def jitter_crops(images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, shift: float,
+                 scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Re-crops views with a jittered box: uint8 (V, S, S, 3), float masks (V, S, S) -> the same shapes.
+
+    What the jittered box sees outside the stored crop is empty (mask 0), so the background
+    composited afterwards fills it.
+    """
+    size = images.shape[1]
+    centre = (size - 1) / 2.0
+    out_images, out_masks = np.empty_like(images), np.empty_like(masks)
+    for v in range(len(images)):
+        factor = rng.uniform(1.0 - scale, 1.0 + scale)
+        dx, dy = rng.uniform(-shift, shift, 2) * size
+        # output pixel p shows input pixel centre + factor * (p - centre) + (dx, dy)
+        affine = np.array([[factor, 0.0, centre * (1 - factor) + dx], [0.0, factor, centre * (1 - factor) + dy]])
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        out_images[v] = cv2.warpAffine(images[v], affine, (size, size), flags=flags, borderValue=0)
+        out_masks[v] = cv2.warpAffine(masks[v], affine, (size, size), flags=flags, borderValue=0)
+    return out_images, out_masks
+
+
+def add_occluder(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One rectangle or ellipse (3-15% of the crop) over a random object pixel, in a random colour."""
+    size = image.shape[0]
+    ys, xs = np.nonzero(mask > 0.5)
+    if len(ys) == 0:
+        return image
+    i = int(rng.integers(len(ys)))
+    centre = (int(xs[i]), int(ys[i]))
+    area = rng.uniform(0.03, 0.15) * size * size
+    aspect = rng.uniform(0.4, 2.5)
+    half_w, half_h = int(np.sqrt(area * aspect) / 2) + 1, int(np.sqrt(area / aspect) / 2) + 1
+    colour = tuple(float(c) for c in rng.uniform(0, 255, 3))
+    out = image.copy()
+    if rng.integers(2):
+        cv2.rectangle(out, (centre[0] - half_w, centre[1] - half_h), (centre[0] + half_w, centre[1] + half_h), colour, -1)
+    else:
+        cv2.ellipse(out, centre, (half_w, half_h), float(rng.uniform(0, 180)), 0, 360, colour, -1)
+    return out
+
+
+def photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Camera-like changes of one uint8 (S, S, 3) image: exposure, contrast, colour, blur, noise."""
+    x = image.astype(np.float32)
+    x = (x - 128.0) * rng.uniform(0.7, 1.3) + 128.0 * rng.uniform(0.75, 1.25)  # contrast, brightness
+    grey = x.mean(axis=-1, keepdims=True)
+    x = grey + (x - grey) * rng.uniform(0.6, 1.4)  # saturation
+    x = x * rng.uniform(0.9, 1.1, 3)  # white balance
+    x = x.clip(0, 255)
+    if rng.random() < 0.3:
+        x = cv2.GaussianBlur(x, (0, 0), rng.uniform(0.3, 1.0))
+    if rng.random() < 0.5:
+        x = x + rng.normal(0.0, rng.uniform(1.0, 6.0), x.shape)
+    return np.round(x).clip(0, 255).astype(np.uint8)
+
+
+def corrupt_views(images: np.ndarray, masks: np.ndarray | None, rng: np.random.Generator,
+                  corruption: Corruption, backgrounds: BackgroundSource | None) -> np.ndarray:
+    """Views as a detector would crop them: uint8 (V, S, S, 3) and masks (V, S, S) -> uint8 (V, S, S, 3).
+
+    Order: crop-box jitter, background (none: black, as rendered), occluder, photometric changes.
+    Masks may be bool or float alpha; they are needed for jitter, backgrounds and occluders.
+    """
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"corrupt_views: `images` must be uint8 (V, S, S, 3), got {images.dtype} {images.shape}")
+    needs_masks = corruption.shift > 0 or corruption.scale > 0 or corruption.occluder_prob > 0 or backgrounds is not None
+    if masks is None:
+        if needs_masks:
+            raise ValueError("corrupt_views: crop jitter, backgrounds and occluders need object masks; the views have none")
+        masks = np.ones(images.shape[:3], np.float32)
+    masks = np.asarray(masks, np.float32)
+    if masks.shape != images.shape[:3]:
+        raise ValueError(f"corrupt_views: `masks` {masks.shape} must be (V, S, S) for `images` {images.shape}")
+    if corruption.shift > 0 or corruption.scale > 0:
+        images, masks = jitter_crops(images, masks, rng, corruption.shift, corruption.scale)
+    if backgrounds is not None:
+        images = bg.composite(images, masks, backgrounds(rng, len(images), images.shape[1]))
+    out = np.empty_like(images)
+    for v in range(len(images)):
+        image = images[v]
+        if rng.random() < corruption.occluder_prob:
+            image = add_occluder(image, masks[v], rng)
+        out[v] = photometric(image, rng) if corruption.photometric else image
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class BackgroundMix:
+    """Each background drawn at random: black, one plain colour, built-in procedural, or a photo crop.
+
+    Probabilities are relative weights; ``photos`` is a folder of images, by default the training
+    split of the photos scikit-image ships (:mod:`effgrot_jax.photos`).
+    """
+
+    black: float = 0.15
+    plain: float = 0.1
+    builtin: float = 0.2
+    photo: float = 0.55
+    photos: str | None = None
+
+    def photo_folder(self) -> Path:
+        return Path(self.photos) if self.photos is not None else photos.skimage_photo_dir("train")
+
+    def source(self) -> BackgroundSource:
+        weights = np.array([self.black, self.plain, self.builtin, self.photo], np.float64)
+        if np.any(weights < 0) or weights.sum() <= 0:
+            raise ValueError(f"BackgroundMix weights must be >= 0 with a positive sum, got {weights}")
+        if self.photos is not None and not Path(self.photos).is_dir():
+            raise ValueError(f"BackgroundMix: `photos` must be a folder of images, got {self.photos!r}")
+        pool = bg.load_backgrounds(self.photo_folder()) if self.photo > 0 else []
+        probabilities = weights / weights.sum()
+
+        def draw(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
+            kinds = rng.choice(4, size=n, p=probabilities)
+            out = np.zeros((n, size, size, 3), np.uint8)
+            for i, kind in enumerate(kinds):
+                if kind == 1:
+                    out[i] = rng.integers(0, 256, 3, dtype=np.uint8)
+                elif kind == 2:
+                    out[i] = bg.builtin_backgrounds(rng, 1, size)[0]
+                elif kind == 3:
+                    out[i] = bg.random_crops(rng, pool, 1, size)[0]
+            return out
+
+        return draw

@@ -1,0 +1,34 @@
+"""The shipped model's recipe: cpu.py fine-tuned for real use (backgrounds, detector boxes, any viewpoint).
+
+Starts from the black-background cpu.py model (``config.init.checkpoint``) and trains on
+procedural objects (data_gen version 2 shapes and materials, part of them seen from the whole
+sphere with camera roll) whose every cached view variant is re-cropped with a jittered box
+(+-10% shift and scale), put on a random background (black, a plain colour, built-in procedural
+or a crop of a training photo), maybe partly occluded, and photometrically jittered.
+
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/general_train --procedural 600 --views 100 \\
+        --size 64 --seed 20 --sphere-fraction 0.35 --workers 2
+    python -m effgrot_jax.train --config configs/general.py \\
+        --config.data.path ~/.cache/effgrot_jax/data/general_train --workdir ~/.cache/effgrot_jax/runs/general
+"""
+
+from pathlib import Path
+
+import ml_collections
+
+from effgrot_jax.configs import cpu
+
+BLACK_BACKGROUND_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "cpu")
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = cpu.get_config()
+    config.init.checkpoint = BLACK_BACKGROUND_MODEL
+    config.train.num_steps = 8000
+    config.optimizer.update(lr=2e-4, warmup_steps=300, end_lr=1e-5)
+    config.data.update(backgrounds="mix", background_variants=3)
+    config.data.background_mix.update(black=0.15, plain=0.1, builtin=0.2, photo=0.55)
+    config.data.corruption.update(shift=0.1, scale=0.1, photometric=True, occluder_prob=0.2)
+    config.checkpoint.update(every_steps=500, keep=3)
+    config.eval.update(every_steps=1000, max_objects=10)
+    return config

@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+
+from effgrot_jax import augment, backgrounds
+
+
+def _disc_views(n=4, size=32, radius=8):
+    yy, xx = np.mgrid[0:size, 0:size]
+    mask = ((yy - (size - 1) / 2) ** 2 + (xx - (size - 1) / 2) ** 2 <= radius**2)
+    images = np.zeros((n, size, size, 3), np.uint8)
+    images[:, mask] = (200, 40, 40)
+    return images, np.repeat(mask[None], n, 0)
+
+
+def test_jitter_moves_and_scales_the_object_within_the_bounds():
+    images, masks = _disc_views(n=64)
+    rng = np.random.default_rng(0)
+    _, out_masks = augment.jitter_crops(images, masks.astype(np.float32), rng, shift=0.1, scale=0.2)
+    size = images.shape[1]
+    ys, xs = np.mgrid[0:size, 0:size]
+    centres = np.stack([((m * xs).sum() / m.sum(), (m * ys).sum() / m.sum()) for m in out_masks])
+    offsets = centres - (size - 1) / 2
+    areas = out_masks.sum(axis=(1, 2)) / masks[0].sum()
+    # a shift of the box by d moves the object by -d / factor; factor in [0.8, 1.2]
+    assert np.abs(offsets).max() <= 0.1 * size / 0.8 + 0.5
+    assert np.abs(offsets).max() > 0.05 * size  # it does move
+    assert 1 / 1.2**2 - 0.1 <= areas.min() and areas.max() <= 1 / 0.8**2 + 0.1
+    assert areas.max() - areas.min() > 0.3
+
+
+def test_no_corruption_no_background_is_the_identity():
+    images, masks = _disc_views()
+    out = augment.corrupt_views(images, masks, np.random.default_rng(0), augment.NONE, None)
+    np.testing.assert_array_equal(out, images)
+
+
+def test_corruption_is_deterministic_and_fills_outside_the_object():
+    images, masks = _disc_views()
+    source = augment.BackgroundMix(black=0, plain=0, builtin=1, photo=0).source()
+    corruption = augment.Corruption(shift=0.05, scale=0.05, photometric=True, occluder_prob=0.5)
+    a = augment.corrupt_views(images, masks, np.random.default_rng(3), corruption, source)
+    b = augment.corrupt_views(images, masks, np.random.default_rng(3), corruption, source)
+    np.testing.assert_array_equal(a, b)
+    corner = a[:, :3, :3].reshape(len(a), -1)
+    assert corner.std(axis=1).max() > 0 or np.abs(corner.astype(int)).sum() > 0  # background, not black
+
+
+def test_background_mix_draws_every_kind(tmp_path):
+    photo = np.random.default_rng(0).integers(0, 255, (40, 50, 3), np.uint8)
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "p.png"), photo)
+    draw = augment.BackgroundMix(black=1, plain=1, builtin=1, photo=1, photos=str(tmp_path)).source()
+    out = draw(np.random.default_rng(0), 200, 16)
+    flat = out.reshape(200, -1, 3)
+    black = (flat.max(axis=(1, 2)) == 0).sum()
+    plain = ((flat.std(axis=1).max(axis=1) == 0) & (flat.max(axis=(1, 2)) > 0)).sum()
+    assert 20 < black < 80 and 20 < plain < 80
+
+
+def test_bad_input_is_refused():
+    images, masks = _disc_views()
+    with pytest.raises(ValueError, match="masks"):
+        augment.corrupt_views(images, None, np.random.default_rng(0), augment.Corruption(), None)
+    with pytest.raises(ValueError, match="uint8"):
+        augment.corrupt_views(images.astype(np.float32), masks, np.random.default_rng(0), augment.NONE, None)
+    with pytest.raises(ValueError, match="photos"):
+        augment.BackgroundMix(photo=1.0, photos="/no/such/folder").source()
+    with pytest.raises(ValueError, match="shift"):
+        augment.Corruption(shift=0.9)
+    assert backgrounds.builtin_backgrounds(np.random.default_rng(0), 1, 8).shape == (1, 8, 8, 3)
