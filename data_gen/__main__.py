@@ -20,6 +20,16 @@ def parser() -> argparse.ArgumentParser:
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--procedural", type=int, metavar="N", help="N built-in random objects")
     source.add_argument("--meshes", metavar="DIR", help="folder of mesh files (ShapeNet and GSO layouts understood)")
+    p.add_argument("--procedural-version", type=int, choices=(1, 2), default=d.procedural_version,
+                   help="procedural generator: 1 = textured primitives (the first training sets), "
+                        "2 = household-object-like parts and materials (default)")
+    p.add_argument("--texture-photos", metavar="DIR",
+                   help="photos for version 2's photographic textures (default: scikit-image's train photos)")
+    p.add_argument("--sphere-fraction", type=float, default=d.sphere_fraction, metavar="F",
+                   help="share of objects (chosen by seed) viewed over the whole sphere with --sphere-roll "
+                        "instead of --elevation/--roll (default %(default)s)")
+    p.add_argument("--sphere-roll", type=float, default=d.sphere_roll, metavar="DEG",
+                   help="roll of the whole-sphere objects, uniform in +-DEG (default %(default)s)")
     p.add_argument("--views", type=int, default=d.views, help="views per object (default %(default)s)")
     p.add_argument("--size", type=int, default=d.size, help="crop size in pixels (default %(default)s)")
     p.add_argument("--render-size", type=int, default=d.render_size,
@@ -50,7 +60,9 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(
         size=args.size, views=args.views, render_size=args.render_size, elevation=tuple(args.elevation),
         roll=args.roll, distance=args.distance, distance_jitter=args.distance_jitter, margin=args.margin,
-        up_axis=args.up_axis, procedural=args.procedural or 0, meshes=args.meshes, backgrounds=args.backgrounds,
+        up_axis=args.up_axis, procedural=args.procedural or 0, procedural_version=args.procedural_version,
+        texture_photos=args.texture_photos, sphere_fraction=args.sphere_fraction, sphere_roll=args.sphere_roll,
+        meshes=args.meshes, backgrounds=args.backgrounds,
         builtin_backgrounds=args.builtin_backgrounds, split_fractions=tuple(args.split_fractions),
     )
 

@@ -1,4 +1,4 @@
-"""Render throughput: ``python -m data_gen.benchmark [--objects 40 --views 50 --size 64 --workers 2]``.
+"""Render throughput: ``python -m data_gen.benchmark [--objects 40 --views 50 --size 64 --workers 2 --procedural-version 2]``.
 
 Renders procedural objects into a temporary folder ``--repeats`` times and prints the median
 views per second, both steady-state (from the first objects' completion to the last, read from
@@ -36,14 +36,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--procedural-version", type=int, choices=(1, 2), default=Settings.procedural_version)
     args = parser.parse_args(argv)
     if args.objects < args.workers + 2:
         parser.error("--objects must exceed --workers by at least 2 for a steady-state rate")
-    settings = Settings(procedural=args.objects, views=args.views, size=args.size)
+    settings = Settings(procedural=args.objects, views=args.views, size=args.size,
+                        procedural_version=args.procedural_version)
     results = [measure(settings, args.workers) for _ in range(args.repeats)]
     steady = statistics.median(r[0] for r in results)
     overall = statistics.median(r[1] for r in results)
-    print(f"{args.objects} objects x {args.views} views at {args.size}x{args.size} "
+    print(f"version {args.procedural_version}: {args.objects} objects x {args.views} views at {args.size}x{args.size} "
           f"(render {settings.full_render_size}), {args.workers} workers, {os.cpu_count()} CPUs, "
           f"median of {args.repeats}: {steady:.0f} views/s steady, {overall:.0f} views/s end to end")
 

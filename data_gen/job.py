@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen import cameras, meshes, procedural, render, writer
+from data_gen import cameras, meshes, procedural, procedural_v2, render, writer
 
 _SPLITS = ("train", "val", "test")
 _SPLIT_STREAM = 0x5D117  # seeds the split permutation, apart from every object's stream
@@ -37,6 +37,10 @@ class Settings:
     margin: float = 0.1
     up_axis: str = "z"
     procedural: int = 0
+    procedural_version: int = 2
+    texture_photos: str | None = None  # version 2's photographic textures; None: scikit-image's train photos
+    sphere_fraction: float = 0.0  # objects (chosen by seed) viewed over the whole sphere with roll
+    sphere_roll: float = 30.0
     meshes: str | None = None
     backgrounds: str | None = None
     builtin_backgrounds: bool = False
@@ -59,6 +63,14 @@ class Settings:
             raise ValueError(f"--elevation MIN MAX needs -90 <= MIN < MAX <= 90, got {lo} {hi}")
         if not 0.0 <= self.roll <= 180.0:
             raise ValueError(f"--roll must be in [0, 180] degrees, got {self.roll}")
+        if not 0.0 <= self.sphere_roll <= 180.0:
+            raise ValueError(f"--sphere-roll must be in [0, 180] degrees, got {self.sphere_roll}")
+        if not 0.0 <= self.sphere_fraction <= 1.0:
+            raise ValueError(f"--sphere-fraction must be in [0, 1], got {self.sphere_fraction}")
+        if self.procedural_version not in (1, 2):
+            raise ValueError(f"--procedural-version must be 1 or 2, got {self.procedural_version}")
+        if self.texture_photos is not None and not Path(self.texture_photos).is_dir():
+            raise ValueError(f"--texture-photos: {self.texture_photos} is not a folder")
         if not 0.0 <= self.distance_jitter < 1.0 or self.distance * (1.0 - self.distance_jitter) <= 1.0:
             raise ValueError(f"--distance {self.distance} with --distance-jitter {self.distance_jitter} "
                              "must keep the camera outside the unit sphere (distance * (1 - jitter) > 1)")
@@ -111,14 +123,36 @@ def assign_splits(names: list[str], fractions: tuple[float, float, float], seed:
 
 
 def object_rngs(seed: int, spec: ObjectSpec) -> dict[str, np.random.Generator]:
-    streams = np.random.SeedSequence([seed, spec.stream]).spawn(4)
-    return {k: np.random.default_rng(s) for k, s in zip(("geometry", "cameras", "lights", "backgrounds"), streams)}
+    # Children of a SeedSequence do not depend on how many are spawned: adding streams keeps the old ones.
+    streams = np.random.SeedSequence([seed, spec.stream]).spawn(5)
+    names = ("geometry", "cameras", "lights", "backgrounds", "view_mode")
+    return {k: np.random.default_rng(s) for k, s in zip(names, streams)}
+
+
+def view_mode(settings: Settings, seed: int, spec: ObjectSpec) -> str:
+    """'sphere' for a ``--sphere-fraction`` share of the objects (by seed), else 'tabletop'."""
+    return "sphere" if object_rngs(seed, spec)["view_mode"].random() < settings.sphere_fraction else "tabletop"
+
+
+_texture_photo_pool: dict[str, list[np.ndarray]] = {}  # per process: loaded once, used for every object
+
+
+def _texture_photos(settings: Settings) -> list[np.ndarray]:
+    from effgrot_jax import backgrounds, photos
+
+    folder = settings.texture_photos or str(photos.skimage_photo_dir("train"))
+    if folder not in _texture_photo_pool:
+        _texture_photo_pool[folder] = backgrounds.load_backgrounds(folder, max_side=160)
+    return _texture_photo_pool[folder]
 
 
 def load_object(settings: Settings, seed: int, spec: ObjectSpec):
     """(geometry for :func:`render.to_pyrender_mesh`, centre (3,), radius) of one object, normalised."""
     if settings.procedural:
-        return procedural.make_object(object_rngs(seed, spec)["geometry"]), np.zeros(3), 1.0
+        rng = object_rngs(seed, spec)["geometry"]
+        if settings.procedural_version == 1:
+            return procedural.make_object(rng), np.zeros(3), 1.0
+        return procedural_v2.make_object(rng, _texture_photos(settings)), np.zeros(3), 1.0
     return meshes.load_mesh(spec.source)
 
 
@@ -142,7 +176,9 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
     try:
         geometry, centre, radius = load_object(settings, seed, spec)
         rngs = object_rngs(seed, spec)
-        R, t = cameras.sample_views(rngs["cameras"], settings.views, settings.elevation, settings.roll,
+        mode = view_mode(settings, seed, spec)
+        elevation, roll = ((-90.0, 90.0), settings.sphere_roll) if mode == "sphere" else (settings.elevation, settings.roll)
+        R, t = cameras.sample_views(rngs["cameras"], settings.views, elevation, roll,
                                     settings.distance, settings.distance_jitter, settings.up_axis)
         size = settings.full_render_size
         K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
@@ -160,7 +196,7 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
         arrays = {"R": R, "t": t, "K": np.broadcast_to(K, (len(R), 3, 3)), "crop_box": boxes,
                   "render_size": np.int64(size), "object_centre": centre, "object_radius": np.float64(radius)}
         writer.write_object(objects_dir, spec.name, files, arrays)
-        return {"name": spec.name, "num_views": len(R)}
+        return {"name": spec.name, "num_views": len(R), "views": mode}
     except Exception as error:  # noqa: BLE001 - any failure of one object is recorded, the run goes on
         return {"name": spec.name, "error": f"{type(error).__name__}: {error}"}
 
@@ -211,7 +247,7 @@ class _Manifest:
                 failed.append({"name": spec.name, "source": spec.source, "error": result["error"]})
             else:
                 objects.append({"name": spec.name, "source": spec.source, "split": self.splits[spec.name],
-                                "num_views": result["num_views"]})
+                                "num_views": result["num_views"], "views": result["views"]})
         return {**self.header, "complete": complete, "objects": objects, "failed": failed}
 
     def write(self, complete: bool = False, force: bool = False) -> None:
@@ -273,7 +309,8 @@ def run(settings: Settings, seed: int, out: str | Path, workers: int = 1, progre
     pending = []
     for spec in specs:
         if (objects_dir / spec.name).is_dir():
-            manifest.results[spec.name] = {"name": spec.name, "num_views": settings.views}
+            manifest.results[spec.name] = {"name": spec.name, "num_views": settings.views,
+                                           "views": view_mode(settings, seed, spec)}
         else:
             pending.append(spec)
     manifest.write(force=True)

@@ -29,6 +29,7 @@ class Part(NamedTuple):
     uvs: np.ndarray  # (M, 2) float32 in [0, 1]
     texture: np.ndarray  # (T, T, 3) uint8
     roughness: float
+    metallic: float = 0.0
 
 
 def _star_extrusion(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -44,7 +45,7 @@ def _star_extrusion(rng: np.random.Generator) -> trimesh.Trimesh:
     return mesh
 
 
-_PRIMITIVES = {
+PRIMITIVES = {
     "box": lambda rng: trimesh.creation.box(),
     "cylinder": lambda rng: trimesh.creation.cylinder(radius=0.5, height=1.0, sections=24),
     "cone": lambda rng: trimesh.creation.cone(radius=0.5, height=1.0, sections=24),
@@ -107,12 +108,20 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def _make_part(rng: np.random.Generator, anchor: np.ndarray, reach: float) -> tuple[trimesh.Trimesh, Part]:
-    kind = rng.choice(sorted(_PRIMITIVES))
-    local = _PRIMITIVES[kind](rng)
+    kind = rng.choice(sorted(PRIMITIVES))
+    local = PRIMITIVES[kind](rng)
     scale = rng.uniform(0.3, 1.0, 3)
     transform = _random_rotation(rng) @ np.diag(np.append(scale, 1.0))
     direction = rng.normal(size=3)
     transform[:3, 3] = anchor + reach * rng.uniform(0.3, 0.8) * direction / np.linalg.norm(direction)
+    texture = procedural_texture(rng)
+    return place_part(local, transform, texture, roughness=float(rng.uniform(0.4, 1.0)))
+
+
+def place_part(local: trimesh.Trimesh, transform: np.ndarray, texture: np.ndarray, roughness: float,
+               metallic: float = 0.0) -> tuple[trimesh.Trimesh, Part]:
+    """``local`` moved by ``transform`` (4, 4), with smoothed normals and box-projected UVs taken in
+    its own frame (the texture moves with it). Returns (the placed mesh, its Part)."""
     placed = local.copy()
     placed.apply_transform(transform)
     faces = placed.faces
@@ -125,8 +134,9 @@ def _make_part(rng: np.random.Generator, anchor: np.ndarray, reach: float) -> tu
         positions=placed.vertices[faces].reshape(-1, 3).astype(np.float32),
         normals=normals.reshape(-1, 3).astype(np.float32),
         uvs=uvs.reshape(-1, 2).astype(np.float32),
-        texture=procedural_texture(rng),
-        roughness=float(rng.uniform(0.4, 1.0)),
+        texture=texture,
+        roughness=roughness,
+        metallic=metallic,
     )
     return placed, part
 
@@ -142,6 +152,11 @@ def make_object(rng: np.random.Generator) -> list[Part]:
         placed, part = _make_part(rng, anchor, reach=0.5)
         parts.append(part)
         anchor = placed.vertices[rng.integers(len(placed.vertices))]  # the next part touches this one
+    return normalise(parts)
+
+
+def normalise(parts: list[Part]) -> list[Part]:
+    """Parts moved and scaled together: bounding-box centre at the origin, farthest vertex at 1."""
     points = np.concatenate([p.positions for p in parts])
     centre = (points.min(axis=0) + points.max(axis=0)) / 2
     radius = np.linalg.norm(points - centre, axis=-1).max()

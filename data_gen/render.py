@@ -119,7 +119,8 @@ def _atlas_primitive(parts: list[Part]):
     uvs = [np.stack([(k + inset + p.uvs[:, 0] * (1 - 2 * inset)) / n, p.uvs[:, 1]], -1) for k, p in enumerate(parts)]
     material = pyrender.MetallicRoughnessMaterial(
         baseColorTexture=pyrender.Texture(source=np.concatenate([p.texture for p in parts], axis=1), source_channels="RGB"),
-        metallicFactor=0.0, roughnessFactor=float(np.mean([p.roughness for p in parts])))
+        metallicFactor=float(np.mean([p.metallic for p in parts])),
+        roughnessFactor=float(np.mean([p.roughness for p in parts])))
     return pyrender.Primitive(positions=np.concatenate([p.positions for p in parts]),
                               normals=np.concatenate([p.normals for p in parts]),
                               texcoord_0=np.concatenate(uvs).astype(np.float32), material=material)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -18,7 +19,7 @@ import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from data_gen import cameras, job, meshes  # noqa: E402
+from data_gen import cameras, job, meshes, procedural, procedural_v2  # noqa: E402
 from data_gen.__main__ import main, parser, settings_from_args  # noqa: E402
 from effgrot_jax.datasets.renders import open_renders  # noqa: E402
 from effgrot_jax.rotations import check_rotations  # noqa: E402
@@ -201,6 +202,8 @@ def test_bad_meshes_are_skipped_and_recorded(tmp_path):
     (["--procedural", "2", "--split-fractions", "0.5", "0.5", "0.5"], "--split-fractions"),
     (["--procedural", "0"], "exactly one"),
     (["--procedural", "2", "--distance", "1.05"], "--distance"),
+    (["--procedural", "2", "--sphere-fraction", "1.5"], "--sphere-fraction"),
+    (["--procedural", "2", "--texture-photos", "/nonexistent"], "--texture-photos"),
 ])
 def test_bad_options_are_reported(tmp_path, args, message):
     with pytest.raises(ValueError, match=message):
@@ -246,3 +249,69 @@ def test_sample_views_geometry():
     np.testing.assert_allclose(pose[:3, 3], centres[0], atol=1e-9)
     np.testing.assert_allclose(-pose[:3, 2], -centres[0] / np.linalg.norm(centres[0]), atol=1e-9)
     np.testing.assert_allclose(pose[:3, 1], -R[0, 1], atol=1e-9)
+
+
+# Made with the version-1 code before version 2 existed (commit a43e707): v1 must keep these bytes.
+V1_SETTINGS = job.Settings(procedural=3, views=4, size=32, procedural_version=1)
+V1_OBJECTS_SHA256 = "111b1058e769ec903daecf7b9b8b58167f1961a3f466d8f4adadaa84d41a35c5"
+V1_GEOMETRY_SHA256 = "d1ff36ea1d7abf468d1702d06ddfa1e177c99c58d4e3fa78228cc217b7751de2"
+
+
+def test_version_1_output_unchanged(tmp_path):
+    geometry = hashlib.sha256()
+    for i in range(5):
+        for part in procedural.make_object(np.random.default_rng([7, i])):
+            for array in (part.positions, part.normals, part.uvs, part.texture):
+                geometry.update(np.ascontiguousarray(array).tobytes())
+            geometry.update(repr(part.roughness).encode())
+    assert geometry.hexdigest() == V1_GEOMETRY_SHA256
+    manifest = job.run(V1_SETTINGS, 7, tmp_path, progress=False)
+    assert manifest["settings"]["procedural_version"] == 1
+    rendered = hashlib.sha256()
+    for name, data in _all_files(tmp_path / "objects").items():
+        rendered.update(f"objects/{name}".encode())
+        rendered.update(data)
+    assert rendered.hexdigest() == V1_OBJECTS_SHA256  # pixels too: a different GL stack would change them
+
+
+def test_version_2_objects():
+    photos = [np.random.default_rng(0).integers(0, 256, (90, 120, 3), dtype=np.uint8)]
+    counts, plain, parts_seen = [], 0, 0
+    for i in range(60):
+        parts = procedural_v2.make_object(np.random.default_rng([0, i]), photos)
+        points = np.concatenate([p.positions for p in parts])
+        np.testing.assert_allclose(np.linalg.norm(points, axis=-1).max(), 1.0, rtol=1e-5)
+        np.testing.assert_allclose((points.min(0) + points.max(0)) / 2, 0.0, atol=1e-5)
+        for p in parts:
+            chex.assert_shape(p.texture, (procedural.TEXTURE_SIZE, procedural.TEXTURE_SIZE, 3))
+            assert np.all(np.isfinite(p.normals)) and 0 <= p.metallic <= 1
+        counts.append(len(parts))
+        plain += sum(bool(np.all(p.texture == p.texture[0, 0])) for p in parts)
+        parts_seen += len(parts)
+    assert min(counts) >= 1 and max(counts) <= 6 and len(set(counts)) >= 4
+    assert plain / parts_seen >= 0.4  # the model must read shape, not only paint
+
+
+def _elevation_and_roll(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Degrees (V,) of camera elevation above the object's xy plane and image roll of its z axis."""
+    centres = -np.einsum("vji,vj->vi", R, t)
+    elevation = np.degrees(np.arcsin(centres[:, 2] / np.linalg.norm(centres, axis=-1)))
+    return elevation, np.degrees(np.arctan2(-R[:, 0, 2], -R[:, 1, 2]))
+
+
+def test_sphere_fraction_mixes_view_modes(tmp_path):
+    settings = job.Settings(procedural=6, views=10, size=32, sphere_fraction=0.5, sphere_roll=30)
+    manifest = job.run(settings, 1, tmp_path, progress=False)
+    modes = {o["name"]: o["views"] for o in manifest["objects"]}
+    assert set(modes.values()) == {"sphere", "tabletop"}
+    ds = open_renders(tmp_path)
+    for name, mode in modes.items():
+        cams = ds.cameras(name)
+        elevation, roll = _elevation_and_roll(cams["R"], cams["t"])
+        if mode == "sphere":
+            assert elevation.min() < -10 and np.abs(roll).max() > 1 and np.abs(roll).max() <= 30 + 1e-6
+        else:
+            assert elevation.min() >= -10 - 1e-6 and elevation.max() <= 80 + 1e-6
+            np.testing.assert_allclose(roll, 0.0, atol=1e-6)
+    again = job.run(settings, 1, tmp_path / "again", progress=False)  # the modes follow the seed
+    assert {o["name"]: o["views"] for o in again["objects"]} == modes
