@@ -69,3 +69,11 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="shift"):
         augment.Corruption(shift=0.9)
     assert backgrounds.builtin_backgrounds(np.random.default_rng(0), 1, 8).shape == (1, 8, 8, 3)
+
+
+def test_clean_prob_keeps_that_share_of_views_as_rendered():
+    images, masks = _disc_views(n=400)
+    corruption = augment.Corruption(shift=0.1, scale=0.1, photometric=True, clean_prob=0.25)
+    out = augment.corrupt_views(images, masks, np.random.default_rng(0), corruption, None)
+    unchanged = np.all(out == images, axis=(1, 2, 3)).mean()
+    assert 0.18 < unchanged < 0.32

@@ -33,19 +33,23 @@ class Corruption:
     scale: the crop side is multiplied by a factor in [1 - scale, 1 + scale].
     photometric: brightness, contrast, saturation and hue jitter, then mild blur and sensor noise.
     occluder_prob: chance of one random patch (colour or texture) over part of the object.
+    clean_prob: chance that a view is left exactly as rendered (no jitter, background or noise),
+        so the clean-render regime stays in the training mix.
     """
 
     shift: float = 0.1
     scale: float = 0.1
     photometric: bool = True
     occluder_prob: float = 0.0
+    clean_prob: float = 0.0
 
     def __post_init__(self):
-        if not (0 <= self.shift <= 0.5 and 0 <= self.scale < 1 and 0 <= self.occluder_prob <= 1):
+        probabilities_ok = 0 <= self.occluder_prob <= 1 and 0 <= self.clean_prob <= 1
+        if not (0 <= self.shift <= 0.5 and 0 <= self.scale < 1 and probabilities_ok):
             raise ValueError(f"Corruption needs 0 <= shift <= 0.5, 0 <= scale < 1, 0 <= occluder_prob <= 1, got {self}")
 
 
-NONE = Corruption(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0)
+NONE = Corruption(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
 
 
 def jitter_crops(images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, shift: float,
@@ -108,7 +112,8 @@ def corrupt_views(images: np.ndarray, masks: np.ndarray | None, rng: np.random.G
                   corruption: Corruption, backgrounds: BackgroundSource | None) -> np.ndarray:
     """Views as a detector would crop them: uint8 (V, S, S, 3) and masks (V, S, S) -> uint8 (V, S, S, 3).
 
-    Order: crop-box jitter, background (none: black, as rendered), occluder, photometric changes.
+    Order: crop-box jitter, background (none: black, as rendered), occluder, photometric changes;
+    with probability ``corruption.clean_prob`` a view is returned unchanged instead.
     Masks may be bool or float alpha; they are needed for jitter, backgrounds and occluders.
     """
     images = np.asarray(images)
@@ -120,14 +125,19 @@ def corrupt_views(images: np.ndarray, masks: np.ndarray | None, rng: np.random.G
             raise ValueError("corrupt_views: crop jitter, backgrounds and occluders need object masks; the views have none")
         masks = np.ones(images.shape[:3], np.float32)
     masks = np.asarray(masks, np.float32)
+    original = images
     if masks.shape != images.shape[:3]:
         raise ValueError(f"corrupt_views: `masks` {masks.shape} must be (V, S, S) for `images` {images.shape}")
     if corruption.shift > 0 or corruption.scale > 0:
         images, masks = jitter_crops(images, masks, rng, corruption.shift, corruption.scale)
     if backgrounds is not None:
         images = bg.composite(images, masks, backgrounds(rng, len(images), images.shape[1]))
+    clean = rng.random(len(images)) < corruption.clean_prob
     out = np.empty_like(images)
     for v in range(len(images)):
+        if clean[v]:
+            out[v] = original[v]
+            continue
         image = images[v]
         if rng.random() < corruption.occluder_prob:
             image = add_occluder(image, masks[v], rng)

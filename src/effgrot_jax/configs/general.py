@@ -24,11 +24,11 @@ BLACK_BACKGROUND_MODEL = str(Path(__file__).resolve().parent.parent / "pretraine
 def get_config() -> ml_collections.ConfigDict:
     config = cpu.get_config()
     config.init.checkpoint = BLACK_BACKGROUND_MODEL
-    config.train.num_steps = 8000
+    config.train.num_steps = 12000
     config.optimizer.update(lr=2e-4, warmup_steps=300, end_lr=1e-5)
-    config.data.update(backgrounds="mix", background_variants=3)
+    config.data.update(backgrounds="mix", background_variants=2)
     config.data.background_mix.update(black=0.15, plain=0.1, builtin=0.2, photo=0.55)
-    config.data.corruption.update(shift=0.1, scale=0.1, photometric=True, occluder_prob=0.2)
+    config.data.corruption.update(shift=0.1, scale=0.1, photometric=True, occluder_prob=0.2, clean_prob=0.1)
     config.checkpoint.update(every_steps=500, keep=3)
     config.eval.update(every_steps=1000, max_objects=10)
     return config

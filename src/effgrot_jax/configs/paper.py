@@ -50,7 +50,8 @@ def get_config() -> ml_collections.ConfigDict:
                 black=0.15, plain=0.1, builtin=0.2, photo=0.55, photos=ml_collections.FieldReference(None, field_type=str))),
             # Detector-like crops (augment.Corruption): box shift/scale as a fraction of the crop,
             # photometric jitter, occluder probability; applied to every cached variant. All off: renders as they are.
-            corruption=ml_collections.ConfigDict(dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0)),
+            corruption=ml_collections.ConfigDict(dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0,
+                                                    clean_prob=0.0)),
             on_the_fly_encoding=False,  # encode every batch with fresh backgrounds instead of the cache
             encode_batch_size=64,
         )
