@@ -184,3 +184,24 @@ class BackgroundMix:
             return out
 
         return draw
+
+
+def detector_views(objects, backgrounds: str | Path, query_jitter: float, seed: int) -> list:
+    """Evaluation views as a detector would give them: every view of every object put on a random
+    crop of a photo from ``backgrounds``; the views' query copies (``query_images``) also cropped
+    with a box shifted and scaled by up to ``query_jitter``. References keep the ground-truth box.
+
+    ``objects``: ObjectViews with masks. Deterministic in ``seed`` and the objects' order.
+    """
+    pool = bg.load_backgrounds(backgrounds)
+    source = lambda rng, n, size: bg.random_crops(rng, pool, n, size)  # noqa: E731
+    jitter = Corruption(shift=query_jitter, scale=query_jitter, photometric=False)
+    out = []
+    for number, obj in enumerate(objects):
+        if obj.masks is None:
+            raise ValueError(f"detector_views: object {obj.name!r} has no masks to composite with")
+        rng = np.random.default_rng([seed, number])
+        references = corrupt_views(obj.images, obj.masks, rng, NONE, source)
+        queries = corrupt_views(obj.images, obj.masks, rng, jitter, source)
+        out.append(obj._replace(images=references, query_images=queries))
+    return out

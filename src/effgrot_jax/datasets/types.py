@@ -12,10 +12,13 @@ class ObjectViews(NamedTuple):
 
     ``images`` (V, S, S, 3) uint8 RGB; ``rotations`` (V, 3, 3) float32 object-to-camera rotations
     in OpenCV camera axes (BOP's ``cam_R_m2c``); ``masks`` (V, S, S) bool, or None when the
-    dataset has none.
+    dataset has none. ``query_images`` (V, S, S, 3) uint8, optional: the same views as a query sees
+    them when that differs from a reference's view (e.g. a detector's crop instead of the
+    ground-truth one, see ``augment.detector_views``); None: queries see ``images``.
     """
 
     name: str
     images: np.ndarray
     rotations: np.ndarray
     masks: np.ndarray | None
+    query_images: np.ndarray | None = None

@@ -1,0 +1,136 @@
+"""One checkpoint on every condition a real user meets (issue 8's table): unseen procedural objects
+on the tabletop and over the whole sphere with camera roll, and real meshes never trained on; each
+on black, and on test photos (never seen in training) with the query crops jittered like a
+detector's boxes. Model beside the nearest-reference oracle and the latent nearest neighbour.
+
+    python experiments/generalisation.py --checkpoint src/effgrot_jax/pretrained/general
+
+Test sets are rendered on first use into ``--data-root`` (the commands are in TEST_SETS); the
+dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of RESULTS.md and,
+with ``--readme``, the same table into README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import common
+import numpy as np
+
+from effgrot_jax import augment, datasets, photos, protocol
+
+NAME = "generalisation"
+DEFAULT_ROOT = Path.home() / ".cache" / "effgrot_jax" / "data"
+# name -> the data_gen arguments that render it (data_gen version 1 objects: the shipped models' test objects)
+TEST_SETS = {
+    "procedural_test": ["--procedural-version", "1", "--procedural", "50", "--views", "150", "--size", "64",
+                        "--seed", "1", "--split-fractions", "0", "0", "1"],
+    "procedural_sphere_test": ["--procedural-version", "1", "--procedural", "50", "--views", "150", "--size", "64",
+                               "--seed", "3", "--elevation", "-90", "90", "--roll", "30",
+                               "--split-fractions", "0", "0", "1"],
+}
+DEV_MESHES = "dev_meshes_tabletop"
+
+
+class Condition(NamedTuple):
+    label: str
+    data: str  # a test set name under the data root
+    photos: bool  # references and queries on test photos, queries cropped with a jittered box
+    target: str  # issue 8's target, Acc@15 at 16 / 32 / 64
+
+
+CONDITIONS = (
+    Condition("procedural, tabletop, black", "procedural_test", False, ">= 80 / 93 / 97"),
+    Condition("procedural, tabletop, photos, jittered queries", "procedural_test", True, ">= 75 / 90 / 95"),
+    Condition("procedural, whole sphere, roll +-30, black", "procedural_sphere_test", False, ">= 50 / 75 / 90"),
+    Condition("procedural, whole sphere, roll +-30, photos, jittered queries", "procedural_sphere_test", True, "-"),
+    Condition("dev meshes, tabletop, black", DEV_MESHES, False, ">= 60 / 80 / 92, > latent NN"),
+    Condition("dev meshes, tabletop, photos, jittered queries", DEV_MESHES, True, ">= 50 / 70 / 85"),
+)
+
+
+def ensure_test_set(root: Path, name: str) -> Path:
+    """The test set's folder, rendered with data_gen first if it is missing or unfinished (resumes)."""
+    folder = root / name
+    manifest = folder / "manifest.json"
+    if manifest.exists() and json.loads(manifest.read_text()).get("complete"):
+        return folder
+    if name not in TEST_SETS:
+        raise ValueError(f"test set {folder} is missing: build it with `python experiments/dev_meshes.py`")
+    command = [sys.executable, "-m", "data_gen", "render", "--out", str(folder), *TEST_SETS[name], "--workers", "2"]
+    print("rendering:", " ".join(command), file=sys.stderr)
+    subprocess.run(command, check=True)
+    return folder
+
+
+def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int) -> list:
+    """The objects as the condition shows them (see :func:`augment.detector_views`)."""
+    if not with_photos:
+        return list(objects)
+    backgrounds = str(photos.skimage_photo_dir("test"))
+    return augment.detector_views(objects, backgrounds, query_jitter, seed)
+
+
+def table(results: dict, refs: list[int]) -> str:
+    rows = []
+    for condition in CONDITIONS:
+        if condition.label not in results:
+            continue
+        by_k = results[condition.label]["refs"]
+        cell = lambda method, key="acc15": " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)  # noqa: E731
+        rows.append([condition.label, results[condition.label]["objects"], cell("model"), cell("oracle"),
+                     cell("latent_nn"), cell("model", "acc5"), cell("model", "median_err"), condition.target])
+    header = ["condition", "objects", f"model Acc@15 (K={'/'.join(map(str, refs))})", "oracle", "latent NN",
+              "model Acc@5", "model median err (deg)", "target"]
+    return common.markdown_table(header, rows)
+
+
+def main(argv: list[str]) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", required=True, help="shipped model folder, training workdir or checkpoint")
+    parser.add_argument("--data-root", default=str(DEFAULT_ROOT), help="folder holding the test sets")
+    parser.add_argument("--refs", default="16,32,64", help="reference counts")
+    parser.add_argument("--max-objects", type=int, default=None, help="first N objects of every test set")
+    parser.add_argument("--query-jitter", type=float, default=0.1, help="crop-box shift and scale of the queries")
+    parser.add_argument("--seed", type=int, default=0, help="backgrounds and jitter follow it")
+    parser.add_argument("--only", default=None, help="comma-separated substrings: run only matching conditions")
+    parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
+    parser.add_argument("--readme", default=None, help="also write the table into this README's section")
+    common.add_output_args(parser)
+    args = parser.parse_args(argv)
+    refs = common.parse_counts(args.refs, "--refs")
+    root = Path(args.data_root).expanduser()
+    predictor = common.load_checkpoint(args.checkpoint)
+    conditions = [c for c in CONDITIONS if args.only is None or any(s in c.label for s in args.only.split(","))]
+    folders = {c.data: ensure_test_set(root, c.data) for c in conditions}
+
+    results = {}
+    for condition in conditions:
+        print(f"== {condition.label}", file=sys.stderr)
+        objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
+        objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed)
+        results[condition.label] = protocol.evaluate_objects(predictor, objects, refs)
+        print(table(results, refs), file=sys.stderr)
+
+    body = (f"Checkpoint `{args.checkpoint}`; Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+            f"every other view a query, averaged over objects. Photos: the test split of `effgrot_jax.photos` "
+            f"(never used in training), behind references and queries; queries cropped with a box shifted and "
+            f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}")
+    command = common.command_line(NAME, argv)
+    common.write_section(args.results, NAME, "Generalisation: backgrounds, detector boxes, viewpoints, real meshes",
+                         body, command)
+    if args.readme:
+        common.write_section(args.readme, NAME, "Results on every condition", body, command)
+    if args.out_json:
+        Path(args.out_json).write_text(json.dumps(results, indent=1))
+    return results
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    common.run_main(main)
