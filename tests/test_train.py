@@ -270,3 +270,28 @@ def test_command_line_reports_bad_input_without_a_traceback(tmp_path, tmp_root):
                             capture_output=True, text=True, timeout=120)
     assert result.returncode != 0
     assert "error: `config.data.path`" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_two_datasets_with_corrupted_views_and_an_init_checkpoint(make_renders, stub_encoder, tmp_path):
+    """Several comma-separated datasets train as one; a run starts from a trained model's params."""
+    encoder = stub_encoder(channels=8)
+    first, second = make_renders(splits={"train": 3, "val": 1}, num_views=24), make_renders(splits={"train": 2}, num_views=24)
+    config = tiny.get_config()
+    config.data.update(path=f"{first},{second}", backgrounds="mix", background_variants=2)
+    config.data.background_mix.update(photo=0.0)
+    config.data.corruption.update(shift=0.1, scale=0.1, photometric=True, occluder_prob=0.5, clean_prob=0.2)
+    config.train.update(num_steps=2, num_refs=(4,), batch_objects=4)
+    config.eval.every_steps = 1000
+    start = train.train_and_evaluate(config, tmp_path / "start", progress=False, encoder=encoder)
+    batches = train._open_data(config, encoder, progress=False)[0]
+    assert len(batches.data.names) == 5 and batches.data.latents[0].shape[1] == 2
+
+    config.init.checkpoint = str(tmp_path / "start")
+    config.optimizer.warmup_steps = 1
+    state = train.train_and_evaluate(config, tmp_path / "finetune", progress=False, encoder=encoder)
+    moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), state.params, start.params)
+    assert 0 < max(jax.tree.leaves(moved)) < 0.1  # two small steps away from the start, not a fresh init
+
+    config.model.embed_dim = 16
+    with pytest.raises(ValueError, match="init.checkpoint"):
+        train.train_and_evaluate(config, tmp_path / "other", progress=False, encoder=encoder)

@@ -6,10 +6,17 @@ sphere with camera roll) whose every cached view variant is re-cropped with a ji
 (+-10% shift and scale), put on a random background (black, a plain colour, built-in procedural
 or a crop of a training photo), maybe partly occluded, and photometrically jittered.
 
-    python -m data_gen render --out ~/.cache/effgrot_jax/data/general_train --procedural 600 --views 100 \\
-        --size 64 --seed 20 --sphere-fraction 0.35 --workers 2
-    python -m effgrot_jax.train --config configs/general.py \\
-        --config.data.path ~/.cache/effgrot_jax/data/general_train --workdir ~/.cache/effgrot_jax/runs/general
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/v2_train360 --procedural 360 --views 100 --size 64 \
+        --seed 20 --sphere-fraction 0.4 --workers 2
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/v1_train300 --procedural-version 1 --procedural 300 \
+        --views 100 --size 64 --seed 0 --workers 2
+    python -m effgrot_jax.train --config configs/general.py \
+        --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \
+        --workdir ~/.cache/effgrot_jax/runs/general
+
+Encoding dominates the cost on a CPU: every cached variant of every view is one encoder pass
+(about 10 ms per 64x64 crop on 2 idle cores), so 660 objects x 100 views x 2 variants is about
+132,000 passes; rerunning the command reuses the cache and resumes training.
 """
 
 from pathlib import Path
