@@ -89,7 +89,7 @@ class PybulletData:
             archive = zipfile.ZipFile(source)
             names, read = archive.namelist(), archive.read
         else:
-            archive = tarfile.open(source)
+            archive = tarfile.open(source)  # noqa: SIM115 - open while members are read
             names = archive.getnames()
 
             def read(name):
@@ -125,19 +125,19 @@ def rotate_obj(text: str, rotation) -> str:
         values = np.array(match.group(2).split()[:3], float)
         return match.group(1) + " ".join(f"{x:.6g}" for x in matrix @ values)
 
-    return re.sub(r"^(vn? +)(\S+ +\S+ +\S+)", turn, text, flags=re.M)
+    return re.sub(r"^(vn? +)(\S+ +\S+ +\S+)", turn, text, flags=re.MULTILINE)
 
 
 def _obj_with_materials(data: PybulletData, member: str) -> dict[str, bytes]:
     """The OBJ ``member`` and the .mtl files and textures it names, by path relative to its folder."""
     folder = Path(member).parent
     files = {Path(member).name: data.read(member)}
-    for mtl in re.findall(r"^mtllib +(.+?)\s*$", files[Path(member).name].decode(errors="replace"), re.M):
+    for mtl in re.findall(r"^mtllib +(.+?)\s*$", files[Path(member).name].decode(errors="replace"), re.MULTILINE):
         try:
             files[mtl] = data.read(str(folder / mtl))
         except ValueError:
             continue  # a missing .mtl (lego's): trimesh loads the mesh untextured
-        for texture in re.findall(r"^\s*map_\w+ +(.+?)\s*$", files[mtl].decode(errors="replace"), re.M):
+        for texture in re.findall(r"^\s*map_\w+ +(.+?)\s*$", files[mtl].decode(errors="replace"), re.MULTILINE):
             files[texture] = data.read(os.path.normpath(folder / texture))
     return files
 
@@ -150,7 +150,7 @@ def _extract_obj(data: PybulletData, member: str, target: Path, rotation) -> Non
             text = content.decode(errors="replace")
             _write_atomic(target, (rotate_obj(text, rotation) if rotation else text).encode())
         elif name.endswith(".mtl"):
-            text = re.sub(r"^(\s*map_\w+ +)(?:\.\./)+", r"\1", content.decode(errors="replace"), flags=re.M)
+            text = re.sub(r"^(\s*map_\w+ +)(?:\.\./)+", r"\1", content.decode(errors="replace"), flags=re.MULTILINE)
             _write_atomic(target.parent / name, text.encode())
         else:
             _write_atomic(target.parent / Path(name).name, content)

@@ -6,14 +6,18 @@ from __future__ import annotations
 import importlib
 import json
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
 import chex
+import cv2
 import numpy as np
 import pytest
+import trimesh
 
 from conftest import write_renders
+from data_gen.meshes import find_meshes
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -261,3 +265,79 @@ def test_runtime_table_runs_one_benchmark_process_per_setting(workspace, monkeyp
     assert [(r["encoder"], r["refs"]) for r in records] == [("taef2", 16), ("taef2", 64), ("taesd", 16), ("taesd", 64)]
     (header, *rows), = section_tables(workspace, "runtime_table")
     assert header[-1] == "device" and [r[-1] for r in rows] == ["cpu"] * 4
+
+
+# ----------------------------------------------------------------------------- dev meshes
+
+
+_TETRA = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvn 0 1 0\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+_LINK_URDF = """<robot name="r"><material name="Red"><color rgba="1 0 0 1"/></material>
+  <link name="base"><visual><geometry><mesh filename="package://meshes/visual/{base}"/></geometry>
+    <material name="Red"/></visual></link>
+  <link name="tip"><visual><origin xyz="0 0 1" rpy="0 0 0"/>
+    <geometry><mesh filename="package://meshes/visual/{tip}" scale="2 2 2"/></geometry></visual></link>
+  <joint name="j" type="revolute"><origin xyz="0 0 3" rpy="0 0 0"/><parent link="base"/><child link="tip"/></joint>
+  <transmission><joint name="j"/></transmission></robot>"""
+
+
+def _fake_pybullet_data(root: Path) -> Path:
+    """A pybullet_data folder with tetrahedra in every place dev_meshes.py reads."""
+    data = root / "pybullet_data"
+    dev_meshes = script("dev_meshes")
+    for i in dev_meshes.RANDOM_URDF_IDS:
+        (data / f"random_urdfs/{i}").mkdir(parents=True)
+        (data / f"random_urdfs/{i}/{i}.obj").write_text(_TETRA)
+    for member in ("bunny.obj", "teddy2_VHACD_CHs.obj", "lego/lego.obj"):
+        (data / member).parent.mkdir(parents=True, exist_ok=True)
+        (data / member).write_text(("mtllib lego.mtl\n" if "lego" in member else "") + _TETRA)  # lego.mtl is missing
+    (data / "torus").mkdir()
+    (data / "torus/torus_textured.obj").write_text(
+        "mtllib torus_textured.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\n"
+        "f 1/1 3/3 2/2\nf 1/1 2/2 4/3\nf 1/1 4/3 3/3\nf 2/2 3/3 4/1\n")
+    (data / "torus/torus_textured.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd ../cube.png\n")
+    cv2.imwrite(str(data / "cube.png"), np.full((8, 8, 3), (0, 0, 255), np.uint8))  # red (BGR)
+    for robot, urdf, suffix in (("franka_panda", "panda.urdf", "obj"), ("xarm", "xarm6_with_gripper.urdf", "stl")):
+        visual = data / robot / "meshes/visual"
+        visual.mkdir(parents=True)
+        for name in ("base", "tip"):
+            trimesh.creation.box().export(visual / f"{name}.{suffix}")
+        (data / robot / urdf).write_text(_LINK_URDF.format(base=f"base.{suffix}", tip=f"tip.{suffix}"))
+    return data
+
+
+def test_dev_meshes_extracts_z_up_meshes_and_one_mesh_per_robot(tmp_path):
+    dev_meshes = script("dev_meshes")
+    data = _fake_pybullet_data(tmp_path / "fake")
+    assert dev_meshes.main(["--cache", str(tmp_path / "cache"), "--pybullet-data", str(data), "--no-render"]) == 0
+    out = tmp_path / "cache/dev_meshes/meshes"
+    names = [name for name, _ in find_meshes(out)]
+    assert len(names) == 56 and "franka_panda" in names and "xarm6" in names and "torus_textured" in names
+    bunny = trimesh.load(out / "bunny.obj", process=False)
+    np.testing.assert_allclose(sorted(map(tuple, bunny.vertices)), sorted([(0, 0, 0), (1, 0, 0), (0, 0, 1), (0, -1, 0)]),
+                               atol=1e-6)  # y-up file turned z-up: (x, y, z) -> (x, -z, y)
+    untouched = trimesh.load(out / "random_urdfs/500.obj", process=False)
+    np.testing.assert_allclose(np.ptp(untouched.vertices, axis=0), 1.0)
+    assert "map_Kd cube.png" in (out / "torus_textured.mtl").read_text() and (out / "cube.png").is_file()
+    torus = trimesh.load(out / "torus_textured.obj", force="scene").dump()[0]
+    assert torus.visual.kind == "texture"
+    for robot in ("franka_panda", "xarm6"):
+        parts = trimesh.load(out / f"{robot}.glb", force="scene").dump()
+        assert len(parts) == 2
+        bounds = np.stack([p.bounds for p in parts])
+        # base: unit box at the origin; tip: box x2 at the joint (z = 3) plus its visual origin (z = 1)
+        np.testing.assert_allclose(sorted(b[:, 2].mean() for b in bounds), [0.0, 4.0], atol=1e-5)
+        np.testing.assert_allclose(sorted(np.ptp(b[:, 0]) for b in bounds), [1.0, 2.0], atol=1e-5)
+    sources = json.loads((tmp_path / "cache/dev_meshes/sources.json").read_text())
+    assert len(sources["meshes"]) == 56
+    mtime = (out / "bunny.obj").stat().st_mtime_ns
+    assert dev_meshes.main(["--cache", str(tmp_path / "cache"), "--pybullet-data", str(data), "--no-render"]) == 0
+    assert (out / "bunny.obj").stat().st_mtime_ns == mtime  # a rerun skips what exists
+
+
+def test_dev_meshes_offline_without_a_cached_download_is_a_clear_error(tmp_path, monkeypatch, capsys):
+    dev_meshes = script("dev_meshes")
+    monkeypatch.setattr(dev_meshes.subprocess, "run", lambda *a, **k: subprocess.CompletedProcess(
+        a, 1, "", "ERROR: Could not find a version that satisfies the requirement pybullet==3.2.7"))
+    assert dev_meshes.main(["--cache", str(tmp_path), "--no-render"]) == 2
+    message = capsys.readouterr().err
+    assert "no wheel or sdist is cached" in message and str(tmp_path / "dev_meshes/download") in message
