@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from effgrot_jax.datasets.renders import FORMAT, FORMAT_VERSION  # noqa: F401 - one definition, shared
+from effgrot_jax.files import write_text_atomic
 
 TMP_PREFIX = ".tmp-"
 _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
@@ -102,6 +103,4 @@ def remove_partial_objects(objects_dir: Path) -> None:
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f"{TMP_PREFIX}{path.name}-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")

@@ -18,10 +18,11 @@ import sys
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
-import jax
 import numpy as np
 
-from effgrot_jax import checkpoint, evaluate, model, rotations
+from data_gen import api as data_gen_api
+from effgrot_jax import checkpoint, datasets, predictor, protocol, rotations, train
+from effgrot_jax.validation import parse_counts
 
 EXPERIMENTS = Path(__file__).resolve().parent
 DEFAULT_RESULTS = EXPERIMENTS / "RESULTS.md"
@@ -120,17 +121,6 @@ def add_output_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--figures", default=str(DEFAULT_FIGURES), help="folder for the PNG figures")
 
 
-def parse_counts(text: str, name: str) -> list[int]:
-    """``"16,32,64"`` -> [16, 32, 64]; ValueError naming the argument otherwise."""
-    try:
-        counts = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise ValueError(f"`{name}` must be comma-separated integers, got {text!r}") from None
-    if not counts or min(counts) < 1:
-        raise ValueError(f"`{name}` must hold positive integers, got {text!r}")
-    return counts
-
-
 def run_main(main) -> None:
     """Runs a script's ``main(argv)``, turning ValueErrors into a one-line error and exit code 2."""
     try:
@@ -142,12 +132,11 @@ def run_main(main) -> None:
 # ----------------------------------------------------------------------------- checkpoints and data
 
 
-def load_checkpoint(path):
-    """``(checkpoint.Trained, encoders.Encoder)`` of a workdir or checkpoint folder."""
+def load_checkpoint(path) -> predictor.Predictor:
+    """The predictor of a shipped folder, a workdir or a checkpoint folder."""
     if not Path(path).exists():
         raise ValueError(f"`--checkpoint` {path} does not exist")
-    trained = checkpoint.load_trained(path)
-    return trained, evaluate.encoder_for(trained)
+    return predictor.load(path)
 
 
 @functools.lru_cache(maxsize=4)
@@ -155,18 +144,16 @@ def load_test_objects(data: str, split: str, crop_size: int, max_objects: int | 
     """The first ``max_objects`` objects (all if None) of a data_gen folder's split, as ObjectViews."""
     if max_objects is not None and max_objects < 1:
         raise ValueError(f"`--max-objects` must be >= 1, got {max_objects}")
-    objects = evaluate.load_eval_objects("renders", data, split, crop_size)
-    return tuple(objects[:max_objects])
+    return tuple(datasets.load("renders", data, split=split, crop_size=crop_size)[:max_objects])
 
 
 def evaluate_checkpoint(args):
-    """``(trained, per-query errors {K: {object: {method: (Q,)}}})`` for ``args.checkpoint``,
+    """``(predictor, per-query errors {K: {object: {method: (Q,)}}})`` for ``args.checkpoint``,
     ``args.data``, ``args.split``, ``args.refs``, ``args.max_objects``."""
     refs = parse_counts(args.refs, "--refs")
-    trained, encoder = load_checkpoint(args.checkpoint)
-    objects = load_test_objects(args.data, args.split, evaluate.crop_size_of(trained), args.max_objects)
-    errors = evaluate.per_query_errors(trained, encoder, objects, refs, getattr(args, "inplane_aug", False),
-                                       progress=True)
+    trained = load_checkpoint(args.checkpoint)
+    objects = load_test_objects(args.data, args.split, trained.crop_size, args.max_objects)
+    errors = protocol.per_query_errors(trained, objects, refs, getattr(args, "inplane_aug", False), progress=True)
     return trained, errors
 
 
@@ -216,13 +203,6 @@ def experiment_config(base: str, data: str, steps: int, overrides: dict):
     return config
 
 
-def finished_step(workdir: Path) -> int:
-    """The step of the latest complete checkpoint in ``workdir`` (0 if none)."""
-    folder = Path(workdir) / checkpoint.CHECKPOINTS
-    steps = [int(p.name) for p in folder.iterdir() if p.name.isdigit() and (p / "metadata").exists()] if folder.is_dir() else []
-    return max(steps, default=0)
-
-
 def _flatten(tree: dict, prefix: str = "") -> dict:
     """Nested dicts -> ``{"a.b": leaf}``."""
     flat = {}
@@ -236,8 +216,6 @@ def train_or_reuse(config, workdir) -> Path:
 
     Raises ValueError if ``workdir`` holds a run of another config.
     """
-    from effgrot_jax import train
-
     workdir = Path(workdir)
     stored_file = workdir / "config.json"
     if stored_file.exists():
@@ -246,7 +224,7 @@ def train_or_reuse(config, workdir) -> Path:
         if differing:
             raise ValueError(f"{workdir} holds a run with another config (differs in {', '.join(differing)}); "
                              "delete it or pass another --runs folder")
-    if finished_step(workdir) >= config.train.num_steps:
+    if checkpoint.latest_step(workdir) >= config.train.num_steps:
         print(f"reusing the finished run {workdir}", file=sys.stderr)
         return workdir
     print(f"training {workdir} ({config.train.num_steps} steps)", file=sys.stderr)
@@ -259,13 +237,13 @@ def train_and_evaluate_run(args, spec: RunSpec) -> dict:
     ``runs/<spec.name>_s<steps>``) and evaluates it on
     ``args.test_data`` (split test, first ``args.max_objects``) at ``args.test_refs``.
 
-    Returns ``evaluate.evaluate_objects`` output plus ``workdir`` and ``step``.
+    Returns ``protocol.evaluate_objects`` output plus ``workdir`` and ``step``.
     """
     config = experiment_config(args.base_config, args.data, args.steps, spec.overrides)
     workdir = train_or_reuse(config, Path(args.runs) / f"{spec.name}_s{args.steps}")
-    trained, encoder = load_checkpoint(workdir)
-    objects = load_test_objects(args.test_data, "test", evaluate.crop_size_of(trained), args.max_objects)
-    results = evaluate.evaluate_objects(trained, encoder, objects, parse_counts(args.test_refs, "--test-refs"))
+    trained = load_checkpoint(workdir)
+    objects = load_test_objects(args.test_data, "test", trained.crop_size, args.max_objects)
+    results = protocol.evaluate_objects(trained, objects, parse_counts(args.test_refs, "--test-refs"))
     return {**results, "workdir": str(workdir), "step": trained.step}
 
 
@@ -302,29 +280,9 @@ def acc15_header(first: str, results: dict) -> list[str]:
 # ----------------------------------------------------------------------------- rendering chosen views
 
 
-def render_settings(crop_size: int):
-    """data_gen's default settings for procedural objects at ``crop_size``."""
-    from data_gen import job
-
-    return job.Settings(size=crop_size, procedural=1)
-
-
 def unseen_objects(count: int, seed: int = 0) -> list:
     """``count`` procedural objects (lists of Part) from streams no data_gen render uses."""
-    from data_gen import procedural
-
-    return [procedural.make_object(np.random.default_rng([seed, UNSEEN_STREAM, i])) for i in range(count)]
-
-
-def view_rotations(azimuth_deg, elevation_deg, distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Cameras at the given azimuths/elevations (V,) (z up, as data_gen's procedural objects), roll 0,
-    looking at the origin: (R (V, 3, 3), t (V, 3))."""
-    from data_gen import cameras
-
-    az, el = np.deg2rad(np.asarray(azimuth_deg, float)), np.deg2rad(np.asarray(elevation_deg, float))
-    centres = distance * np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1)
-    R = cameras.look_at(centres, np.array([0.0, 0.0, 1.0]))
-    return R, -np.einsum("vij,vj->vi", R, centres)
+    return [data_gen_api.procedural_object(np.random.default_rng([seed, UNSEEN_STREAM, i])) for i in range(count)]
 
 
 class Views(NamedTuple):
@@ -335,41 +293,23 @@ class Views(NamedTuple):
 def render_at(geometry, azimuth_deg, elevation_deg, crop_size: int, rng: np.random.Generator) -> Views:
     """Renders ``geometry`` (data_gen procedural parts) at these azimuths/elevations (V,) and crops
     each view as data_gen does (its camera distance, intrinsics, random lighting and crop box)."""
-    from data_gen import cameras, render, writer
-
-    settings = render_settings(crop_size)
-    R, t = view_rotations(azimuth_deg, elevation_deg, settings.distance)
-    size = settings.full_render_size
-    K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
-    rgb, mask = render.render_views(render.to_pyrender_mesh(geometry), R, t, K, render.sample_lights(rng, len(R)), size)
-    boxes = writer.crop_boxes(mask, settings.margin)
-    crops = np.stack([writer.crop_rgba(rgb[v], mask[v], boxes[v], crop_size) for v in range(len(R))])
+    R, t = data_gen_api.look_at_views(azimuth_deg, elevation_deg)
+    crops = data_gen_api.render_crops(geometry, R, t, crop_size, rng)
     return Views(np.ascontiguousarray(crops[..., :3]), R.astype(np.float32))
 
 
 # ----------------------------------------------------------------------------- predictions
 
 
-_onboard = jax.jit(model.onboard, static_argnums=0)
-_predict_with_attention = jax.jit(functools.partial(model.predict, return_attention=True), static_argnums=0)
-
-
 def predict_latents(trained, ref_latents, ref_rotations, query_latents) -> tuple[np.ndarray, np.ndarray]:
     """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from latents."""
-    onboarded = _onboard(trained.net, trained.variables, ref_latents, np.asarray(ref_rotations, np.float32))
-    R, attention = _predict_with_attention(trained.net, trained.variables, onboarded, query_latents)
-    return np.asarray(R), np.asarray(attention)
+    onboarded = trained.onboard_latents(ref_latents, np.asarray(ref_rotations, np.float32))
+    return trained.predict_latents(onboarded, query_latents, return_attention=True)
 
 
-def encode(trained, encoder, images: np.ndarray) -> np.ndarray:
-    """Latents of uint8 views (N, S, S, 3), prepared as the checkpoint's training prepared its views."""
-    return evaluate.encode_images(encoder, images, evaluate.crop_size_of(trained))
-
-
-def predict(trained, encoder, refs: Views, query_images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def predict(trained, refs: Views, query_images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from images."""
-    return predict_latents(trained, encode(trained, encoder, refs.images), refs.rotations,
-                           encode(trained, encoder, query_images))
+    return predict_latents(trained, trained.encode(refs.images), refs.rotations, trained.encode(query_images))
 
 
 def angle_deg(R1, R2) -> np.ndarray:

@@ -61,14 +61,14 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     if args.object < 0:
         raise ValueError(f"`--object` must be >= 0, got {args.object}")
-    trained, encoder = common.load_checkpoint(args.checkpoint)
+    trained = common.load_checkpoint(args.checkpoint)
     geometry = common.unseen_objects(args.object + 1, args.seed)[args.object]
     azimuths = np.tile(np.arange(PER_RING) * 360.0 / PER_RING, len(RING_ELEVATIONS))
     elevations = np.repeat(RING_ELEVATIONS, PER_RING)
     views = common.render_at(geometry, np.append(azimuths, args.query_az), np.append(elevations, args.query_el),
-                             int(trained.config.data.crop_size), np.random.default_rng([args.seed, args.object]))
+                             trained.crop_size, np.random.default_rng([args.seed, args.object]))
     refs = common.Views(views.images[:-1], views.rotations[:-1])
-    predicted, attention = common.predict(trained, encoder, refs, views.images[-1:])
+    predicted, attention = common.predict(trained, refs, views.images[-1:])
     attention = attention[0]
     distances = common.angle_deg(views.rotations[-1][None], refs.rotations)
     error = float(common.angle_deg(predicted[0], views.rotations[-1]))

@@ -52,8 +52,8 @@ def main(argv: list[str]) -> np.ndarray:
     separations = np.asarray(common.parse_counts(args.separations, "--separations"), float)
     if args.objects < 1 or args.query_azimuths < 1:
         raise ValueError(f"`--objects` and `--query-azimuths` must be >= 1, got {args.objects}, {args.query_azimuths}")
-    trained, encoder = common.load_checkpoint(args.checkpoint)
-    crop = int(trained.config.data.crop_size)
+    trained = common.load_checkpoint(args.checkpoint)
+    crop = trained.crop_size
     query_az = np.arange(args.query_azimuths) * 360.0 / args.query_azimuths + 7.0
     # Views: the queries, then for each query and separation the references at -s and +s.
     ref_az = (query_az[:, None, None] + separations[None, :, None] * np.array([-1.0, 1.0])).reshape(-1)
@@ -62,7 +62,7 @@ def main(argv: list[str]) -> np.ndarray:
     for number, geometry in enumerate(common.unseen_objects(args.objects, args.seed)):
         views = common.render_at(geometry, azimuths, np.full(len(azimuths), args.elevation), crop,
                                  np.random.default_rng([args.seed, number]))
-        latents = common.encode(trained, encoder, views.images)
+        latents = trained.encode(views.images)
         ref_latents = latents[len(query_az):].reshape(len(query_az), len(separations), 2, *latents.shape[1:])
         ref_rotations = views.rotations[len(query_az):].reshape(len(query_az), len(separations), 2, 3, 3)
         for q in range(len(query_az)):

@@ -67,8 +67,8 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     if args.objects < 1:
         raise ValueError(f"`--objects` must be >= 1, got {args.objects}")
-    trained, encoder = common.load_checkpoint(args.checkpoint)
-    crop = int(trained.config.data.crop_size)
+    trained = common.load_checkpoint(args.checkpoint)
+    crop = trained.crop_size
     errors = {}  # layout -> {"model": [...], "oracle": [...]}, over all objects' queries
     figures = []
     for number, geometry in enumerate(common.unseen_objects(args.objects, args.seed)):
@@ -79,7 +79,7 @@ def main(argv: list[str]) -> dict:
             k = len(layout.ref_az)
             refs = common.Views(views.images[:k], views.rotations[:k])
             truth = views.rotations[k:]
-            predicted, _ = common.predict(trained, encoder, refs, views.images[k:])
+            predicted, _ = common.predict(trained, refs, views.images[k:])
             model_err = common.angle_deg(predicted, truth)
             oracle_err = common.angle_deg(truth[:, None], refs.rotations[None]).min(axis=1)
             errors.setdefault(key, {"model": [], "oracle": []})

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 import common
-from effgrot_jax import evaluate
+from effgrot_jax import protocol
 
 NAME = "refs_table"
 METHOD_LABELS = {"oracle": "nearest-reference oracle", "latent_nn": "latent nearest neighbour", "model": "Eff-GRot (ours)"}
@@ -25,7 +25,7 @@ def tables(results: dict) -> str:
         [[label, *(results["refs"][k][m]["acc15"] for k in ks)] for m, label in METHOD_LABELS.items()])
     detail = common.markdown_table(
         ["K", "method", "Acc@5", "Acc@10", "Acc@15", "mean err (deg)", "median err (deg)"],
-        [[k, label, *(results["refs"][k][m][key] for key in evaluate.METRICS)]
+        [[k, label, *(results["refs"][k][m][key] for key in protocol.METRICS)]
          for k in ks for m, label in METHOD_LABELS.items()])
     return f"Acc@15 (percent, averaged over objects):\n\n{acc15}\n\nAll metrics:\n\n{detail}"
 
@@ -40,7 +40,7 @@ def main(argv: list[str]) -> dict:
     trained, errors = common.evaluate_checkpoint(args)
     results = {"checkpoint": args.checkpoint, "data": args.data, "split": args.split, "step": trained.step,
                "encoder": trained.encoder_name, "inplane_aug": args.inplane_aug,
-               "objects": len(next(iter(errors.values()))), "refs": evaluate.summarize(errors)}
+               "objects": len(next(iter(errors.values()))), "refs": protocol.summarize(errors)}
     body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}, encoder {trained.encoder_name}), "
             f"{results['objects']} objects of split `{args.split}` of `{args.data}`; references by farthest-point "
             "sampling, every other view a query" + (", references with in-plane augmentation" if args.inplane_aug else "")
@@ -49,7 +49,7 @@ def main(argv: list[str]) -> dict:
                          common.command_line(NAME, argv))
     if args.out_json:
         Path(args.out_json).write_text(json.dumps(results, indent=2))
-    print(evaluate.format_table(results))
+    print(protocol.format_table(results))
     return results
 
 

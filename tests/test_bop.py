@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from effgrot_jax import evaluate, rotations
+from effgrot_jax import rotations
+from effgrot_jax.datasets.types import EvalObject
 from effgrot_jax.datasets import bop
 from effgrot_jax.datasets.crops import crop_square, mask_box, square_box
 
@@ -114,7 +115,7 @@ def test_eval_objects_take_references_from_train_and_queries_from_test(bop_root)
     root, truth = bop_root
     objects = bop.load_bop_eval_objects(root, crop_size=16)
     assert [o.name for o in objects] == ["obj_000001", "obj_000002"]
-    assert isinstance(objects[0], evaluate.EvalObject)
+    assert isinstance(objects[0], EvalObject)
     assert len(objects[0].references.images) == 4 and len(objects[0].queries.images) == 3
     np.testing.assert_allclose(objects[1].queries.rotations[2], truth["test"][(2, 2)], atol=1e-6)
 

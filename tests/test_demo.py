@@ -6,12 +6,12 @@ from pathlib import Path
 
 import pytest
 
-from effgrot_jax import demo
+from effgrot_jax import demo, predictor
 
 WEIGHTS = Path(os.environ.get("EFFGROT_WEIGHTS_DIR") or Path(__file__).resolve().parents[1] / ".." / "shared" / "weights")
 
 
-@pytest.mark.skipif(not (demo.PRETRAINED / "model.json").is_file(), reason="no shipped model")
+@pytest.mark.skipif(not (demo.PRETRAINED / predictor.METADATA).is_file(), reason="no shipped model")
 def test_shipped_model_beats_the_oracle_on_unseen_objects(tmp_path, monkeypatch):
     if not (WEIGHTS / "taef2_encoder.pth").is_file():
         pytest.skip(f"real TAEF2 weights absent: no {WEIGHTS / 'taef2_encoder.pth'}")

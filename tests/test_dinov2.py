@@ -144,7 +144,7 @@ def test_depth_missing_and_unexpected_keys(tiny):
 
 def test_torch_pth_checkpoint(tiny):
     torch = pytest.importorskip("torch")
-    pytest.importorskip("effgrot_jax.encoders.torch_pickle")
+    pytest.importorskip("effgrot_jax.state_dicts")
     net, variables, tmp_path = tiny
     state = _fake_dinov2(32, 2, 128)
     torch.save({k: torch.from_numpy(v).half() for k, v in state.items()}, tmp_path / "dinov2.pth")

@@ -1,5 +1,4 @@
 import json
-import types
 
 import chex
 import cv2
@@ -8,9 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import encoders, evaluate, model, rotations
+from effgrot_jax import datasets, encoders, evaluate, inplane, model, predictor, protocol, rotations
 from effgrot_jax.configs import tiny
-from effgrot_jax.datasets.types import ObjectViews
+from effgrot_jax.datasets.types import EvalObject, ObjectViews
+from effgrot_jax.validation import parse_counts
 
 from conftest import _random_rotations_np, render_blobs
 
@@ -40,35 +40,32 @@ def tiny_setup():
     encoder = _pool_encoder()
     net = model.net_from_config(config.model)
     variables = model.init_variables(net, jax.random.key(0), (4, 4, encoder.latent_channels))
-    trained = types.SimpleNamespace(
-        config=config, net=net, variables=variables, encoder_name=encoder.name,
-        encoder_fingerprint=encoder.fingerprint, step=0,
-    )
+    trained = predictor.Predictor(net, variables, encoder, config.data.crop_size, config, step=0)
     objects = [_blob_object(f"obj{i}", 20, seed=i) for i in range(2)]
     return trained, encoder, objects
 
 
 def test_metrics_on_constructed_errors():
-    m = evaluate.metrics([1.0, 4.9, 5.0, 9.0, 14.0, 30.0])
+    m = protocol.metrics([1.0, 4.9, 5.0, 9.0, 14.0, 30.0])
     assert m["acc5"] == pytest.approx(100 * 2 / 6)
     assert m["acc10"] == pytest.approx(100 * 4 / 6)
     assert m["acc15"] == pytest.approx(100 * 5 / 6)
     assert m["mean_err"] == pytest.approx(63.9 / 6)
     assert m["median_err"] == pytest.approx(7.0)
-    avg = evaluate.average_metrics([m, {k: 0.0 for k in evaluate.METRICS}])
+    avg = protocol.average_metrics([m, {k: 0.0 for k in protocol.METRICS}])
     assert avg["acc15"] == pytest.approx(50 * 5 / 6)
     with pytest.raises(ValueError, match="errors_deg"):
-        evaluate.metrics([])
+        protocol.metrics([])
 
 
 def test_split_references_is_fps_and_the_rest_are_queries():
     R = np.asarray(rotations.random_rotations(jax.random.key(5), (30,)))
-    ref_idx, query_idx = evaluate.split_references(R, 6)
+    ref_idx, query_idx = protocol.split_references(R, 6)
     np.testing.assert_array_equal(ref_idx, rotations.farthest_point_sampling(R, 6, start=0))
     assert ref_idx[0] == 0
     assert set(ref_idx).isdisjoint(query_idx) and len(ref_idx) + len(query_idx) == 30
     np.testing.assert_array_equal(query_idx, np.sort(query_idx))
-    np.testing.assert_array_equal(evaluate.split_references(R, 6)[0], ref_idx)  # deterministic
+    np.testing.assert_array_equal(protocol.split_references(R, 6)[0], ref_idx)  # deterministic
 
 
 def _project(R, point, size, focal=40.0, depth=4.0):
@@ -86,7 +83,7 @@ def test_inplane_rotation_of_image_and_rotation_agree(angle):
     yy, xx = np.mgrid[:size, :size]
     blob = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * 1.5**2))
     image = np.repeat((255 * blob).astype(np.uint8)[..., None], 3, axis=-1)[None]
-    rolled_image, rolled_R = evaluate.rotate_inplane(image, R[None].astype(np.float32), angle)
+    rolled_image, rolled_R = inplane.rotate_inplane(image, R[None].astype(np.float32), angle)
     weight = rolled_image[0, ..., 0].astype(np.float64)
     found = np.array([(weight * xx).sum(), (weight * yy).sum()]) / weight.sum()
     expected = _project(rolled_R[0].astype(np.float64), point, size)
@@ -96,38 +93,38 @@ def test_inplane_rotation_of_image_and_rotation_agree(angle):
 
 def test_augment_inplane_stacks_every_angle():
     obj = _blob_object("a", 3)
-    images, R = evaluate.augment_inplane(obj.images, obj.rotations)
+    images, R = inplane.augment_inplane(obj.images, obj.rotations)
     chex.assert_shape(images, (15, 32, 32, 3))
     chex.assert_shape(R, (15, 3, 3))
-    zero = evaluate.INPLANE_ANGLES_DEG.index(0.0)
+    zero = inplane.INPLANE_ANGLES_DEG.index(0.0)
     np.testing.assert_array_equal(images[3 * zero : 3 * zero + 3], obj.images)
     np.testing.assert_allclose(R[3 * zero : 3 * zero + 3], obj.rotations, atol=1e-6)
 
 
 def test_evaluate_objects_schema_and_values(tiny_setup):
     trained, encoder, objects = tiny_setup
-    results = evaluate.evaluate_objects(trained, encoder, objects, [4, 8])
+    results = protocol.evaluate_objects(trained, objects, [4, 8])
     assert results["objects"] == 2 and results["encoder"] == "pool"
     assert set(results["refs"]) == {"4", "8"}
     for k, entry in results["refs"].items():
         assert set(entry) == {"model", "oracle", "latent_nn", "per_object"}
         assert set(entry["per_object"]) == {"obj0", "obj1"}
-        for method in evaluate.METHODS:
-            assert set(entry[method]) == set(evaluate.METRICS)
+        for method in protocol.METHODS:
+            assert set(entry[method]) == set(protocol.METRICS)
             per = [entry["per_object"][n][method]["acc15"] for n in ("obj0", "obj1")]
             assert entry[method]["acc15"] == pytest.approx(np.mean(per))
         assert entry["per_object"]["obj0"]["queries"] == 20 - int(k)
     # More references can only bring the nearest one closer.
     assert results["refs"]["8"]["oracle"]["mean_err"] <= results["refs"]["4"]["oracle"]["mean_err"]
     json.dumps(results)  # JSON-able
-    print(evaluate.format_table(results))
+    print(protocol.format_table(results))
 
 
 def test_per_query_errors_match_oracle_definition(tiny_setup):
     trained, encoder, objects = tiny_setup
-    errors = evaluate.per_query_errors(trained, encoder, objects[:1], [4])
+    errors = protocol.per_query_errors(trained, objects[:1], [4])
     obj = objects[0]
-    ref_idx, query_idx = evaluate.split_references(obj.rotations, 4)
+    ref_idx, query_idx = protocol.split_references(obj.rotations, 4)
     best = np.rad2deg(rotations.pairwise_angles_np(obj.rotations[query_idx], obj.rotations[ref_idx]).min(axis=1))
     np.testing.assert_allclose(errors[4]["obj0"]["oracle"], best, atol=0.05)
     assert errors[4]["obj0"]["model"].shape == (16,)
@@ -135,8 +132,8 @@ def test_per_query_errors_match_oracle_definition(tiny_setup):
 
 def test_inplane_aug_only_adds_references(tiny_setup):
     trained, encoder, objects = tiny_setup
-    plain = evaluate.per_query_errors(trained, encoder, objects[:1], [4])
-    aug = evaluate.per_query_errors(trained, encoder, objects[:1], [4], inplane_aug=True)
+    plain = protocol.per_query_errors(trained, objects[:1], [4])
+    aug = protocol.per_query_errors(trained, objects[:1], [4], inplane_aug=True)
     assert np.all(aug[4]["obj0"]["oracle"] <= plain[4]["obj0"]["oracle"] + 1e-3)
     assert np.any(aug[4]["obj0"]["oracle"] < plain[4]["obj0"]["oracle"] - 1.0)
 
@@ -144,7 +141,7 @@ def test_inplane_aug_only_adds_references(tiny_setup):
 def test_eval_object_with_separate_queries(tiny_setup):
     trained, encoder, objects = tiny_setup
     pool, queries = objects[0], _blob_object("q", 7, seed=0)
-    results = evaluate.evaluate_objects(trained, encoder, [evaluate.EvalObject("x", pool, queries)], [20])
+    results = protocol.evaluate_objects(trained, [EvalObject("x", pool, queries)], [20])
     assert results["refs"]["20"]["per_object"]["x"]["queries"] == 7
 
 
@@ -152,39 +149,36 @@ def test_views_of_another_size_are_resized_to_the_crop_size(tiny_setup):
     trained, encoder, objects = tiny_setup
     obj = objects[0]
     big = obj._replace(images=np.stack([cv2.resize(im, (64, 64), interpolation=cv2.INTER_LINEAR) for im in obj.images]))
-    np.testing.assert_allclose(evaluate.encode_images(encoder, big.images, 32),
-                               evaluate.encode_images(encoder, obj.images, 32), atol=0.03)
-    errors = evaluate.per_query_errors(trained, encoder, [big], [4])
+    np.testing.assert_allclose(trained.encode(big.images), trained.encode(obj.images), atol=0.03)
+    errors = protocol.per_query_errors(trained, [big], [4])
     assert errors[4]["obj0"]["model"].shape == (16,)
 
 
-def test_bad_inputs_fail_before_evaluation(tiny_setup):
+def test_bad_inputs_fail_before_evaluation(tiny_setup, tmp_path):
     trained, encoder, objects = tiny_setup
     with pytest.raises(ValueError, match="fewer than"):
-        evaluate.check_inputs(trained, encoder, objects, [20])
+        protocol.check_inputs(objects, [20])
     other = _pool_encoder("pool-other")
+    trained.save(tmp_path / "saved")
     with pytest.raises(ValueError, match="encoder mismatch"):
-        evaluate.check_inputs(trained, other, objects, [4])
+        predictor.load(tmp_path / "saved", other)
     wide = _pool_encoder(channels=4)
     with pytest.raises(ValueError, match="encoder and crop size"):
-        evaluate.check_inputs(trained, wide, objects, [4])
+        predictor.Predictor(trained.net, trained.variables, wide, trained.crop_size)
     with pytest.raises(ValueError, match="unknown dataset format"):
-        evaluate.load_eval_objects("shapenet", ".", "test", 32)
+        datasets.load("shapenet", ".", split="test", crop_size=32)
     with pytest.raises(ValueError, match="not a directory"):
-        evaluate.load_eval_objects("renders", "/nonexistent/dir", "test", 32)
+        datasets.load("renders", "/nonexistent/dir", split="test", crop_size=32)
     with pytest.raises(ValueError, match="--refs"):
-        evaluate.parse_refs("16,x")
+        parse_counts("16,x", "--refs")
 
 
 @pytest.fixture
 def cli(tiny_setup, make_renders, monkeypatch, tmp_path):
     """The command line on a data_gen folder, with the checkpoint loader giving the tiny model."""
-    from effgrot_jax import checkpoint
-
-    trained, encoder, _ = tiny_setup
+    trained, _, _ = tiny_setup
     data = make_renders(splits={"train": 1, "test": 2}, num_views=12, size=32)
-    monkeypatch.setattr(checkpoint, "load_trained", lambda path: trained)
-    monkeypatch.setattr(evaluate, "encoder_for", lambda t: encoder)
+    monkeypatch.setattr(predictor, "load", lambda path: trained)
     (tmp_path / "ckpt").mkdir()
     return lambda *extra: evaluate.main(["--checkpoint", str(tmp_path / "ckpt"), "--data", str(data),
                                          "--out", str(tmp_path / "results.json"), *extra]), tmp_path

@@ -19,6 +19,9 @@ import trimesh
 from conftest import write_renders
 from data_gen.meshes import find_meshes
 
+from data_gen import api as data_gen_api
+from effgrot_jax import checkpoint
+
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
 common = importlib.import_module("common")
@@ -95,7 +98,7 @@ def test_train_k_ablation_table_and_reuse(workspace, trained, monkeypatch):
     assert [r[0] for r in rows] == ["{4, 8}", "nearest-reference oracle", "latent nearest neighbour"]
     values = np.array([[float(c) for c in r[1:]] for r in rows])
     assert np.all((values[:, :2] >= 0) & (values[:, :2] <= 100)) and np.all((values[:, 2:] >= 0) & (values[:, 2:] <= 180))
-    assert common.finished_step(trained) == 1
+    assert checkpoint.latest_step(trained) == 1
 
     from effgrot_jax import train
 
@@ -174,7 +177,7 @@ def test_accuracy_curve_averages_objects():
 def test_view_rotations_look_from_the_given_angles():
     from effgrot_jax import viz
 
-    R, t = common.view_rotations([0.0, 90.0, 200.0], [20.0, -10.0, 75.0], 3.0)
+    R, t = data_gen_api.look_at_views([0.0, 90.0, 200.0], [20.0, -10.0, 75.0], 3.0)
     azimuth, elevation = viz.azimuth_elevation(viz.viewpoints(R))
     np.testing.assert_allclose(np.mod(azimuth, 360.0), [0.0, 90.0, 200.0], atol=1e-9)
     np.testing.assert_allclose(elevation, [20.0, -10.0, 75.0], atol=1e-9)

@@ -4,7 +4,7 @@ import chex
 import numpy as np
 import pytest
 
-from effgrot_jax import input_pipeline, latent_cache
+from effgrot_jax import encoders, input_pipeline, latent_cache
 
 
 def _cached(num_objects=6, views=20, variants=2, hwc=(2, 2, 3)):
@@ -74,7 +74,7 @@ def test_on_the_fly_batches_are_deterministic_with_fresh_backgrounds(make_render
     path = make_renders(splits={"train": 3}, num_views=10, size=32)
     ds = renders.open_renders(path)
     objects = [ds.load(n) for n in ds.object_names("train")]
-    encode = latent_cache.make_batched_encode(stub_encoder(), batch_size=16)
+    encode = encoders.make_batched_encode(stub_encoder(), batch_size=16)
     batches = input_pipeline.OnTheFlyBatches(objects, encode, seed=0, batch_objects=2, num_refs=(3,), num_queries=2,
                                              crop_size=16, backgrounds="builtin")
     first, again = batches(5), batches(5)

@@ -1,4 +1,4 @@
-"""Predictor: images in, rotations out; resizing, validation, save/load."""
+"""Predictor (the trained-model bundle): images in, rotations out; resizing, validation, save/load."""
 
 import collections
 import json
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from effgrot_jax import model, rotations
-from effgrot_jax.predictor import Predictor
+from effgrot_jax.predictor import Predictor, load_onboarded
 
 CROP = 16
 CHANNELS = 4
@@ -46,13 +46,13 @@ def _images(n, size=24, seed=0):
 def onboarded():
     predictor = _predictor()
     ref_R = np.asarray(rotations.random_rotations(jax.random.key(1), (6,)))
-    return predictor.onboard(_images(6), ref_R), ref_R
+    return predictor, predictor.onboard(_images(6), ref_R), ref_R
 
 
 def test_predict_matches_model_on_resized_latents(onboarded):
-    predictor, ref_R = onboarded
+    predictor, obj, ref_R = onboarded
     queries = _images(3, seed=1)
-    R = predictor.predict(queries)
+    R = predictor.predict(obj, queries)
     assert isinstance(R, np.ndarray) and R.dtype == np.float32 and R.shape == (3, 3, 3)
     rotations.check_rotations(R, "R")
 
@@ -65,27 +65,32 @@ def test_predict_matches_model_on_resized_latents(onboarded):
     expected = model.predict(predictor.net, predictor.variables, refs, latents(queries))
     chex.assert_trees_all_close(R, np.asarray(expected), atol=1e-4)
     # Float input in [0, 1] gives the same as uint8.
-    chex.assert_trees_all_close(predictor.predict(queries.astype(np.float32) / 255.0), R, atol=1e-4)
+    chex.assert_trees_all_close(predictor.predict(obj, queries.astype(np.float32) / 255.0), R, atol=1e-4)
+    # Latents in, the same rotations out.
+    chex.assert_trees_all_close(predictor.predict_latents(obj, predictor.encode(queries)), R, atol=1e-5)
+    assert predictor.latent_shape == (CROP // 8, CROP // 8, CHANNELS) and predictor.embed_dim == 32
 
 
 def test_attention_output(onboarded):
-    predictor, _ = onboarded
-    R, attention = predictor.predict(_images(2, size=CROP, seed=2), return_attention=True)
+    predictor, obj, _ = onboarded
+    R, attention = predictor.predict(obj, _images(2, size=CROP, seed=2), return_attention=True)
     assert R.shape == (2, 3, 3) and attention.shape == (2, 6)
     np.testing.assert_allclose(attention.sum(-1), 1.0, atol=1e-5)
 
 
 @pytest.mark.parametrize("attention", model.ATTENTION_MODES)
 def test_save_load_round_trip(tmp_path, attention):
-    predictor = _predictor(attention).onboard(_images(5), np.asarray(rotations.random_rotations(jax.random.key(2), (5,))))
+    predictor = _predictor(attention)
+    obj = predictor.onboard(_images(5), np.asarray(rotations.random_rotations(jax.random.key(2), (5,))))
     queries = _images(4, seed=3)
-    predictor.save(tmp_path / "p")
+    predictor.save(tmp_path / "p", obj)
     assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["predictor.json", "references.safetensors", "variables.safetensors"]
     meta = json.loads((tmp_path / "p" / "predictor.json").read_text())
     assert meta["net"]["attention"] == attention and meta["crop_size"] == CROP and meta["num_references"] == 5
-    loaded = Predictor.load(tmp_path / "p", _encoder())
+    loaded, loaded_obj = load_onboarded(tmp_path / "p", _encoder())
     assert loaded.net == predictor.net
-    np.testing.assert_array_equal(loaded.predict(queries), predictor.predict(queries))
+    np.testing.assert_array_equal(loaded.predict(loaded_obj, queries), predictor.predict(obj, queries))
+    np.testing.assert_array_equal(loaded_obj.rotations, obj.rotations)
     with pytest.raises(ValueError, match="fingerprint.*fake-1.*fake-0"):
         Predictor.load(tmp_path / "p", _encoder(seed=1))
     with pytest.raises(ValueError, match="no predictor.json"):
@@ -93,7 +98,7 @@ def test_save_load_round_trip(tmp_path, attention):
 
 
 def test_bad_inputs_raise(onboarded):
-    predictor, ref_R = onboarded
+    predictor, _, ref_R = onboarded
     images = _images(6)
     nan_images = images.astype(np.float32) / 255.0
     nan_images[0, 0, 0, 0] = np.nan
@@ -112,9 +117,9 @@ def test_bad_inputs_raise(onboarded):
         with pytest.raises(ValueError, match=message):
             predictor.onboard(*args)
     with pytest.raises(ValueError, match="`images` must have rank 4"):
-        predictor.predict(images[0])
+        predictor.predict(onboarded[1], images[0])
     with pytest.raises(ValueError, match="call `onboard"):
-        _predictor().predict(images)
+        _predictor().predict(None, images)
     with pytest.raises(ValueError, match="crop_size"):
         Predictor(predictor.net, predictor.variables, predictor.encoder, crop_size=20)
     with pytest.raises(ValueError, match="built for 4 channels"):

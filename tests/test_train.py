@@ -14,7 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import checkpoint, configs, rotations, train
+from effgrot_jax import configs, latent_cache, predictor, protocol, rotations, train
+from effgrot_jax.datasets import renders
 from effgrot_jax.configs import tiny
 
 TINY_CONFIG = str(Path(configs.__file__).parent / "tiny.py")
@@ -54,9 +55,9 @@ def _metrics(workdir: Path) -> list[dict]:
 
 
 def test_augmentation_changes_labels_but_keeps_relative_rotations():
-    key = jax.random.PRNGKey(0)
-    refs = rotations.random_rotations(jax.random.PRNGKey(1), (3, 5))
-    queries = rotations.random_rotations(jax.random.PRNGKey(2), (3, 4))
+    key = jax.random.key(0)
+    refs = rotations.random_rotations(jax.random.key(1), (3, 5))
+    queries = rotations.random_rotations(jax.random.key(2), (3, 4))
     keys = jax.random.split(key, 3)
     new_refs, new_queries = jax.jit(jax.vmap(train.augment_rotations))(keys, refs, queries)
     chex.assert_shape(new_refs, (3, 5, 3, 3))
@@ -116,11 +117,11 @@ def test_on_the_fly_encoding_with_backgrounds_trains(tiny_renders, stub_encoder,
 
 
 def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
-    trained = checkpoint.load_trained(reference_run)
+    trained = predictor.load(reference_run)
     assert trained.step == 40 and trained.encoder_name == "taesd"
     assert trained.encoder_fingerprint == json.loads((reference_run / "encoder.json").read_text())["fingerprint"]
     assert trained.config.train.num_refs == (4, 8) and trained.net.embed_dim == 32
-    earlier = checkpoint.load_trained(reference_run / "checkpoints" / "30")
+    earlier = predictor.load(reference_run / "checkpoints" / "30")
     assert earlier.step == 30
     diff = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
                         trained.variables["params"], earlier.variables["params"])
@@ -129,18 +130,37 @@ def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
     chex.assert_shape(std, (4,))
     assert np.all(std > 0) and not np.allclose(std, 1.0)
     with pytest.raises(ValueError, match="neither a training workdir nor a checkpoint"):
-        checkpoint.load_trained(reference_run / "tensorboard")
+        predictor.load(reference_run / "tensorboard")
 
 
 def test_inference_export_round_trips(reference_run, tmp_path):
-    trained = checkpoint.load_trained(reference_run)
-    checkpoint.main(["export", str(reference_run), str(tmp_path / "export")])
-    assert sorted(p.name for p in (tmp_path / "export").iterdir()) == ["model.json", "variables.safetensors"]
-    exported = checkpoint.load_trained(tmp_path / "export")
+    trained = predictor.load(reference_run)
+    predictor.main(["export", str(reference_run), str(tmp_path / "export")])
+    assert sorted(p.name for p in (tmp_path / "export").iterdir()) == ["predictor.json", "variables.safetensors"]
+    exported = predictor.load(tmp_path / "export")
     assert exported.step == trained.step and exported.net == trained.net
     assert exported.encoder_fingerprint == trained.encoder_fingerprint
     assert exported.config.train.num_refs == trained.config.train.num_refs
     chex.assert_trees_all_close(exported.variables, jax.tree.map(np.asarray, trained.variables), atol=0)
+
+
+def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, tiny_renders):
+    """Training validation and the evaluation protocol on the same latents agree exactly."""
+    trained = predictor.load(reference_run)
+    names = renders.open_renders(tiny_renders).object_names("val")
+    directory = latent_cache.cache_dir(tiny_renders, trained.encoder_fingerprint, trained.crop_size, "none", 1)
+    data = latent_cache.load(directory, names)
+    validation = train.validate(trained, data, (4, 8), max_objects=2)
+    objects = [renders.open_renders(tiny_renders).load(n) for n in names[:2]]
+    evaluated = protocol.evaluate_objects(trained, objects, (4, 8), latents=[(x[:, 0], None) for x in data.latents[:2]])
+    assert set(validation) == {"val/acc15@4", "val/oracle_acc15@4", "val/acc15@8", "val/oracle_acc15@8"}
+    for k in ("4", "8"):
+        assert validation[f"val/acc15@{k}"] == evaluated["refs"][k]["model"]["acc15"]
+        assert validation[f"val/oracle_acc15@{k}"] == evaluated["refs"][k]["oracle"]["acc15"]
+    # Encoding the same views (float32 latents instead of the cache's float16) changes nothing visible.
+    encoded = protocol.evaluate_objects(trained, objects, (8,))["refs"]["8"]
+    assert abs(encoded["model"]["acc15"] - validation["val/acc15@8"]) <= 100 / 24 + 1e-9
+    assert encoded["oracle"]["acc15"] == validation["val/oracle_acc15@8"]
 
 
 def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_renders, tmp_root):
@@ -162,7 +182,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_rende
     result = subprocess.run(_train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True,
                             text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
-    resumed, reference = checkpoint.load_trained(workdir), checkpoint.load_trained(reference_run)
+    resumed, reference = predictor.load(workdir), predictor.load(reference_run)
     assert resumed.step == reference.step == 40
     chex.assert_trees_all_close(resumed.variables["params"], reference.variables["params"], atol=1e-6, rtol=0)
     logged = [r["step"] for r in _metrics(workdir) if "loss" in r]
@@ -184,16 +204,16 @@ optimizer, schedule = optax.sgd(0.1), optax.constant_schedule(0.1)
 stats = {"mean": np.full(4, 0.1, np.float32), "std": np.full(4, 2.0, np.float32)}
 rng = np.random.default_rng(0)
 lat = rng.normal(size=(4, 10, 4, 4, 4)).astype(np.float16)
-R = np.asarray(rotations.random_rotations(jax.random.PRNGKey(1), (4, 10)))
+R = np.asarray(rotations.random_rotations(jax.random.key(1), (4, 10)))
 batch = {"ref_latents": lat[:, :6], "ref_rotations": R[:, :6], "query_latents": lat[:, 6:], "query_rotations": R[:, 6:]}
 init = jax.jit(train.init_state, static_argnums=(0, 1, 3))
 results = []
 for devices in (jax.devices()[:1], jax.devices()):
     mesh = train.make_mesh(devices)
-    state = train.replicate(init(net, optimizer, jax.random.PRNGKey(0), (4, 4, 4), stats), mesh)
+    state = train.replicate(init(net, optimizer, jax.random.key(0), (4, 4, 4), stats), mesh)
     step = train.make_train_step(net, optimizer, schedule, mesh)
     initial = jax.tree.map(np.asarray, state.params)
-    state, metrics = step(state, train.shard_batch(batch, mesh), jax.random.PRNGKey(7))
+    state, metrics = step(state, train.shard_batch(batch, mesh), jax.random.key(7))
     results.append((jax.tree.map(np.asarray, state.params), float(metrics["loss"]),
                     len(state.params["latent_proj"]["kernel"].sharding.device_set)))
 (p1, l1, n1), (p4, l4, n4) = results

@@ -2,8 +2,8 @@
 
     python -m effgrot_jax.benchmark --encoder taef2 --refs 16,32,64 --queries 1,30 [--json]
 
-Per (refs, queries): after warm-up, the median over `--repeats` calls of one jitted call that encodes
-the query images and predicts their rotations (input validation included), divided by the number of
+Per (refs, queries): after warm-up, the median over `--repeats` calls of ``Predictor.predict`` (one
+jitted call that encodes the query images and predicts their rotations, input validation included), divided by the number of
 queries (the minimum is reported too). The encoder alone is timed the same way. Memory is the process RSS high-water mark
 (`resource.getrusage`), so it is the peak *so far* and only grows from row to row. Weights: real
 ones where found locally (never downloaded here), else random; latency does not depend on them.
@@ -22,8 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effgrot_jax import encoders, model, rotations
-from effgrot_jax.validation import check_images
+from effgrot_jax import encoders, model, predictor, rotations
 
 CROP = 64
 
@@ -73,10 +72,7 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
     variables = model.init_variables(net, key_model, latent_shape)
     rng = np.random.default_rng(0)
 
-    @jax.jit
-    def image_to_rotation(encoder_params, variables, references, images):
-        return model.predict(net, variables, references, encoder.apply(encoder_params, images))
-
+    bundle = predictor.Predictor(net, variables, encoder, CROP)
     encode_ms = {}
     for num_queries in queries:
         images = jnp.asarray(rng.random((num_queries, CROP, CROP, 3), np.float32))
@@ -84,11 +80,10 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
     for num_refs in refs:
         ref_images = rng.random((num_refs, CROP, CROP, 3), np.float32)
         ref_rotations = rotations.random_rotations(jax.random.fold_in(key_rot, num_refs), (num_refs,))
-        references = jax.block_until_ready(
-            model.onboard(net, variables, encoders.encode(encoder, ref_images), ref_rotations))
+        onboarded = jax.block_until_ready(bundle.onboard(ref_images, ref_rotations))
         for num_queries in queries:
             images = rng.random((num_queries, CROP, CROP, 3), np.float32)
-            call = lambda: image_to_rotation(encoder.params, variables, references, check_images(images))
+            call = lambda: bundle.predict(onboarded, images)  # noqa: B023 - timed before the next iteration
             total_ms, best_ms = _timings_ms(call, repeats, warmup)
             yield {
                 "encoder": encoder_name, "weights": weights_kind, "refs": num_refs, "queries": num_queries,

@@ -6,7 +6,7 @@
 2. Loads the trained model: ``--checkpoint``, else the one shipped in
    ``effgrot_jax/pretrained/cpu/``; with neither, renders a small training set and trains a
    small model (``demo_train_config``) for ``--train-steps`` steps (a few minutes on a CPU).
-3. Evaluates (``effgrot_jax.evaluate``: FPS references, the other views are queries), prints the
+3. Evaluates (``effgrot_jax.protocol``: FPS references, the other views are queries), prints the
    accuracy table with the oracle and the latent nearest neighbour beside the model, and writes
    ``OUT/results.json`` and ``OUT/viewing_sphere.png`` (references, ground truth and predictions
    of the first object).
@@ -25,7 +25,9 @@ from pathlib import Path
 import ml_collections
 import numpy as np
 
-from effgrot_jax import evaluate, viz
+from effgrot_jax import datasets, encoders, predictor, protocol, train, viz
+from effgrot_jax.configs import tiny
+from effgrot_jax.validation import parse_counts
 
 PRETRAINED = Path(__file__).parent / "pretrained" / "cpu"
 DEMO_SEED = 20260611  # test objects: geometry follows the seed, so these differ from any seed-0 training set
@@ -34,8 +36,6 @@ TRAIN_SEED = 0
 
 def demo_train_config(data_path, steps: int) -> ml_collections.ConfigDict:
     """The fallback when no model is shipped: the tiny config, widened a little, on TAEF2 latents."""
-    from effgrot_jax.configs import tiny
-
     config = tiny.get_config()
     config.model.update(embed_dim=128, depth=4, num_heads=4, mlp_ratio=2.0)
     config.train.update(num_steps=steps, batch_objects=8, num_queries=16, num_refs=(8, 16, 32))
@@ -71,8 +71,6 @@ def find_checkpoint(explicit: str | None) -> Path | None:
 
 def train_fallback(out: Path, steps: int) -> Path:
     """Renders a training set and trains the demo config in ``out/run``; returns the workdir."""
-    from effgrot_jax import encoders, train
-
     config = demo_train_config(out / "train_renders", steps)
     encoders.resolve_weights(config.encoder.name)  # fail before rendering and training, not after
     render(out / "train_renders", num_objects=64, views=48, size=32, seed=TRAIN_SEED, split="train")
@@ -94,30 +92,27 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from effgrot_jax import checkpoint
-
-    refs_list = evaluate.parse_refs(args.refs)
+    refs_list = parse_counts(args.refs, "--refs")
     if args.views <= max(refs_list):
         raise ValueError(f"`--views` ({args.views}) must exceed the largest reference count ({max(refs_list)})")
     if args.objects < 1:
         raise ValueError(f"`--objects` must be >= 1, got {args.objects}")
     out = Path(args.out)
     found = find_checkpoint(args.checkpoint) or train_fallback(out, args.train_steps)
-    trained = checkpoint.load_trained(found)
-    encoder = evaluate.encoder_for(trained)
-    size = evaluate.crop_size_of(trained)
+    trained = predictor.load(found)
+    size = trained.crop_size
     test_dir = render(out / f"test_renders_{size}px_{args.views}v", args.objects, args.views, size, DEMO_SEED, "test")
-    objects = evaluate.load_eval_objects("renders", str(test_dir), "test", size)
-    print(f"model: {found} (step {trained.step}, encoder {encoder.name}); {len(objects)} unseen objects",
+    objects = datasets.load("renders", test_dir, split="test", crop_size=size)
+    print(f"model: {found} (step {trained.step}, encoder {trained.encoder_name}); {len(objects)} unseen objects",
           file=sys.stderr)
     results = {"checkpoint": str(found), "data": str(test_dir), "format": "renders", "split": "test",
-               **evaluate.evaluate_objects(trained, encoder, objects, refs_list, progress=True)}
+               **protocol.evaluate_objects(trained, objects, refs_list, progress=True)}
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    print(evaluate.format_table(results))
+    print(protocol.format_table(results))
 
     k = refs_list[len(refs_list) // 2]
-    shown = evaluate.object_predictions(trained, encoder, objects[0], k)
-    errors = np.asarray(evaluate.angular_errors_deg(shown["model"], shown["query_rotations"]))
+    shown = protocol.object_predictions(trained, objects[0], k)
+    errors = np.asarray(protocol.angular_errors_deg(shown["model"], shown["query_rotations"]))
     figure = viz.plot_viewing_sphere(
         shown["ref_rotations"], shown["query_rotations"], shown["model"], out / "viewing_sphere.png",
         title=f"{objects[0].name}: {k} references, model Acc@15 {100 * np.mean(errors < 15):.0f}%",
@@ -127,11 +122,9 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def main(argv=None) -> dict:
-    from effgrot_jax.encoders import WeightsNotFoundError
-
     try:
         return run(parse_args(argv))
-    except (ValueError, WeightsNotFoundError) as error:
+    except (ValueError, encoders.WeightsNotFoundError) as error:
         sys.exit(f"error: {error}")
 
 

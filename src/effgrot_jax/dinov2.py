@@ -14,6 +14,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from effgrot_jax.state_dicts import load_state_dict
+
 UNUSED_PREFIXES = ("patch_embed.", "cls_token", "pos_embed", "mask_token", "register_tokens")
 
 # (checkpoint name inside blocks.N, our name inside blocks_N, flax leaf, is a torch Linear weight)
@@ -40,13 +42,7 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"load_dinov2: checkpoint `path` {str(path)!r} is not a file")
-    if path.suffix == ".safetensors":
-        from safetensors.numpy import load_file
-
-        return load_file(str(path))
-    from effgrot_jax.encoders.torch_pickle import load_torch_state_dict
-
-    return load_torch_state_dict(path)
+    return load_state_dict(path)
 
 
 def load_dinov2(path, variables: dict, *, truncate: bool = False) -> dict:

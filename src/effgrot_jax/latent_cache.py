@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import zlib
 from pathlib import Path
@@ -22,13 +21,12 @@ from typing import Callable, NamedTuple, Sequence
 
 import cv2
 import dataclasses
-import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from effgrot_jax import augment
+from effgrot_jax import augment, encoders
 from effgrot_jax import backgrounds as bg
+from effgrot_jax.files import write_atomic
 
 CACHE_FORMAT_VERSION = 1
 _BACKGROUND_SEED = 20260101  # fixed, so a cache does not depend on the training seed
@@ -123,30 +121,8 @@ def prepare_views(images: np.ndarray, masks: np.ndarray | None, crop_size: int, 
     return composites.astype(np.float32) / 255.0
 
 
-def make_batched_encode(encoder, batch_size: int) -> Callable[[np.ndarray], np.ndarray]:
-    """Encodes float images (N, c, c, 3) in chunks of min(N, batch_size), the last one padded, so the
-    encoder compiles once for equal-sized objects."""
-    apply = jax.jit(encoder.apply)
-
-    def encode(images: np.ndarray) -> np.ndarray:
-        out, size = [], min(batch_size, len(images))
-        for start in range(0, len(images), size):
-            chunk = images[start:start + size]
-            padded = np.concatenate([chunk, np.zeros((size - len(chunk),) + chunk.shape[1:], chunk.dtype)])
-            out.append(np.asarray(apply(encoder.params, jnp.asarray(padded)))[: len(chunk)])
-        return np.concatenate(out)
-
-    return encode
-
-
 def _source_digest(data_path: Path, name: str) -> str:
     return hashlib.sha1((data_path / "objects" / name / "cameras.npz").read_bytes()).hexdigest()
-
-
-def _write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 def _savez(path: Path, arrays: dict) -> None:
@@ -178,7 +154,7 @@ def _check_or_write_info(directory: Path, info: dict) -> None:
             raise ValueError(f"latent cache {directory} was made with other settings: {stored} != {info}; delete it")
         return
     directory.mkdir(parents=True, exist_ok=True)
-    _write_atomic(info_file, lambda p: p.write_text(json.dumps(info, indent=1)))
+    write_atomic(info_file, lambda p: p.write_text(json.dumps(info, indent=1)))
 
 
 def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, backgrounds: str = "none",
@@ -203,7 +179,7 @@ def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, 
     if not todo:
         return directory
     source = background_source(backgrounds, mix)
-    encode = make_batched_encode(encoder, batch_size)
+    encode = encoders.make_batched_encode(encoder, batch_size)
     for name in tqdm(todo, desc=f"encoding views ({encoder.name})", unit="object", disable=not progress):
         views = dataset.load(name)
         rng = np.random.default_rng([_BACKGROUND_SEED, zlib.crc32(name.encode())])
@@ -212,7 +188,7 @@ def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, 
         latents = latents.reshape(images.shape[:2] + latents.shape[1:]).astype(np.float16)
         arrays = dict(latents=latents, rotations=np.asarray(views.rotations, np.float32),
                       source_digest=np.asarray(digests[name]))
-        _write_atomic(directory / f"{name}.npz", lambda p: _savez(p, arrays))
+        write_atomic(directory / f"{name}.npz", lambda p: _savez(p, arrays))
     return directory
 
 

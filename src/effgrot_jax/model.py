@@ -250,11 +250,20 @@ def _is_concrete(*xs) -> bool:
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
 
 
+def latent_channels(variables: dict) -> int:
+    """C of the latents (h, w, C) these variables were built for."""
+    return int(variables["latent_stats"]["mean"].shape[0])
+
+
+def latent_features(variables: dict) -> int:
+    """h * w * C of the latents these variables were built for (the input width of ``latent_proj``)."""
+    return int(variables["params"]["latent_proj"]["kernel"].shape[0])
+
+
 def _check_latents(variables: dict, latents, name: str) -> None:
     """Concrete inputs only: rank, finiteness, and the (h, w, C) the net was built for."""
     latents = validation.check_latents(latents, name)
-    channels = variables["latent_stats"]["mean"].shape[0]
-    in_features = variables["params"]["latent_proj"]["kernel"].shape[0]
+    channels, in_features = latent_channels(variables), latent_features(variables)
     if latents.shape[-1] != channels or math.prod(latents.shape[1:]) != in_features:
         raise ValueError(
             f"`{name}` has latent shape {latents.shape[1:]}, but the net was built for {channels} channels "

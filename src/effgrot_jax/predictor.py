@@ -1,60 +1,121 @@
-"""Images and rotations in, rotations out: a trained Eff-GRot net bundled with its encoder.
+"""The trained-model bundle: a net, its variables, its encoder and crop size; images and rotations
+in, rotations out. Every caller (evaluation, training validation, demo, experiments, benchmark,
+CLIs) goes through it.
 
-    predictor = Predictor(net, variables, encoder, crop_size=64)
-    predictor.onboard(ref_images, ref_rotations)     # (K, H, W, 3) uint8 or float in [0, 1], (K, 3, 3)
-    R = predictor.predict(query_images)              # (Q, 3, 3) numpy
-    predictor.save(dir); predictor = Predictor.load(dir, encoder)
+    predictor = load(path)                              # shipped folder, training workdir or checkpoint folder
+    latents = predictor.encode(images)                  # (N, H, W, 3) uint8 or float in [0, 1] -> (N, h, w, C)
+    obj = predictor.onboard(ref_images, ref_rotations)  # (K, H, W, 3), (K, 3, 3) -> Onboarded
+    R = predictor.predict(obj, query_images)            # (Q, 3, 3) numpy
+    R, attention = predictor.predict(obj, query_images, return_attention=True)   # attention (Q, K)
+    predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
+    predictor.latent_shape, predictor.embed_dim, predictor.crop_size, predictor.encoder_fingerprint
 
 Images are object-centred crops of any size; they are resized to ``crop_size`` x ``crop_size``
-with ``cv2.INTER_AREA``. Saved folders hold ``variables.safetensors``, ``references.safetensors``
-(once onboarded) and ``predictor.json`` (net fields, crop size, encoder fingerprint), each written
-atomically; ``predictor.json`` is written last.
+with ``cv2.INTER_AREA``. Onboarding and prediction from latents (``onboard_latents``,
+``predict_latents``) skip the encoder.
+
+On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped model and for an
+onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
+``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values and
+reference rotations) and ``predictor.json`` (format, version, net fields, crop size, encoder name,
+fingerprint and ``random_init``, training config and step when known, number of references),
+each written atomically, ``predictor.json`` last.
+
+    python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
 """
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
-import os
-import tempfile
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 from flax import traverse_util
 from safetensors.numpy import load_file, save
 
-from effgrot_jax import model, rotations, validation
+from effgrot_jax import checkpoint, encoders, model, rotations, validation
+from effgrot_jax.batching import map_in_chunks
+from effgrot_jax.files import write_bytes_atomic
 
 FORMAT = "effgrot-predictor"
-FORMAT_VERSION = 1
-BATCH_SIZE = 64  # images encoded per call: bounds the encoder's activation memory
+FORMAT_VERSION = 2
+METADATA, VARIABLES, REFERENCES = "predictor.json", "variables.safetensors", "references.safetensors"
+BATCH_SIZE = 64  # images encoded (and queries predicted) per call: bounds activation memory
+
+
+class Onboarded(NamedTuple):
+    """One object's onboarded references: ``references`` the net's cached pytree, ``rotations`` (K, 3, 3)."""
+
+    references: model.References
+    rotations: np.ndarray
+
+    @property
+    def num_references(self) -> int:
+        return int(self.rotations.shape[0])
+
+
+_onboard = jax.jit(model.onboard, static_argnums=0)
+_predict_latents = jax.jit(model.predict, static_argnums=(0, 4))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 6))
+def _predict_images(net, encoder_apply, encoder_params, variables, references, images, return_attention):
+    latents = encoder_apply(encoder_params, images)
+    return model.predict(net, variables, references, latents, return_attention=return_attention)
 
 
 class Predictor:
+    """A trained net with its encoder. ``config`` and ``step``: the training run's, when known."""
+
     def __init__(self, net: model.EffGRot, variables: dict, encoder, crop_size: int = 64,
-                 references: model.References | None = None):
-        if crop_size <= 0 or crop_size % 8:
-            raise ValueError(f"`crop_size` must be a positive multiple of 8, got {crop_size}")
-        channels = variables["latent_stats"]["mean"].shape[0]
-        in_features = variables["params"]["latent_proj"]["kernel"].shape[0]
-        if encoder.latent_channels != channels or (crop_size // 8) ** 2 * channels != in_features:
+                 config: ml_collections.ConfigDict | None = None, step: int | None = None):
+        if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
+            raise ValueError(f"`crop_size` must be a positive multiple of {encoders.DOWNSAMPLING}, got {crop_size}")
+        channels, in_features = model.latent_channels(variables), model.latent_features(variables)
+        side = crop_size // encoders.DOWNSAMPLING
+        if encoder.latent_channels != channels or side * side * channels != in_features:
             raise ValueError(
                 f"`encoder` {encoder.name!r} gives {encoder.latent_channels}-channel latents of "
-                f"{crop_size // 8}x{crop_size // 8} at crop_size {crop_size}, but the net was built for "
-                f"{channels} channels and h*w*C = {in_features}"
+                f"{side}x{side} at crop_size {crop_size}, but the net was built for "
+                f"{channels} channels and h*w*C = {in_features}: use the encoder and crop size it was trained with"
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
-        self.references = references
-        self._encode = jax.jit(encoder.apply)
-        self._onboard = jax.jit(functools.partial(model.onboard, net))
-        self._predict = jax.jit(self._predict_from_images, static_argnames="return_attention")
+        self.config, self.step = config, step
+        self._encode = encoders.make_batched_encode(encoder, BATCH_SIZE)
 
-    def _predict_from_images(self, encoder_params, variables, references, images, return_attention):
-        latents = self.encoder.apply(encoder_params, images)
-        return model.predict(self.net, variables, references, latents, return_attention=return_attention)
+    # ------------------------------------------------------------------ what the model expects
+
+    @property
+    def latent_shape(self) -> tuple[int, int, int]:
+        """(h, w, C) of the latents the net takes."""
+        side = self.crop_size // encoders.DOWNSAMPLING
+        return side, side, self.encoder.latent_channels
+
+    @property
+    def embed_dim(self) -> int:
+        return self.net.embed_dim
+
+    @property
+    def latent_stats(self) -> dict:
+        """Per-channel ``{'mean', 'std'}`` (C,) the net standardises latents with."""
+        return self.variables["latent_stats"]
+
+    @property
+    def encoder_name(self) -> str:
+        return self.encoder.name
+
+    @property
+    def encoder_fingerprint(self) -> str:
+        return self.encoder.fingerprint
+
+    # ------------------------------------------------------------------ images -> latents -> rotations
 
     def _prepare(self, images, name: str) -> np.ndarray:
         """Validated float32 (B, crop, crop, 3) in [0, 1]."""
@@ -64,84 +125,154 @@ class Predictor:
             return images
         return np.stack([cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in images])
 
-    def onboard(self, images, ref_rotations) -> "Predictor":
-        """Encodes and stores the references: images (K, H, W, 3), rotations (K, 3, 3). Returns self."""
-        images = self._prepare(images, "images")
+    def encode(self, images) -> np.ndarray:
+        """Latents (N, h, w, C) float32 of images (N, H, W, 3), uint8 or float in [0, 1]."""
+        return self._encode(self._prepare(images, "images"))
+
+    def onboard_latents(self, latents, ref_rotations) -> Onboarded:
+        """References from latents (K, h, w, C) and rotations (K, 3, 3)."""
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
-        validation.check_same_count(images, ref_rotations, "images", "rotations")
-        latents = jnp.concatenate(
-            [self._encode(self.encoder.params, images[i:i + BATCH_SIZE]) for i in range(0, len(images), BATCH_SIZE)]
-        )
-        self.references = self._onboard(self.variables, latents, ref_rotations)
-        return self
+        validation.check_same_count(latents, ref_rotations, "images", "rotations")
+        return Onboarded(_onboard(self.net, self.variables, latents, ref_rotations), ref_rotations)
 
-    def predict(self, images, return_attention: bool = False):
-        """Rotations (Q, 3, 3) float32 numpy of query images (Q, H, W, 3); with ``return_attention``
-        also the last layer's attention over the references (Q, K), rows summing to 1."""
-        if self.references is None:
-            raise ValueError("Predictor.predict: no references; call `onboard(images, rotations)` first")
+    def onboard(self, images, ref_rotations) -> Onboarded:
+        """References from images (K, H, W, 3) and their rotations (K, 3, 3)."""
         images = self._prepare(images, "images")
-        outputs = [
-            self._predict(self.encoder.params, self.variables, self.references, images[i:i + BATCH_SIZE],
-                          return_attention=return_attention)
-            for i in range(0, len(images), BATCH_SIZE)
-        ]
-        if not return_attention:
-            return np.concatenate([np.asarray(R) for R in outputs])
-        return tuple(np.concatenate([np.asarray(o[j]) for o in outputs]) for j in range(2))
+        validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
+        rotations.check_rotations(ref_rotations, "rotations")
+        return self.onboard_latents(self._encode(images), ref_rotations)
 
-    def save(self, directory) -> Path:
-        """Writes the predictor (and its references, once onboarded) to ``directory``."""
+    def _check_onboarded(self, onboarded) -> None:
+        if not isinstance(onboarded, Onboarded):
+            raise ValueError("Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
+                             f"its result, got {type(onboarded).__name__}")
+
+    def _pads_queries(self) -> bool:
+        # Under query isolation a query ignores the others, so padding a chunk changes nothing.
+        return self.net.attention == "query_isolation"
+
+    def predict_latents(self, onboarded: Onboarded, latents, return_attention: bool = False):
+        """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)]."""
+        self._check_onboarded(onboarded)
+        predict = functools.partial(_predict_latents, self.net, self.variables, onboarded.references)
+        return map_in_chunks(lambda chunk: predict(chunk, return_attention), latents, BATCH_SIZE,
+                             pad=self._pads_queries())
+
+    def predict(self, onboarded: Onboarded, images, return_attention: bool = False):
+        """Rotations (Q, 3, 3) float32 numpy of query images (Q, H, W, 3); with ``return_attention``
+        also the last layer's attention over the references (Q, K), rows summing to 1. Encoding and
+        prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
+        self._check_onboarded(onboarded)
+        images = self._prepare(images, "images")
+        predict = functools.partial(_predict_images, self.net, self.encoder.apply, self.encoder.params,
+                                    self.variables, onboarded.references)
+        return map_in_chunks(lambda chunk: predict(chunk, return_attention), images, BATCH_SIZE,
+                             pad=self._pads_queries())
+
+    # ------------------------------------------------------------------ on disk
+
+    def save(self, directory, onboarded: Onboarded | None = None) -> Path:
+        """Writes the predictor (and ``onboarded``'s references) to ``directory``; see the module docstring."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        _atomic_safetensors(directory / "variables.safetensors", traverse_util.flatten_dict(self.variables, sep="/"))
-        if self.references is not None:
-            arrays = {"tokens": self.references.tokens, "keys": self.references.keys, "values": self.references.values}
-            _atomic_safetensors(directory / "references.safetensors", {k: v for k, v in arrays.items() if v is not None})
+        _write_safetensors(directory / VARIABLES, traverse_util.flatten_dict(self.variables, sep="/"))
+        if onboarded is not None:
+            refs = onboarded.references
+            arrays = {"tokens": refs.tokens, "keys": refs.keys, "values": refs.values, "rotations": onboarded.rotations}
+            _write_safetensors(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
             "format": FORMAT, "format_version": FORMAT_VERSION, "net": model.net_fields(self.net),
-            "crop_size": self.crop_size, "encoder": {"name": self.encoder.name, "fingerprint": self.encoder.fingerprint},
-            "num_references": None if self.references is None else int(self.references.tokens.shape[0]),
+            "crop_size": self.crop_size,
+            "encoder": {"name": self.encoder.name, "fingerprint": self.encoder.fingerprint,
+                        "random_init": self.encoder.fingerprint.startswith(f"{self.encoder.name}-random-")},
+            "config": None if self.config is None else json.loads(self.config.to_json()),
+            "step": self.step,
+            "num_references": None if onboarded is None else onboarded.num_references,
         }
-        _atomic_write(directory / "predictor.json", json.dumps(meta, indent=2).encode())
+        write_bytes_atomic(directory / METADATA, json.dumps(meta, indent=2).encode())
         return directory
 
     @classmethod
-    def load(cls, directory, encoder) -> "Predictor":
-        """Reads a folder written by :meth:`save`; ``encoder`` must have the saved fingerprint."""
-        directory = Path(directory)
-        meta_path = directory / "predictor.json"
-        if not meta_path.is_file():
-            raise ValueError(f"Predictor.load: `directory` {str(directory)!r} has no predictor.json")
-        meta = json.loads(meta_path.read_text())
-        if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"Predictor.load: {meta_path} is not {FORMAT} version {FORMAT_VERSION}")
-        if encoder.fingerprint != meta["encoder"]["fingerprint"]:
-            raise ValueError(
-                f"Predictor.load: `encoder` has fingerprint {encoder.fingerprint!r}, but the net was trained "
-                f"and the references encoded with {meta['encoder']['fingerprint']!r}"
-            )
-        as_jax = lambda arrays: {k: jnp.asarray(v) for k, v in arrays.items()}  # noqa: E731
-        variables = traverse_util.unflatten_dict(as_jax(load_file(str(directory / "variables.safetensors"))), sep="/")
-        references = None
-        if meta["num_references"] is not None:
-            arrays = as_jax(load_file(str(directory / "references.safetensors")))
-            references = model.References(tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"))
-        return cls(model.EffGRot(**meta["net"]), variables, encoder, meta["crop_size"], references)
+    def load(cls, path, encoder=None) -> "Predictor":
+        """Same as the module's :func:`load`."""
+        return load(path, encoder)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+def _write_safetensors(path: Path, arrays: dict) -> None:
+    write_bytes_atomic(path, save({k: np.ascontiguousarray(np.asarray(v)) for k, v in arrays.items()}))
 
 
-def _atomic_safetensors(path: Path, arrays: dict) -> None:
-    _atomic_write(path, save({k: np.ascontiguousarray(np.asarray(v)) for k, v in arrays.items()}))
+def _read_metadata(directory: Path) -> dict:
+    meta_path = directory / METADATA
+    if not meta_path.is_file():
+        raise ValueError(f"Predictor.load: `directory` {str(directory)!r} has no {METADATA}")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"Predictor.load: {meta_path} is not {FORMAT} version {FORMAT_VERSION}")
+    return meta
+
+
+def _encoder_for(config, name: str, random_init: bool):
+    """The encoder a model was trained with: the config's (its path where it still exists, else found as
+    ``encoders.resolve_weights`` does), or by name."""
+    if config is not None:
+        return encoders.from_config(config.encoder, stale_path_ok=True)
+    return encoders.random_encoder(name, 0) if random_init else encoders.load_encoder(name)
+
+
+def _check_fingerprint(encoder, expected: str, source) -> None:
+    if encoder.fingerprint != expected:
+        raise ValueError(
+            f"Predictor.load: encoder mismatch: `encoder` has fingerprint {encoder.fingerprint!r}, but {source} was trained "
+            f"(and its references encoded) with {expected!r}"
+        )
+
+
+def load(path, encoder=None) -> Predictor:
+    """The predictor of a folder written by :meth:`Predictor.save` (a shipped model), a training
+    workdir (its latest checkpoint) or a checkpoint folder. ``encoder``: the encoder to use (it must
+    have the trained fingerprint); default: the one the model was trained with."""
+    return load_onboarded(path, encoder)[0]
+
+
+def load_onboarded(path, encoder=None) -> tuple[Predictor, Onboarded | None]:
+    """:func:`load`, and the onboarded object saved with it (None if the folder holds none)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"Predictor.load: `path` {str(path)!r} does not exist (no {METADATA}, no checkpoints)")
+    if not (path / METADATA).is_file():
+        meta, variables = checkpoint.read(path)
+        config = meta["config"]
+        encoder = encoder or _encoder_for(config, meta["encoder_name"], bool(config.encoder.random_init))
+        _check_fingerprint(encoder, meta["encoder_fingerprint"], path)
+        return Predictor(model.net_from_config(config.model), variables, encoder, int(config.data.crop_size),
+                         config, meta["step"]), None
+    meta = _read_metadata(path)
+    config = None if meta["config"] is None else checkpoint.config_from_json(meta["config"])
+    encoder = encoder or _encoder_for(config, meta["encoder"]["name"], meta["encoder"]["random_init"])
+    _check_fingerprint(encoder, meta["encoder"]["fingerprint"], path)
+    as_jax = lambda arrays: {k: jnp.asarray(v) for k, v in arrays.items()}  # noqa: E731
+    variables = traverse_util.unflatten_dict(as_jax(load_file(str(path / VARIABLES))), sep="/")
+    predictor = Predictor(model.EffGRot(**meta["net"]), variables, encoder, meta["crop_size"], config, meta["step"])
+    if meta["num_references"] is None:
+        return predictor, None
+    arrays = as_jax(load_file(str(path / REFERENCES)))
+    references = model.References(tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"))
+    return predictor, Onboarded(references, np.asarray(arrays["rotations"]))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m effgrot_jax.predictor", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    export = sub.add_parser("export", help="write a training run's latest checkpoint as a shippable predictor folder")
+    export.add_argument("run", help="training workdir or checkpoint folder")
+    export.add_argument("out", help="output folder")
+    args = parser.parse_args(argv)
+    predictor = load(args.run)
+    print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
+
+
+if __name__ == "__main__":
+    main()

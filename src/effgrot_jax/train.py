@@ -25,7 +25,9 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from effgrot_jax import augment, checkpoint, encoders, input_pipeline, latent_cache, model, rotations
+from effgrot_jax import augment, checkpoint, encoders, input_pipeline, latent_cache, model, predictor, protocol, rotations
+from effgrot_jax.datasets import renders
+from effgrot_jax.datasets.types import ObjectViews
 
 AXIS = "batch"
 
@@ -35,7 +37,7 @@ class TrainState(NamedTuple):
     params: dict
     opt_state: optax.OptState
     latent_stats: dict  # {'mean': (C,), 'std': (C,)}, fixed
-    rng: jax.Array  # (2,) uint32 raw key; step i uses fold_in(rng, i)
+    rng: jax.Array  # (2,) uint32 key data (checkpoint-friendly); step i uses fold_in(wrap_key_data(rng), i)
 
 
 # ----------------------------------------------------------------------------- the step
@@ -53,11 +55,11 @@ def make_optimizer(opt_config, num_steps: int) -> tuple[optax.GradientTransforma
 
 
 def init_state(net, optimizer, key: jax.Array, latent_shape, latent_stats) -> TrainState:
-    """Fresh state for latents of shape (h, w, C); ``key`` a raw (2,) uint32 PRNG key."""
+    """Fresh state for latents of shape (h, w, C); ``key`` a typed PRNG key (``jax.random.key``)."""
     init_key, step_key = jax.random.split(key)
     params = model.init_variables(net, init_key, latent_shape)["params"]
     stats = {k: jnp.asarray(v, jnp.float32) for k, v in latent_stats.items()}
-    return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), stats, step_key)
+    return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), stats, jax.random.key_data(step_key))
 
 
 def augment_rotations(key: jax.Array, ref_rotations: jax.Array, query_rotations: jax.Array):
@@ -145,28 +147,19 @@ def local_copy(tree):
 # ----------------------------------------------------------------------------- validation
 
 
-_forward_6d = jax.jit(model.forward_6d, static_argnums=0)
+def validate(bundle: predictor.Predictor, data: latent_cache.CachedLatents, refs, max_objects: int) -> dict[str, float]:
+    """Acc@15 of the model and of the nearest-reference oracle on held-out objects, by ``protocol``
+    (the evaluation CLI's protocol and metrics) on each view's first background variant.
 
-
-def evaluate(net, variables, data: latent_cache.CachedLatents, refs, max_objects: int) -> dict[str, float]:
-    """Acc@15 on held-out objects: FPS references over each object's rotations, every other view a query.
-
-    Uses each view's first background variant. Also the nearest-reference oracle (the query gets the
-    rotation of its geodesically nearest reference). Keys ``val/acc15@K``, ``val/oracle_acc15@K``.
+    Keys ``val/acc15@K``, ``val/oracle_acc15@K`` (averages over objects).
     """
-    results = {}
-    for k in refs:
-        errors, oracle = [], []
-        for latents, rots in list(zip(data.latents, data.rotations))[:max_objects]:
-            ref_idx = rotations.farthest_point_sampling(rots, k)
-            query_idx = np.setdiff1d(np.arange(len(rots)), ref_idx)
-            pred6d = _forward_6d(net, variables, latents[ref_idx, 0], rots[ref_idx], latents[query_idx, 0])
-            pred = rotations.rot6d_to_matrix(pred6d)
-            errors.append(np.asarray(rotations.geodesic_angle_deg(pred, rots[query_idx])))
-            oracle.append(np.rad2deg(rotations.pairwise_angles_np(rots[query_idx], rots[ref_idx]).min(axis=1)))
-        results[f"val/acc15@{k}"] = rotations.accuracy_at(np.concatenate(errors), 15.0)
-        results[f"val/oracle_acc15@{k}"] = rotations.accuracy_at(np.concatenate(oracle), 15.0)
-    return results
+    # Numbered names: objects of several datasets may share a name.
+    objects = [ObjectViews(f"{i}/{name}", None, rots, None) for i, (name, rots) in enumerate(zip(data.names, data.rotations))]
+    objects = objects[:max_objects]
+    latents = [(x[:, 0], None) for x in data.latents[:max_objects]]
+    results = protocol.evaluate_objects(bundle, objects, refs, latents=latents)["refs"]
+    return {f"val/{prefix}acc15@{k}": entry[method]["acc15"] for k, entry in results.items()
+            for prefix, method in (("", "model"), ("oracle_", "oracle"))}
 
 
 # ----------------------------------------------------------------------------- the run
@@ -210,8 +203,6 @@ def _concat(parts: list[latent_cache.CachedLatents]) -> latent_cache.CachedLaten
 
 def _open_data(config, encoder, progress: bool):
     """Validates the datasets; returns (training batches, validation latents or None, latent stats, (h, w, C))."""
-    from effgrot_jax.datasets import renders
-
     d, t = config.data, config.train
     datasets = []  # (path, dataset, train names, val names)
     for data_path in data_paths(config):
@@ -244,7 +235,7 @@ def _open_data(config, encoder, progress: bool):
     train_data, val_data = _concat(train_parts), (_concat(val_parts) if val_parts else None)
     if d.on_the_fly_encoding:
         objects = [dataset.load(n) for _, dataset, train_names, _ in datasets for n in train_names]
-        encode = latent_cache.make_batched_encode(encoder, d.encode_batch_size)
+        encode = encoders.make_batched_encode(encoder, d.encode_batch_size)
         batches = input_pipeline.OnTheFlyBatches(objects, encode, config.seed, t.batch_objects, t.num_refs,
                                                  t.num_queries, d.crop_size, d.backgrounds)
     else:
@@ -252,16 +243,26 @@ def _open_data(config, encoder, progress: bool):
     return batches, val_data, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
 
 
-def _load_init_checkpoint(config, encoder) -> checkpoint.Trained:
+def _load_init_checkpoint(config, encoder) -> predictor.Predictor:
     """The trained model ``config.init.checkpoint`` names, checked against this run's encoder and network."""
-    trained = checkpoint.load_trained(config.init.checkpoint)
-    if trained.encoder_fingerprint != encoder.fingerprint:
-        raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint} was trained with encoder "
-                         f"{trained.encoder_fingerprint!r}, this run uses {encoder.fingerprint!r}")
+    try:
+        trained = predictor.load(config.init.checkpoint, encoder)
+    except ValueError as error:
+        raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint}: {error}") from None
     if trained.net != model.net_from_config(config.model):
         raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, "
                          f"but `config.model` gives {model.net_from_config(config.model)}")
     return trained
+
+
+def check_finite(metrics_by_step: list[dict], first_step: int) -> None:
+    """Raises FloatingPointError naming the first step (``first_step`` is the first entry's) and
+    metric that is NaN or infinite."""
+    for offset, metrics in enumerate(metrics_by_step):
+        for name, value in metrics.items():
+            if not np.isfinite(float(value)):
+                raise FloatingPointError(f"training diverged: `{name}` is {float(value)} at step {first_step + offset}; "
+                                         "the last checkpoint before it is kept")
 
 
 class MetricsLog:
@@ -313,7 +314,7 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     optimizer, schedule = make_optimizer(config.optimizer, config.train.num_steps)
     mesh = make_mesh()
     init = jax.jit(init_state, static_argnums=(0, 1, 3))
-    state = replicate(init(net, optimizer, jax.random.PRNGKey(config.seed), tuple(latent_shape), stats), mesh)
+    state = replicate(init(net, optimizer, jax.random.key(config.seed), tuple(latent_shape), stats), mesh)
     if config.init.dinov2_path:
         from effgrot_jax import dinov2
 
@@ -328,13 +329,14 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     metadata = {"config": json.loads(config.to_json()), "encoder_name": encoder.name,
                 "encoder_fingerprint": encoder.fingerprint, "latent_shape": list(latent_shape)}
     step_fn = make_train_step(net, optimizer, schedule, mesh, config.train.rotation_augmentation)
-    state = train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metadata, workdir,
+    state = train_loop(config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir,
                        progress and is_main)
     mgr.wait_until_finished()
     return state
 
 
-def train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metadata, workdir, progress) -> TrainState:
+def train_loop(config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir,
+               progress) -> TrainState:
     """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
     from tqdm import tqdm
 
@@ -343,11 +345,14 @@ def train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metada
     pending, last_time, last_step = [], time.perf_counter(), start
     bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
     for step in range(start, num_steps):
-        rng = jax.random.fold_in(state.rng, step)
+        rng = jax.random.fold_in(jax.random.wrap_key_data(state.rng), step)
         state, metrics = step_fn(state, shard_batch(batches(step), mesh), rng)
         pending.append(local_copy(metrics))
         done = step + 1
         bar.update(1)
+        flush_every = (config.log.every_steps, config.eval.every_steps, config.checkpoint.every_steps)
+        if done == num_steps or any(done % every == 0 for every in flush_every):
+            check_finite(pending, last_step + 1)  # before anything is logged, validated or checkpointed
         if done % config.log.every_steps == 0 or done == num_steps:
             averaged = {k: float(np.mean([float(m[k]) for m in pending])) for k in pending[0]}
             now = time.perf_counter()
@@ -357,7 +362,8 @@ def train_loop(config, state, step_fn, batches, val_data, net, mesh, mgr, metada
             log.write(done, averaged)
         if val_data is not None and (done % config.eval.every_steps == 0 or done == num_steps):
             variables = local_copy({"params": state.params, "latent_stats": state.latent_stats})
-            results = evaluate(net, variables, val_data, config.eval.refs, config.eval.max_objects)
+            bundle = predictor.Predictor(net, variables, encoder, config.data.crop_size)
+            results = validate(bundle, val_data, config.eval.refs, config.eval.max_objects)
             log.write(done, results)
             bar.write(f"step {done}: " + ", ".join(f"{k} {v:.1f}" for k, v in results.items()))
         if done % config.checkpoint.every_steps == 0 or done == num_steps:
@@ -394,7 +400,7 @@ def main(argv=None) -> None:
         maybe_initialize_distributed()
         try:
             train_and_evaluate(config_flag.value, workdir_flag.value)
-        except ValueError as error:
+        except (ValueError, FloatingPointError) as error:
             sys.exit(f"error: {error}")
 
     app.run(run, argv=argv)

@@ -32,24 +32,24 @@ def benchmark(config, warmup: int = 3, repeats: int = 5, steps: int = 10) -> dic
     mesh = train.make_mesh()
     stats = {"mean": np.zeros(latent_shape[-1], np.float32), "std": np.ones(latent_shape[-1], np.float32)}
     init = jax.jit(train.init_state, static_argnums=(0, 1, 3))
-    state = train.replicate(init(net, optimizer, jax.random.PRNGKey(0), latent_shape, stats), mesh)
+    state = train.replicate(init(net, optimizer, jax.random.key(0), latent_shape, stats), mesh)
     step_fn = train.make_train_step(net, optimizer, schedule, mesh, t.rotation_augmentation)
     rng = np.random.default_rng(0)
     per_k = {}
     for k in t.num_refs:
         views = k + t.num_queries
         latents = rng.normal(size=(t.batch_objects, views) + latent_shape).astype(np.float16)
-        rots = np.asarray(rotations.random_rotations(jax.random.PRNGKey(k), (t.batch_objects, views)))
+        rots = np.asarray(rotations.random_rotations(jax.random.key(k), (t.batch_objects, views)))
         batch = train.shard_batch({"ref_latents": latents[:, :k], "ref_rotations": rots[:, :k],
                                    "query_latents": latents[:, k:], "query_rotations": rots[:, k:]}, mesh)
         for i in range(warmup):
-            state, metrics = step_fn(state, batch, jax.random.PRNGKey(i))
+            state, metrics = step_fn(state, batch, jax.random.key(i))
         jax.block_until_ready(metrics)
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
             for i in range(steps):
-                state, metrics = step_fn(state, batch, jax.random.PRNGKey(i))
+                state, metrics = step_fn(state, batch, jax.random.key(i))
             jax.block_until_ready(metrics)
             times.append((time.perf_counter() - start) / steps)
         per_k[k] = statistics.median(times)

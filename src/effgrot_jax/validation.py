@@ -48,3 +48,14 @@ def check_latents(latents, name: str = "latents") -> np.ndarray:
 def check_same_count(a, b, name_a: str, name_b: str) -> None:
     if len(a) != len(b):
         raise ValueError(f"`{name_a}` and `{name_b}` must have the same count, got {len(a)} and {len(b)}")
+
+
+def parse_counts(text: str, name: str) -> list[int]:
+    """``"16,32,64"`` -> [16, 32, 64] (a command-line option ``name``); ValueError naming it otherwise."""
+    try:
+        counts = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"`{name}` must be comma-separated integers, got {text!r}") from None
+    if not counts or min(counts) < 1:
+        raise ValueError(f"`{name}` must hold positive integers, got {text!r}")
+    return counts

@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from effgrot_jax.datasets.crops import crop_square
-from effgrot_jax.datasets.types import ObjectViews
+from effgrot_jax.datasets.types import EvalObject, ObjectViews
 
 BOX_KEYS = ("bbox_obj", "bbox_visib")
 
@@ -186,11 +186,9 @@ def load_bop_eval_objects(
     margin: float = 0.1,
     max_ref_views: int | None = None,
 ) -> list:
-    """``evaluate.EvalObject``s: the reference pool from ``ref_split`` cropped by ground-truth
+    """``EvalObject``s: the reference pool from ``ref_split`` cropped by ground-truth
     boxes, the queries from ``query_split`` cropped by ground truth or by ``detections`` (a path).
     ``obj_ids`` None: every object annotated in both splits."""
-    from effgrot_jax.evaluate import EvalObject
-
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"BOP dataset root {root} is not a directory")

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from effgrot_jax.datasets.types import ObjectViews
+from effgrot_jax.rotations import check_rotations
 
 FORMAT = "effgrot-renders"
 FORMAT_VERSION = 1
@@ -57,8 +58,6 @@ class RenderedDataset:
     def load(self, name: str, composited: bool = False) -> ObjectViews:
         """All views of one object; ``composited`` takes the ``views_bg/`` copies (rendered with
         backgrounds) instead of the views on black."""
-        from effgrot_jax.rotations import check_rotations
-
         folder = self._object_dir(name)
         views_dir = folder / ("views_bg" if composited else "views")
         num_views = self._objects[name]["num_views"]

@@ -22,3 +22,11 @@ class ObjectViews(NamedTuple):
     rotations: np.ndarray
     masks: np.ndarray | None
     query_images: np.ndarray | None = None
+
+
+class EvalObject(NamedTuple):
+    """An object whose queries are separate from its reference pool (e.g. BOP train/test)."""
+
+    name: str
+    references: ObjectViews  # the pool the K references are chosen from by FPS
+    queries: ObjectViews  # every view is a query

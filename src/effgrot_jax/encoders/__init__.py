@@ -7,16 +7,17 @@ validates and encodes in batches.
 
 from __future__ import annotations
 
-import zipfile
+import functools
 from pathlib import Path
 from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
 
+from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.encoders import sdvae, taesd
-from effgrot_jax.encoders.torch_pickle import load_torch_state_dict
 from effgrot_jax.encoders.weights import WEIGHT_FILES, WeightsNotFoundError, resolve_weights, sha256_of
+from effgrot_jax.state_dicts import load_state_dict
 from effgrot_jax.validation import check_images
 
 NAMES = tuple(WEIGHT_FILES)
@@ -34,20 +35,6 @@ class Encoder(NamedTuple):
 def _check_name(name: str) -> None:
     if name not in NAMES:
         raise ValueError(f"`name` must be one of {list(NAMES)}, got {name!r}")
-
-
-def load_state_dict(path) -> dict[str, np.ndarray]:
-    """A `torch.save` zip file or a safetensors file -> `{key: np.ndarray}` (numpy dtypes; bfloat16 via ml_dtypes)."""
-    path = Path(path)
-    if zipfile.is_zipfile(path):
-        return load_torch_state_dict(path)
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="flax") as file:
-            return {key: np.asarray(file.get_tensor(key)) for key in file.keys()}
-    except Exception as error:  # safetensors raises its own error types
-        raise ValueError(f"`path` {path} is neither a torch.save zip nor a safetensors file: {error}") from error
 
 
 def _from_state_dict(name: str, state_dict) -> tuple[Any, Callable, int]:
@@ -94,16 +81,26 @@ def from_config(encoder_config, stale_path_ok: bool = False) -> Encoder:
     return load_encoder(encoder_config.name, path)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _apply(apply: Callable, params, images):
+    return apply(params, images)
+
+
+def make_batched_encode(encoder: Encoder, batch_size: int = 64) -> Callable[[np.ndarray], np.ndarray]:
+    """``encode(images (N, H, W, 3) float in [0, 1]) -> latents (N, H/8, W/8, C)`` numpy, jitted, in
+    chunks of min(N, batch_size), the last one padded, so equal-sized inputs compile once."""
+    if batch_size < 1:
+        raise ValueError(f"`batch_size` must be >= 1, got {batch_size}")
+    return lambda images: map_in_chunks(lambda chunk: _apply(encoder.apply, encoder.params, chunk), images, batch_size)
+
+
 def encode(encoder: Encoder, images, batch_size: int = 64) -> np.ndarray:
     """images (B, H, W, 3), uint8 or float in [0, 1], H and W multiples of 8 -> latents (B, H/8, W/8, C) float32."""
     images = check_images(images)
     if images.shape[1] % DOWNSAMPLING or images.shape[2] % DOWNSAMPLING:
         raise ValueError(f"`images` height and width must be multiples of {DOWNSAMPLING}, got shape {images.shape}")
-    if batch_size < 1:
-        raise ValueError(f"`batch_size` must be >= 1, got {batch_size}")
-    chunks = [encoder.apply(encoder.params, images[i:i + batch_size]) for i in range(0, len(images), batch_size)]
-    return np.concatenate([np.asarray(c) for c in chunks])
+    return make_batched_encode(encoder, batch_size)(images)
 
 
 __all__ = ["Encoder", "NAMES", "WeightsNotFoundError", "encode", "from_config", "load_encoder", "load_state_dict",
-           "random_encoder", "resolve_weights"]
+           "make_batched_encode", "random_encoder", "resolve_weights"]

@@ -9,7 +9,7 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from effgrot_jax.encoders.torch_pickle import load_torch_state_dict
+from effgrot_jax.state_dicts import load_torch_state_dict
 
 
 def test_matches_torch_for_dtypes_strides_offsets_and_shared_storage(tmp_path):

@@ -1,4 +1,5 @@
-"""Reads a PyTorch `torch.save` state dict (zip format) into numpy arrays, without torch.
+"""Weights I/O shared by the encoders and the DINOv2 import: state dicts of `torch.save` zip files
+(read without torch) or safetensors files, as numpy arrays.
 
 The file is a zip archive `<prefix>/data.pkl` + `<prefix>/data/<key>` (one raw storage each).
 The pickle is read with a restricted unpickler: only the few globals a plain state dict
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import ml_dtypes
 import numpy as np
+from safetensors import safe_open
 
 _STORAGE_DTYPES = {
     "HalfStorage": np.dtype(np.float16),
@@ -108,3 +110,15 @@ def load_torch_state_dict(path) -> dict[str, np.ndarray]:
     if not isinstance(state, dict) or not all(isinstance(v, np.ndarray) for v in state.values()):
         raise ValueError(f"`path` {path} does not hold a flat state dict of tensors")
     return dict(state)
+
+
+def load_state_dict(path) -> dict[str, np.ndarray]:
+    """A `torch.save` zip file or a safetensors file -> `{key: np.ndarray}` (numpy dtypes; bfloat16 via ml_dtypes)."""
+    path = Path(path)
+    if zipfile.is_zipfile(path):
+        return load_torch_state_dict(path)
+    try:
+        with safe_open(str(path), framework="flax") as file:
+            return {key: np.asarray(file.get_tensor(key)) for key in file.keys()}
+    except Exception as error:  # safetensors raises its own error types
+        raise ValueError(f"`path` {path} is neither a torch.save zip nor a safetensors file: {error}") from error

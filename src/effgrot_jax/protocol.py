@@ -1,0 +1,206 @@
+"""The evaluation protocol, one definition for the training loop's validation and the evaluation CLI.
+
+Per object and number of references K: the references are chosen by farthest-point sampling over
+the views' rotations (deterministic, starting at view 0) and every view that is not a reference
+is a query. Objects with a separate query set (:class:`~effgrot_jax.datasets.types.EvalObject`,
+e.g. BOP: references from the train split, queries from the test split) take the K references
+from their reference pool by FPS and every query view. ``inplane_aug`` (paper 4.1) adds to every
+reference its in-plane rolls by ``inplane.INPLANE_ANGLES_DEG``, so K references become
+``K * len(INPLANE_ANGLES_DEG)`` (the angle 0 is the reference itself).
+
+Methods, all given the same references: ``model`` (the network), ``oracle`` (copies the rotation
+of the reference nearest in rotation to the ground truth: the upper bound of template matching),
+``latent_nn`` (copies the rotation of the reference whose standardised latent is nearest in L2).
+
+Metrics (angular error = geodesic distance to the ground truth in degrees): ``acc5``, ``acc10``,
+``acc15`` (percent of queries with error strictly below 5, 10, 15 degrees), ``mean_err``,
+``median_err`` (degrees). Per object over its queries; the top-level numbers are the averages
+of the per-object numbers (every object weighs the same).
+
+This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
+``encode``, ``onboard_latents``, ``predict_latents``, ``latent_stats``, ``encoder_name``) and records.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from effgrot_jax import baselines, inplane, rotations
+from effgrot_jax.datasets.types import EvalObject
+
+METHODS = ("model", "oracle", "latent_nn")
+METRICS = ("acc5", "acc10", "acc15", "mean_err", "median_err")
+
+
+def metrics(errors_deg) -> dict:
+    """Acc@5/10/15 (percent) and mean/median error (degrees) of per-query errors (Q,)."""
+    errors_deg = np.asarray(errors_deg, np.float64)
+    if errors_deg.ndim != 1 or errors_deg.size == 0:
+        raise ValueError(f"`errors_deg` must be a non-empty 1-D array, got shape {errors_deg.shape}")
+    return {
+        "acc5": rotations.accuracy_at(errors_deg, 5.0),
+        "acc10": rotations.accuracy_at(errors_deg, 10.0),
+        "acc15": rotations.accuracy_at(errors_deg, 15.0),
+        "mean_err": float(np.mean(errors_deg)),
+        "median_err": float(np.median(errors_deg)),
+    }
+
+
+def average_metrics(per_object: Sequence[dict]) -> dict:
+    """Average of per-object metric dicts, key by key."""
+    return {key: float(np.mean([m[key] for m in per_object])) for key in METRICS}
+
+
+def split_references(view_rotations: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """FPS reference indices (k,) over rotations (V, 3, 3), and the query indices (V - k,) in order."""
+    ref_idx = rotations.farthest_point_sampling(np.asarray(view_rotations), k, start=0)
+    query_idx = np.setdiff1d(np.arange(len(view_rotations)), ref_idx)
+    return ref_idx, query_idx
+
+
+angular_errors_deg = jax.jit(rotations.geodesic_angle_deg)  # (..., 3, 3) x (..., 3, 3) -> (...) degrees
+
+
+@jax.jit
+def _oracle(ref_rotations, query_rotations):
+    return baselines.nearest_reference_oracle(ref_rotations, query_rotations)[0]
+
+
+@jax.jit
+def _latent_nn(ref_latents, ref_rotations, query_latents, mean, std):
+    return baselines.latent_nearest_neighbour(ref_latents, ref_rotations, query_latents, mean, std)[0]
+
+
+def pool_and_queries(obj):
+    """(name, pool ObjectViews, queries ObjectViews | None) of an ObjectViews or EvalObject."""
+    if isinstance(obj, EvalObject):
+        return obj.name, obj.references, obj.queries
+    return obj.name, obj, None
+
+
+def check_inputs(objects, refs_list) -> list[int]:
+    """Raises ValueError on anything that would fail mid-run; returns the sorted K values.
+
+    Views without images (``images`` None: latents given instead) skip the image checks.
+    """
+    refs_list = sorted({int(k) for k in refs_list})
+    if not refs_list or refs_list[0] < 1:
+        raise ValueError(f"`refs_list` must hold positive reference counts, got {refs_list}")
+    if not objects:
+        raise ValueError("`objects` is empty: nothing to evaluate")
+    for obj in objects:
+        name, pool, queries = pool_and_queries(obj)
+        if pool.images is not None and (pool.images.ndim != 4 or pool.images.shape[1] != pool.images.shape[2]):
+            raise ValueError(f"object {name!r}: images must be square crops (V, S, S, 3), got {pool.images.shape}")
+        if queries is not None and queries.images.shape[1:] != pool.images.shape[1:]:
+            raise ValueError(
+                f"object {name!r}: query crops {queries.images.shape[1:]} differ from references {pool.images.shape[1:]}"
+            )
+        needed = refs_list[-1] + (1 if queries is None else 0)
+        if len(pool.rotations) < needed:
+            raise ValueError(
+                f"object {name!r} has {len(pool.rotations)} views, fewer than the {needed} needed for "
+                f"{refs_list[-1]} references" + (" plus one query" if queries is None else "")
+            )
+        if queries is not None and len(queries.rotations) == 0:
+            raise ValueError(f"object {name!r} has no query views")
+    return refs_list
+
+
+def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
+    """(pool latents, query latents or None) of an ObjectViews or EvalObject."""
+    _, pool, queries = pool_and_queries(obj)
+    return predictor.encode(pool.images), None if queries is None else predictor.encode(queries.images)
+
+
+def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latents=None) -> dict:
+    """Every method's predictions for one object with ``k`` references.
+
+    ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
+    ``(pool latents, query latents or None)`` (:func:`encode_object` when None). Returns
+    ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3)}``
+    with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` with ``inplane_aug``.
+    """
+    _, pool, queries = pool_and_queries(obj)
+    pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
+    if queries is None:
+        ref_idx, query_idx = split_references(pool.rotations, k)
+        query_latents, query_rotations = pool_latents[query_idx], pool.rotations[query_idx]
+    else:
+        ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
+        query_rotations = queries.rotations
+    ref_latents, ref_rotations = pool_latents[ref_idx], np.asarray(pool.rotations[ref_idx], np.float32)
+    if inplane_aug:
+        ref_images, ref_rotations = inplane.augment_inplane(pool.images[ref_idx], ref_rotations)
+        ref_latents = predictor.encode(ref_images)
+    query_rotations = np.asarray(query_rotations, np.float32)
+    stats = predictor.latent_stats
+    onboarded = predictor.onboard_latents(ref_latents, ref_rotations)
+    return {
+        "ref_rotations": ref_rotations,
+        "query_rotations": query_rotations,
+        "model": predictor.predict_latents(onboarded, query_latents),
+        "oracle": np.asarray(_oracle(ref_rotations, query_rotations)),
+        "latent_nn": np.asarray(_latent_nn(ref_latents, ref_rotations, query_latents, stats["mean"], stats["std"])),
+    }
+
+
+def per_query_errors(predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False,
+                     latents=None) -> dict:
+    """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``.
+
+    ``objects``: a sequence of ``ObjectViews`` (references by FPS, the other views are queries) or
+    :class:`EvalObject` (separate reference pool and queries); ``latents``: optional precomputed
+    ``(pool latents, query latents or None)`` per object (then ``images`` may be None, unless ``inplane_aug``).
+    """
+    refs_list = check_inputs(objects, refs_list)
+    if latents is not None and len(latents) != len(objects):
+        raise ValueError(f"`latents` must have one entry per object, got {len(latents)} for {len(objects)}")
+    errors = {k: {} for k in refs_list}
+    for number, obj in enumerate(objects):
+        name = pool_and_queries(obj)[0]
+        object_latents = encode_object(predictor, obj) if latents is None else latents[number]
+        for k in refs_list:
+            out = object_predictions(predictor, obj, k, inplane_aug, object_latents)
+            errors[k][name] = {m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64)
+                               for m in METHODS}
+        if progress:
+            print(f"  [{number + 1}/{len(objects)}] {name}", file=sys.stderr, flush=True)
+    return errors
+
+
+def summarize(errors: dict) -> dict:
+    """The ``refs`` part of results.json from :func:`per_query_errors` output."""
+    refs = {}
+    for k, by_object in errors.items():
+        per_object = {
+            name: {"queries": int(len(errs["model"])), **{m: metrics(errs[m]) for m in METHODS}}
+            for name, errs in by_object.items()
+        }
+        refs[str(k)] = {
+            **{m: average_metrics([o[m] for o in per_object.values()]) for m in METHODS},
+            "per_object": per_object,
+        }
+    return refs
+
+
+def evaluate_objects(predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False,
+                     latents=None) -> dict:
+    """``{"encoder", "inplane_aug", "objects", "refs"}`` as in results.json (see ``effgrot_jax.evaluate``)."""
+    errors = per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents)
+    return {"encoder": predictor.encoder_name, "inplane_aug": bool(inplane_aug), "objects": len(objects),
+            "refs": summarize(errors)}
+
+
+def format_table(results: dict) -> str:
+    """The object-averaged metrics of every K and method as a plain-text table."""
+    header = f"{'refs':>5} {'method':<10}" + "".join(f"{m:>11}" for m in METRICS)
+    lines = [header, "-" * len(header)]
+    for k, entry in results["refs"].items():
+        for method in METHODS:
+            lines.append(f"{k:>5} {method:<10}" + "".join(f"{entry[method][m]:>11.2f}" for m in METRICS))
+    return "\n".join(lines)
