@@ -41,7 +41,7 @@ def choose_gl_platform() -> str:
         if probe.returncode == 0:
             os.environ["PYOPENGL_PLATFORM"] = _chosen_platform = platform
             return platform
-        error = (probe.stderr.strip().splitlines() or ["exit code %d" % probe.returncode])[-1]
+        error = (probe.stderr.strip().splitlines() or [f"exit code {probe.returncode}"])[-1]
     raise RuntimeError(MISSING_GL_HELP.format(tried=", ".join(candidates), error=error))
 
 

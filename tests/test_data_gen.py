@@ -108,7 +108,7 @@ def test_convention_projected_vertices_fall_on_mask(rendered):
         # Silhouette vertices sit on the mask's edge: allow one crop pixel.
         masks = np.stack([cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0 for m in views.masks])
 
-        def on_mask(R):
+        def on_mask(R, points=points, cams=cams, masks=masks):
             uv = cameras.to_crop(cameras.project(points, R, cams["t"], cams["K"]), cams["crop_box"], 64)
             return _hits(uv, masks).mean()
 

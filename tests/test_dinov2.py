@@ -75,7 +75,7 @@ def _dinov2_blocks_numpy(state, x, depth, heads):
     """DINOv2's Block.forward (torch semantics) for one sequence x (N, d), then the final norm."""
     n, d = x.shape
     for i in range(depth):
-        p = lambda name: state[f"blocks.{i}.{name}"]  # noqa: E731
+        p = lambda name, i=i: state[f"blocks.{i}.{name}"]  # noqa: E731
         h = _layer_norm(x, p("norm1.weight"), p("norm1.bias"))
         qkv = (h @ p("attn.qkv.weight").T + p("attn.qkv.bias")).reshape(n, 3, heads, d // heads).transpose(1, 2, 0, 3)
         q, k, v = qkv[0] * (d // heads) ** -0.5, qkv[1], qkv[2]

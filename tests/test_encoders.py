@@ -135,7 +135,7 @@ def _torch_taesd_encoder(torch, latent_channels, pool):
                 x = x + self.pool(x)
             return torch.relu(self.conv(x) + x)
 
-    down = lambda: nn.Conv2d(64, 64, 3, padding=1, stride=2, bias=False)
+    down = lambda: nn.Conv2d(64, 64, 3, padding=1, stride=2, bias=False)  # noqa: E731
     return nn.Sequential(nn.Conv2d(3, 64, 3, padding=1), Block(False),
                          down(), Block(False), Block(False), Block(False),
                          down(), Block(False), Block(False), Block(False),

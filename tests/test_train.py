@@ -93,6 +93,14 @@ def test_tiny_run_learns_and_writes_its_outputs(reference_run):
     assert kept == [30, 40]  # keep=2, every 10 steps and at the end
 
 
+def test_non_finite_metrics_stop_training_naming_step_and_metric():
+    train.check_finite([{"loss": 1.0, "grad_norm": 2.0}] * 3, first_step=11)
+    with pytest.raises(FloatingPointError, match=r"`grad_norm` is inf at step 12"):
+        train.check_finite([{"loss": 1.0, "grad_norm": 2.0}, {"loss": 1.0, "grad_norm": np.inf}], first_step=11)
+    with pytest.raises(FloatingPointError, match=r"`loss` is nan at step 5"):
+        train.check_finite([{"loss": np.float32(np.nan)}], first_step=5)
+
+
 def test_step_learns_without_augmentation(tiny_renders, stub_encoder, tmp_path):
     """With a stand-in encoder that keeps appearance (random TAESD latents barely vary between
     views) and no rotation augmentation, the loss falls well below 2, the loss of predicting 0."""

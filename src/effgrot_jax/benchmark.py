@@ -12,6 +12,7 @@ ones where found locally (never downloaded here), else random; latency does not 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import resource
@@ -76,15 +77,15 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
     encode_ms = {}
     for num_queries in queries:
         images = jnp.asarray(rng.random((num_queries, CROP, CROP, 3), np.float32))
-        encode_ms[num_queries], _ = _timings_ms(lambda: encoder.apply(encoder.params, images), repeats, warmup)
+        encode = functools.partial(encoder.apply, encoder.params, images)
+        encode_ms[num_queries], _ = _timings_ms(encode, repeats, warmup)
     for num_refs in refs:
         ref_images = rng.random((num_refs, CROP, CROP, 3), np.float32)
         ref_rotations = rotations.random_rotations(jax.random.fold_in(key_rot, num_refs), (num_refs,))
         onboarded = jax.block_until_ready(bundle.onboard(ref_images, ref_rotations))
         for num_queries in queries:
             images = rng.random((num_queries, CROP, CROP, 3), np.float32)
-            call = lambda: bundle.predict(onboarded, images)  # noqa: B023 - timed before the next iteration
-            total_ms, best_ms = _timings_ms(call, repeats, warmup)
+            total_ms, best_ms = _timings_ms(functools.partial(bundle.predict, onboarded, images), repeats, warmup)
             yield {
                 "encoder": encoder_name, "weights": weights_kind, "refs": num_refs, "queries": num_queries,
                 "ms_per_query": round(total_ms / num_queries, 3), "ms_per_call": round(total_ms, 3),

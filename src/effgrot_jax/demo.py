@@ -25,6 +25,7 @@ from pathlib import Path
 import ml_collections
 import numpy as np
 
+from data_gen import job
 from effgrot_jax import datasets, encoders, predictor, protocol, train, viz
 from effgrot_jax.configs import tiny
 from effgrot_jax.validation import parse_counts
@@ -50,11 +51,9 @@ def demo_train_config(data_path, steps: int) -> ml_collections.ConfigDict:
 
 def render(out_dir: Path, num_objects: int, views: int, size: int, seed: int, split: str) -> Path:
     """Procedural objects of one split (data_gen format) in ``out_dir``; resumes a partial render."""
-    from data_gen.job import Settings, run
-
     fractions = {"train": (1.0, 0.0, 0.0), "test": (0.0, 0.0, 1.0)}[split]
-    settings = Settings(size=size, views=views, procedural=num_objects, split_fractions=fractions)
-    manifest = run(settings, seed, out_dir, progress=True)
+    settings = job.Settings(size=size, views=views, procedural=num_objects, split_fractions=fractions)
+    manifest = job.run(settings, seed, out_dir, progress=True)
     if not manifest["objects"]:
         raise RuntimeError(f"data_gen rendered no objects into {out_dir}: {manifest['failed'][:1]}")
     return out_dir

@@ -188,7 +188,7 @@ def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, 
         latents = latents.reshape(images.shape[:2] + latents.shape[1:]).astype(np.float16)
         arrays = dict(latents=latents, rotations=np.asarray(views.rotations, np.float32),
                       source_digest=np.asarray(digests[name]))
-        write_atomic(directory / f"{name}.npz", lambda p: _savez(p, arrays))
+        write_atomic(directory / f"{name}.npz", lambda p, arrays=arrays: _savez(p, arrays))
     return directory
 
 

@@ -67,7 +67,7 @@ class Block(nn.Module):
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         return q * (q.shape[-1] ** -0.5), k, v
 
-    def finish(self, x: jax.Array, attended: jax.Array) -> jax.Array:
+    def residual_updates(self, x: jax.Array, attended: jax.Array) -> jax.Array:
         """Residual updates after attention: x (N, d), attended values (N, H, d/H) -> (N, d)."""
         x = x + self.ls1 * self.attn_proj(attended.reshape(x.shape[0], self.embed_dim))
         return x + self.ls2 * self.mlp_fc2(_gelu(self.mlp_fc1(self.norm2(x))))
@@ -81,7 +81,7 @@ class Block(nn.Module):
         logits = jnp.einsum("nhc,mhc->hnm", q, k).astype(jnp.float32)
         weights = jax.nn.softmax(jnp.where(mask[None], logits, -jnp.inf), axis=-1)
         attended = jnp.einsum("hnm,mhc->nhc", weights.astype(v.dtype), v)
-        return self.finish(x, attended), jnp.swapaxes(weights, 0, 1)
+        return self.residual_updates(x, attended), jnp.swapaxes(weights, 0, 1)
 
     def isolated_query(
         self, x: jax.Array, ref_keys: jax.Array, ref_values: jax.Array
@@ -96,7 +96,7 @@ class Block(nn.Module):
         weights = jax.nn.softmax(jnp.concatenate([ref_logits, self_logit], -1).astype(jnp.float32), axis=-1)
         weights_v = weights.astype(v.dtype)
         attended = jnp.einsum("qhk,khc->qhc", weights_v[..., :-1], ref_values) + weights_v[..., -1:] * v
-        return self.finish(x, attended), weights
+        return self.residual_updates(x, attended), weights
 
 
 @struct.dataclass

@@ -61,10 +61,6 @@ class Onboarded(NamedTuple):
         return int(self.rotations.shape[0])
 
 
-_onboard = jax.jit(model.onboard, static_argnums=0)
-_predict_latents = jax.jit(model.predict, static_argnums=(0, 4))
-
-
 @functools.partial(jax.jit, static_argnums=(0, 1, 6))
 def _predict_images(net, encoder_apply, encoder_params, variables, references, images, return_attention):
     latents = encoder_apply(encoder_params, images)
@@ -135,7 +131,7 @@ class Predictor:
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
-        return Onboarded(_onboard(self.net, self.variables, latents, ref_rotations), ref_rotations)
+        return Onboarded(model.onboard(self.net, self.variables, latents, ref_rotations), ref_rotations)
 
     def onboard(self, images, ref_rotations) -> Onboarded:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3)."""
@@ -156,7 +152,7 @@ class Predictor:
     def predict_latents(self, onboarded: Onboarded, latents, return_attention: bool = False):
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)]."""
         self._check_onboarded(onboarded)
-        predict = functools.partial(_predict_latents, self.net, self.variables, onboarded.references)
+        predict = functools.partial(model.predict, self.net, self.variables, onboarded.references)
         return map_in_chunks(lambda chunk: predict(chunk, return_attention), latents, BATCH_SIZE,
                              pad=self._pads_queries())
 
@@ -195,7 +191,7 @@ class Predictor:
         return directory
 
     @classmethod
-    def load(cls, path, encoder=None) -> "Predictor":
+    def load(cls, path, encoder=None) -> Predictor:
         """Same as the module's :func:`load`."""
         return load(path, encoder)
 

@@ -23,9 +23,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm import tqdm
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from effgrot_jax import augment, checkpoint, encoders, input_pipeline, latent_cache, model, predictor, protocol, rotations
+from effgrot_jax import (augment, checkpoint, dinov2, encoders, input_pipeline, latent_cache, model, predictor, protocol,
+                         rotations)
 from effgrot_jax.datasets import renders
 from effgrot_jax.datasets.types import ObjectViews
 
@@ -316,8 +318,6 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     init = jax.jit(init_state, static_argnums=(0, 1, 3))
     state = replicate(init(net, optimizer, jax.random.key(config.seed), tuple(latent_shape), stats), mesh)
     if config.init.dinov2_path:
-        from effgrot_jax import dinov2
-
         variables = dinov2.load_dinov2(config.init.dinov2_path, {"params": state.params, "latent_stats": stats})
         state = replicate(state._replace(params=variables["params"], opt_state=optimizer.init(variables["params"])), mesh)
     if start_from is not None:
@@ -338,8 +338,6 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
 def train_loop(config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir,
                progress) -> TrainState:
     """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
-    from tqdm import tqdm
-
     start, num_steps = int(local_copy(state.step)), config.train.num_steps
     log = MetricsLog(workdir, start, jax.process_index() == 0)
     pending, last_time, last_step = [], time.perf_counter(), start

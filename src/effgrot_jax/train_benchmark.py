@@ -14,16 +14,15 @@ import time
 import jax
 import numpy as np
 
+from effgrot_jax import model, rotations, train
+from effgrot_jax.encoders import sdvae, taesd
+
 
 def latent_channels(encoder_name: str) -> int:
-    from effgrot_jax.encoders import sdvae, taesd
-
     return sdvae.LATENT_CHANNELS if encoder_name == "sdvae" else taesd.VARIANTS[encoder_name][0]
 
 
 def benchmark(config, warmup: int = 3, repeats: int = 5, steps: int = 10) -> dict:
-    from effgrot_jax import model, rotations, train
-
     t = config.train
     h = config.data.crop_size // 8
     latent_shape = (h, h, latent_channels(config.encoder.name))

@@ -25,7 +25,7 @@ VARIANTS = {"taesd": (4, False), "taesdxl": (4, False), "taesd3": (16, False), "
 
 def param_shapes(latent_channels: int, pool: bool) -> dict[str, tuple]:
     """PyTorch state-dict key -> shape of the original encoder file."""
-    conv3 = lambda i, o: (o, i, 3, 3)
+    conv3 = lambda i, o: (o, i, 3, 3)  # noqa: E731
     shapes = {"0.weight": conv3(3, WIDTH), "0.bias": (WIDTH,),
               f"{_OUT}.weight": conv3(WIDTH, latent_channels), f"{_OUT}.bias": (latent_channels,)}
     shapes.update({f"{i}.weight": conv3(WIDTH, WIDTH) for i in _DOWNSAMPLE})
