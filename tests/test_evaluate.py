@@ -145,6 +145,20 @@ def test_eval_object_with_separate_queries(tiny_setup):
     assert results["refs"]["20"]["per_object"]["x"]["queries"] == 7
 
 
+def test_queries_are_seen_through_their_query_images(tiny_setup):
+    trained, _, objects = tiny_setup
+    obj, other = objects
+    plain = protocol.per_query_errors(trained, [obj], [4])[4]["obj0"]
+    same = protocol.per_query_errors(trained, [obj._replace(query_images=obj.images)], [4])[4]["obj0"]
+    swapped = protocol.per_query_errors(trained, [obj._replace(query_images=other.images)], [4])[4]["obj0"]
+    for method in protocol.METHODS:
+        np.testing.assert_array_equal(same[method], plain[method])
+    np.testing.assert_array_equal(swapped["oracle"], plain["oracle"])  # the oracle never looks at images
+    assert not np.allclose(swapped["latent_nn"], plain["latent_nn"]) or not np.allclose(swapped["model"], plain["model"])
+    with pytest.raises(ValueError, match="query_images"):
+        protocol.check_inputs([obj._replace(query_images=obj.images[:3])], [4])
+
+
 def test_views_of_another_size_are_resized_to_the_crop_size(tiny_setup):
     trained, encoder, objects = tiny_setup
     obj = objects[0]

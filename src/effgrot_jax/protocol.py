@@ -4,7 +4,9 @@ Per object and number of references K: the references are chosen by farthest-poi
 the views' rotations (deterministic, starting at view 0) and every view that is not a reference
 is a query. Objects with a separate query set (:class:`~effgrot_jax.datasets.types.EvalObject`,
 e.g. BOP: references from the train split, queries from the test split) take the K references
-from their reference pool by FPS and every query view. ``inplane_aug`` (paper 4.1) adds to every
+from their reference pool by FPS and every query view. Views with ``query_images`` (a query's
+crop, e.g. a detector's, differing from the reference's) are queried through those images.
+``inplane_aug`` (paper 4.1) adds to every
 reference its in-plane rolls by ``inplane.INPLANE_ANGLES_DEG``, so K references become
 ``K * len(INPLANE_ANGLES_DEG)`` (the angle 0 is the reference itself).
 
@@ -96,6 +98,10 @@ def check_inputs(objects, refs_list) -> list[int]:
         name, pool, queries = pool_and_queries(obj)
         if pool.images is not None and (pool.images.ndim != 4 or pool.images.shape[1] != pool.images.shape[2]):
             raise ValueError(f"object {name!r}: images must be square crops (V, S, S, 3), got {pool.images.shape}")
+        if pool.query_images is not None and pool.query_images.shape != pool.images.shape:
+            raise ValueError(
+                f"object {name!r}: query_images {pool.query_images.shape} differ from images {pool.images.shape}"
+            )
         if queries is not None and queries.images.shape[1:] != pool.images.shape[1:]:
             raise ValueError(
                 f"object {name!r}: query crops {queries.images.shape[1:]} differ from references {pool.images.shape[1:]}"
@@ -112,9 +118,11 @@ def check_inputs(objects, refs_list) -> list[int]:
 
 
 def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
-    """(pool latents, query latents or None) of an ObjectViews or EvalObject."""
+    """(pool latents, query latents or None) of an ObjectViews or EvalObject: the query latents are
+    those of the separate queries, or of every view's ``query_images`` (None: the pool's serve)."""
     _, pool, queries = pool_and_queries(obj)
-    return predictor.encode(pool.images), None if queries is None else predictor.encode(queries.images)
+    query_images = pool.query_images if queries is None else queries.images
+    return predictor.encode(pool.images), None if query_images is None else predictor.encode(query_images)
 
 
 def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latents=None) -> dict:
@@ -129,7 +137,8 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
     pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
     if queries is None:
         ref_idx, query_idx = split_references(pool.rotations, k)
-        query_latents, query_rotations = pool_latents[query_idx], pool.rotations[query_idx]
+        view_query_latents = pool_latents if query_latents is None else query_latents
+        query_latents, query_rotations = view_query_latents[query_idx], pool.rotations[query_idx]
     else:
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
