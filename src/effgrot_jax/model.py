@@ -67,7 +67,7 @@ class Block(nn.Module):
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         return q * (q.shape[-1] ** -0.5), k, v
 
-    def finish(self, x: jax.Array, attended: jax.Array) -> jax.Array:
+    def residual_updates(self, x: jax.Array, attended: jax.Array) -> jax.Array:
         """Residual updates after attention: x (N, d), attended values (N, H, d/H) -> (N, d)."""
         x = x + self.ls1 * self.attn_proj(attended.reshape(x.shape[0], self.embed_dim))
         return x + self.ls2 * self.mlp_fc2(_gelu(self.mlp_fc1(self.norm2(x))))
@@ -81,7 +81,7 @@ class Block(nn.Module):
         logits = jnp.einsum("nhc,mhc->hnm", q, k).astype(jnp.float32)
         weights = jax.nn.softmax(jnp.where(mask[None], logits, -jnp.inf), axis=-1)
         attended = jnp.einsum("hnm,mhc->nhc", weights.astype(v.dtype), v)
-        return self.finish(x, attended), jnp.swapaxes(weights, 0, 1)
+        return self.residual_updates(x, attended), jnp.swapaxes(weights, 0, 1)
 
     def isolated_query(
         self, x: jax.Array, ref_keys: jax.Array, ref_values: jax.Array
@@ -96,7 +96,7 @@ class Block(nn.Module):
         weights = jax.nn.softmax(jnp.concatenate([ref_logits, self_logit], -1).astype(jnp.float32), axis=-1)
         weights_v = weights.astype(v.dtype)
         attended = jnp.einsum("qhk,khc->qhc", weights_v[..., :-1], ref_values) + weights_v[..., -1:] * v
-        return self.finish(x, attended), weights
+        return self.residual_updates(x, attended), weights
 
 
 @struct.dataclass
@@ -250,11 +250,20 @@ def _is_concrete(*xs) -> bool:
     return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
 
 
+def latent_channels(variables: dict) -> int:
+    """C of the latents (h, w, C) these variables were built for."""
+    return int(variables["latent_stats"]["mean"].shape[0])
+
+
+def latent_features(variables: dict) -> int:
+    """h * w * C of the latents these variables were built for (the input width of ``latent_proj``)."""
+    return int(variables["params"]["latent_proj"]["kernel"].shape[0])
+
+
 def _check_latents(variables: dict, latents, name: str) -> None:
     """Concrete inputs only: rank, finiteness, and the (h, w, C) the net was built for."""
     latents = validation.check_latents(latents, name)
-    channels = variables["latent_stats"]["mean"].shape[0]
-    in_features = variables["params"]["latent_proj"]["kernel"].shape[0]
+    channels, in_features = latent_channels(variables), latent_features(variables)
     if latents.shape[-1] != channels or math.prod(latents.shape[1:]) != in_features:
         raise ValueError(
             f"`{name}` has latent shape {latents.shape[1:]}, but the net was built for {channels} channels "
