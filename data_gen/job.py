@@ -171,6 +171,18 @@ def _backgrounds(settings: Settings, rng: np.random.Generator, n: int) -> np.nda
     return None
 
 
+def render_crops(settings: Settings, geometry, R: np.ndarray, t: np.ndarray, lights_rng: np.random.Generator):
+    """Renders ``geometry`` (see :func:`load_object`) from cameras R (V, 3, 3), t (V, 3) and crops each
+    view around its mask as data_gen's views are cropped: (RGBA crops (V, size, size, 4) uint8 on
+    black, K (3, 3) of the full render, crop boxes (V, 4) [x0, y0, x1, y1])."""
+    size = settings.full_render_size
+    K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
+    rgb, mask = render.render_views(render.to_pyrender_mesh(geometry), R, t, K,
+                                    render.sample_lights(lights_rng, len(R)), size)
+    boxes = writer.crop_boxes(mask, settings.margin)
+    return np.stack([writer.crop_rgba(rgb[v], mask[v], boxes[v], settings.size) for v in range(len(R))]), K, boxes
+
+
 def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: Path) -> dict:
     """Renders and writes one object. Returns ``{"name", "num_views"}`` or ``{"name", "error"}``."""
     try:
@@ -180,12 +192,8 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
         elevation, roll = ((-90.0, 90.0), settings.sphere_roll) if mode == "sphere" else (settings.elevation, settings.roll)
         R, t = cameras.sample_views(rngs["cameras"], settings.views, elevation, roll,
                                     settings.distance, settings.distance_jitter, settings.up_axis)
+        crops, K, boxes = render_crops(settings, geometry, R, t, rngs["lights"])
         size = settings.full_render_size
-        K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
-        rgb, mask = render.render_views(render.to_pyrender_mesh(geometry), R, t, K,
-                                        render.sample_lights(rngs["lights"], settings.views), size)
-        boxes = writer.crop_boxes(mask, settings.margin)
-        crops = np.stack([writer.crop_rgba(rgb[v], mask[v], boxes[v], settings.size) for v in range(len(R))])
         files = {f"views/{v:04d}.png": writer.encode_png(crops[v]) for v in range(len(R))}
         backgrounds = _backgrounds(settings, rngs["backgrounds"], len(R))
         if backgrounds is not None:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from effgrot_jax import conventions, rotations
+
 
 def viewpoints(rotations_) -> np.ndarray:
     """Unit camera directions (N, 3) in object coordinates of rotations (N, 3, 3)."""
@@ -67,6 +69,107 @@ def plot_viewing_sphere(ref_rotations, gt_rotations, pred_rotations, path, title
     ax2d.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")  # object x, y, z
+
+
+def draw_object_axes(ax, R, size: int, linestyle: str = "-", linewidth: float = 2.5) -> None:
+    """Draws the object's axes (x red, y green, z blue) from the centre of a ``size``-pixel crop
+    shown with ``imshow``: axis ``i`` points along ``R[:2, i]`` on screen (OpenCV camera: x right,
+    y down; orthographic, which a small crop is close to). Axes pointing at the camera are
+    drawn shorter, as they look."""
+    centre, length = (size - 1) / 2.0, 0.42 * size
+    for i, colour in enumerate(AXIS_COLOURS):
+        dx, dy = np.asarray(R, np.float64)[:2, i] * length
+        ax.plot([centre, centre + dx], [centre, centre + dy], color=colour, linestyle=linestyle, linewidth=linewidth,
+                solid_capstyle="round")
+
+
+def plot_prediction_check(shown: list[dict], ref_crops: np.ndarray, path, top: int = 3) -> Path:
+    """Writes a PNG a person can check at a glance: one row per query, its crop with the predicted
+    axes (solid; ground truth dashed where known) and the ``top`` references it attended to most.
+
+    ``shown``: dicts with ``crop`` (S, S, 3) uint8, ``R`` (3, 3), ``attention`` (K,), ``gt`` (3, 3) or
+    None, ``name``, ``trusted``; ``ref_crops`` (K, S, S, 3) uint8.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not shown:
+        raise ValueError("plot_prediction_check: nothing to show")
+    fig, axes = plt.subplots(len(shown), top + 1, figsize=(2.3 * (top + 1), 2.5 * len(shown)), squeeze=False)
+    for row, query in zip(axes, shown):
+        size = query["crop"].shape[0]
+        row[0].imshow(query["crop"])
+        draw_object_axes(row[0], query["R"], size)
+        title = query["name"] + ("" if query["trusted"] else "\n(low confidence)")
+        if query["gt"] is not None:
+            draw_object_axes(row[0], query["gt"], size, linestyle="--", linewidth=1.2)
+            error = np.degrees(rotations.pairwise_angles_np(query["gt"][None], query["R"][None])[0, 0])
+            title += f"\nerror {error:.1f} deg"
+        row[0].set_title(title, fontsize=8)
+        for ax, k in zip(row[1:], np.argsort(-query["attention"])[:top]):
+            ax.imshow(ref_crops[k])
+            ax.set_title(f"reference {k}: attention {query['attention'][k]:.2f}", fontsize=8)
+        for ax in row:
+            ax.set_axis_off()
+    fig.suptitle("predicted axes (x red, y green, z blue; ground truth dashed) | most attended references", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_camera_convention(path) -> Path:
+    """Writes the picture of the project's convention: the OpenCV camera's axes as seen in the
+    image (x right, y down, z into the scene) and from the side, with an object and its axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (front, side) = plt.subplots(1, 2, figsize=(9, 4))
+    arrow = dict(width=0.012, head_width=0.06, length_includes_head=True)
+    # What the camera sees: the image, its axes from the principal point, the object's axes.
+    front.add_patch(plt.Rectangle((-1, -0.75), 2, 1.5, fill=False, color="0.4"))
+    front.arrow(0, 0, 0.6, 0, color="k", **arrow)
+    front.arrow(0, 0, 0, 0.6, color="k", **arrow)  # y axis of the plot is flipped below: this points down
+    front.text(0.63, -0.05, "x", fontsize=11)
+    front.text(0.05, 0.68, "y", fontsize=11)
+    front.plot(0, 0, marker="o", markersize=12, markerfacecolor="none", color="k")
+    front.plot(0, 0, marker="x", markersize=8, color="k")
+    front.text(-0.32, -0.12, "z (into\nthe image)", fontsize=8, ha="center")
+    R = conventions.quaternion_to_matrix([0.9, 0.3, -0.25, 0.2])
+    for i, (colour, name) in enumerate(zip(AXIS_COLOURS, "xyz")):
+        tip = 0.3 * R[:2, i] + np.array([0.6, -0.5])
+        front.plot([0.6, tip[0]], [-0.5, tip[1]], color=colour, linewidth=2.5)
+        front.text(*(tip + 0.04), f"object {name}", color=colour, fontsize=8)
+    front.set(xlim=(-1.1, 1.1), ylim=(0.85, -0.85), aspect="equal", title="the image (camera view)")
+    # From the side: the camera looks along +z; y points down.
+    side.plot([0, 0.35, 0.35, 0], [0, -0.2, 0.2, 0], color="0.4")
+    side.arrow(0, 0, 1.0, 0, color="k", **arrow)
+    side.arrow(0, 0, 0, 0.6, color="k", **arrow)
+    side.text(1.02, -0.05, "z (forward)", fontsize=9)
+    side.text(0.05, 0.68, "y (down)", fontsize=9)
+    side.add_patch(plt.Circle((1.6, 0), 0.22, color="0.8"))
+    side.text(1.6, -0.32, "object at t", ha="center", fontsize=9)
+    side.set(xlim=(-0.3, 2.1), ylim=(0.85, -0.85), aspect="equal", title="from the side")
+    for ax in (front, side):
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("R is the object-to-camera rotation in OpenCV camera axes: x_cam = R @ x_obj + t "
+                 "(BOP cam_R_m2c)", fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
