@@ -98,7 +98,7 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--max-objects", type=int, default=None, help="first N objects of every test set")
     parser.add_argument("--query-jitter", type=float, default=0.1, help="crop-box shift and scale of the queries")
     parser.add_argument("--seed", type=int, default=0, help="backgrounds and jitter follow it")
-    parser.add_argument("--only", default=None, help="comma-separated substrings: run only matching conditions")
+    parser.add_argument("--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one")
     parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -106,7 +106,7 @@ def main(argv: list[str]) -> dict:
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
     predictor = common.load_checkpoint(args.checkpoint)
-    conditions = [c for c in CONDITIONS if args.only is None or any(s in c.label for s in args.only.split(","))]
+    conditions = [c for c in CONDITIONS if args.only is None or any(s.strip() in c.label for s in args.only.split(";"))]
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions}
 
     results = {}

@@ -10,6 +10,10 @@
    accuracy table with the oracle and the latent nearest neighbour beside the model, and writes
    ``OUT/results.json`` and ``OUT/viewing_sphere.png`` (references, ground truth and predictions
    of the first object).
+4. The same objects as a real user sees them: on photos never used in training, the queries cut
+   with a detector-like box (shifted and scaled by up to 10%); the second table, and
+   ``OUT/background_case.png``: query crops with the predicted axes (ground truth dashed) beside
+   the references the model attended to most.
 
 The encoder weights (TAEF2 for the shipped and the fallback model) are found as
 ``effgrot_jax.encoders.resolve_weights`` does: ``$EFFGROT_WEIGHTS_DIR``, the user cache, ...
@@ -26,12 +30,13 @@ import ml_collections
 import numpy as np
 
 from data_gen import job
-from effgrot_jax import datasets, encoders, predictor, protocol, train, viz
+from effgrot_jax import augment, datasets, encoders, photos, predictor, protocol, train, viz
 from effgrot_jax.configs import tiny
 from effgrot_jax.validation import parse_counts
 
-PRETRAINED = Path(__file__).parent / "pretrained" / "cpu"
+PRETRAINED = Path(__file__).parent / "pretrained" / "general"
 DEMO_SEED = 20260611  # test objects: geometry follows the seed, so these differ from any seed-0 training set
+QUERY_JITTER = 0.1
 TRAIN_SEED = 0
 
 
@@ -52,7 +57,10 @@ def demo_train_config(data_path, steps: int) -> ml_collections.ConfigDict:
 def render(out_dir: Path, num_objects: int, views: int, size: int, seed: int, split: str) -> Path:
     """Procedural objects of one split (data_gen format) in ``out_dir``; resumes a partial render."""
     fractions = {"train": (1.0, 0.0, 0.0), "test": (0.0, 0.0, 1.0)}[split]
-    settings = job.Settings(size=size, views=views, procedural=num_objects, split_fractions=fractions)
+    # Version 1 objects (textured primitives): the kind the README's test tables use; version 2 has
+    # plain symmetric objects (cans, rounded boxes) whose rotation no single view decides.
+    settings = job.Settings(size=size, views=views, procedural=num_objects, split_fractions=fractions,
+                            procedural_version=1)
     manifest = job.run(settings, seed, out_dir, progress=True)
     if not manifest["objects"]:
         raise RuntimeError(f"data_gen rendered no objects into {out_dir}: {manifest['failed'][:1]}")
@@ -116,7 +124,27 @@ def run(args: argparse.Namespace) -> dict:
         shown["ref_rotations"], shown["query_rotations"], shown["model"], out / "viewing_sphere.png",
         title=f"{objects[0].name}: {k} references, model Acc@15 {100 * np.mean(errors < 15):.0f}%",
     )
-    print(f"wrote {out / 'results.json'} and {figure}", file=sys.stderr)
+    background = background_case(trained, objects, refs_list, k, out)
+    results["photo_backgrounds"] = background
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    print(f"wrote {out / 'results.json'}, {figure} and {out / 'background_case.png'}", file=sys.stderr)
+    return results
+
+
+def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
+    """Step 4 of the module docstring: the table on photo backgrounds and the picture to check."""
+    on_photos = augment.detector_views(objects, photos.skimage_photo_dir("test"), QUERY_JITTER, seed=0)
+    results = protocol.evaluate_objects(trained, on_photos, refs_list)
+    print(f"\non photos never seen in training, query crops jittered by up to {QUERY_JITTER:.0%}:")
+    print(protocol.format_table(results))
+    obj = on_photos[0]
+    ref_idx, query_idx = protocol.split_references(obj.rotations, k)
+    onboarded = trained.onboard(obj.images[ref_idx], obj.rotations[ref_idx])
+    shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
+    predicted, attention = trained.predict(onboarded, obj.query_images[shown_idx], return_attention=True)
+    shown = [dict(crop=obj.query_images[i], R=np.asarray(r), attention=np.asarray(a), gt=obj.rotations[i],
+                  name=f"{obj.name} view {i}", trusted=True) for i, r, a in zip(shown_idx, predicted, attention)]
+    viz.plot_prediction_check(shown, obj.images[ref_idx], out / "background_case.png")
     return results
 
 
