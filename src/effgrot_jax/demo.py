@@ -34,7 +34,7 @@ from effgrot_jax import augment, datasets, encoders, photos, predictor, protocol
 from effgrot_jax.configs import tiny
 from effgrot_jax.validation import parse_counts
 
-PRETRAINED = Path(__file__).parent / "pretrained" / "general"
+PRETRAINED = predictor.DEFAULT_MODEL
 DEMO_SEED = 20260611  # test objects: geometry follows the seed, so these differ from any seed-0 training set
 QUERY_JITTER = 0.1
 TRAIN_SEED = 0

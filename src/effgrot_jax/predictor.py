@@ -196,6 +196,12 @@ class Predictor:
         return load(path, encoder)
 
 
+# The shipped models: ``general`` (the default: trained for backgrounds, detector boxes and any
+# viewpoint, configs/general.py) and ``cpu`` (black backgrounds only, configs/cpu.py; the start of general's training).
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+DEFAULT_MODEL = PRETRAINED_DIR / "general"
+
+
 def _write_safetensors(path: Path, arrays: dict) -> None:
     write_bytes_atomic(path, save({k: np.ascontiguousarray(np.asarray(v)) for k, v in arrays.items()}))
 
@@ -226,16 +232,17 @@ def _check_fingerprint(encoder, expected: str, source) -> None:
         )
 
 
-def load(path, encoder=None) -> Predictor:
+def load(path=None, encoder=None) -> Predictor:
     """The predictor of a folder written by :meth:`Predictor.save` (a shipped model), a training
-    workdir (its latest checkpoint) or a checkpoint folder. ``encoder``: the encoder to use (it must
-    have the trained fingerprint); default: the one the model was trained with."""
+    workdir (its latest checkpoint) or a checkpoint folder; None: the shipped default model
+    (:data:`DEFAULT_MODEL`). ``encoder``: the encoder to use (it must have the trained fingerprint);
+    default: the one the model was trained with."""
     return load_onboarded(path, encoder)[0]
 
 
-def load_onboarded(path, encoder=None) -> tuple[Predictor, Onboarded | None]:
+def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None]:
     """:func:`load`, and the onboarded object saved with it (None if the folder holds none)."""
-    path = Path(path)
+    path = Path(DEFAULT_MODEL if path is None else path)
     if not path.exists():
         raise ValueError(f"Predictor.load: `path` {str(path)!r} does not exist (no {METADATA}, no checkpoints)")
     if not (path / METADATA).is_file():
