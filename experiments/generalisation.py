@@ -22,7 +22,7 @@ from typing import NamedTuple
 import common
 import numpy as np
 
-from effgrot_jax import augment, datasets, photos, protocol
+from effgrot_jax import augment, inplane, photos, protocol
 
 NAME = "generalisation"
 DEFAULT_ROOT = Path.home() / ".cache" / "effgrot_jax" / "data"
@@ -82,7 +82,10 @@ def table(results: dict, refs: list[int]) -> str:
         if condition.label not in results:
             continue
         by_k = results[condition.label]["refs"]
-        cell = lambda method, key="acc15": " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)  # noqa: E731
+
+        def cell(method, key="acc15", by_k=by_k):
+            return " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)
+
         rows.append([condition.label, results[condition.label]["objects"], cell("model"), cell("oracle"),
                      cell("latent_nn"), cell("model", "acc5"), cell("model", "median_err"), condition.target])
     header = ["condition", "objects", f"model Acc@15 (K={'/'.join(map(str, refs))})", "oracle", "latent NN",
@@ -99,6 +102,8 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--query-jitter", type=float, default=0.1, help="crop-box shift and scale of the queries")
     parser.add_argument("--seed", type=int, default=0, help="backgrounds and jitter follow it")
     parser.add_argument("--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one")
+    parser.add_argument("--inplane-aug", action="store_true",
+                        help="test-time augmentation: add in-plane rolled copies of every reference (own section)")
     parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -114,7 +119,7 @@ def main(argv: list[str]) -> dict:
         print(f"== {condition.label}", file=sys.stderr)
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
         objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed)
-        results[condition.label] = protocol.evaluate_objects(predictor, objects, refs)
+        results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
 
     body = (f"Checkpoint `{args.checkpoint}`; Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
@@ -122,10 +127,13 @@ def main(argv: list[str]) -> dict:
             f"(never used in training), behind references and queries; queries cropped with a box shifted and "
             f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}")
     command = common.command_line(NAME, argv)
-    common.write_section(args.results, NAME, "Generalisation: backgrounds, detector boxes, viewpoints, real meshes",
-                         body, command)
+    section, title = NAME, "Generalisation: backgrounds, detector boxes, viewpoints, real meshes"
+    if args.inplane_aug:
+        section, title = f"{NAME}_inplane", title + ", with in-plane rolled references at test time"
+        body = f"Every reference also in-plane rolled by {list(inplane.INPLANE_ANGLES_DEG)} deg.\n\n{body}"
+    common.write_section(args.results, section, title, body, command)
     if args.readme:
-        common.write_section(args.readme, NAME, "Results on every condition", body, command)
+        common.write_section(args.readme, section, "Results on every condition", body, command)
     if args.out_json:
         Path(args.out_json).write_text(json.dumps(results, indent=1))
     return results

@@ -12,15 +12,16 @@ files and the next run resumes with the objects still missing. With backgrounds,
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import re
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple
 
 import cv2
-import dataclasses
 import numpy as np
 from tqdm import tqdm
 

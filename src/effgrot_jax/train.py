@@ -23,11 +23,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from effgrot_jax import (augment, checkpoint, dinov2, encoders, input_pipeline, latent_cache, model, predictor, protocol,
-                         rotations)
+from effgrot_jax import (
+    augment,
+    checkpoint,
+    dinov2,
+    encoders,
+    input_pipeline,
+    latent_cache,
+    model,
+    predictor,
+    protocol,
+    rotations,
+)
 from effgrot_jax.datasets import renders
 from effgrot_jax.datasets.types import ObjectViews
 
