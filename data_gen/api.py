@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_gen import cameras, procedural, render, writer
+from data_gen import cameras, job, procedural
 from data_gen.job import Settings
 
 
@@ -34,8 +34,4 @@ def render_crops(geometry, R: np.ndarray, t: np.ndarray, crop_size: int, rng: np
     crops each view as data_gen does (its intrinsics, full render size and crop box): (V, S, S, 4)
     uint8 RGBA, alpha the object mask. ``settings``: data_gen's defaults at ``crop_size`` when None."""
     settings = Settings(size=crop_size, procedural=1) if settings is None else settings
-    size = settings.full_render_size
-    K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
-    rgb, mask = render.render_views(render.to_pyrender_mesh(geometry), R, t, K, render.sample_lights(rng, len(R)), size)
-    boxes = writer.crop_boxes(mask, settings.margin)
-    return np.stack([writer.crop_rgba(rgb[v], mask[v], boxes[v], settings.size) for v in range(len(R))])
+    return job.render_crops(settings, geometry, R, t, rng)[0]
