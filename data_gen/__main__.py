@@ -20,37 +20,83 @@ def parser() -> argparse.ArgumentParser:
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--procedural", type=int, metavar="N", help="N built-in random objects")
     source.add_argument("--meshes", metavar="DIR", help="folder of mesh files (ShapeNet and GSO layouts understood)")
-    p.add_argument("--procedural-version", type=int, choices=(1, 2), default=d.procedural_version,
-                   help="procedural generator: 1 = textured primitives (the first training sets), "
-                        "2 = household-object-like parts and materials (default)")
-    p.add_argument("--texture-photos", metavar="DIR",
-                   help="photos for version 2's photographic textures (default: scikit-image's train photos)")
-    p.add_argument("--sphere-fraction", type=float, default=d.sphere_fraction, metavar="F",
-                   help="share of objects (chosen by seed) viewed over the whole sphere with --sphere-roll "
-                        "instead of --elevation/--roll (default %(default)s)")
-    p.add_argument("--sphere-roll", type=float, default=d.sphere_roll, metavar="DEG",
-                   help="roll of the whole-sphere objects, uniform in +-DEG (default %(default)s)")
+    p.add_argument(
+        "--procedural-version",
+        type=int,
+        choices=(1, 2),
+        default=d.procedural_version,
+        help="procedural generator: 1 = textured primitives (the first training sets), "
+        "2 = household-object-like parts and materials (default)",
+    )
+    p.add_argument(
+        "--texture-photos",
+        metavar="DIR",
+        help="photos for version 2's photographic textures (default: scikit-image's train photos)",
+    )
+    p.add_argument(
+        "--sphere-fraction",
+        type=float,
+        default=d.sphere_fraction,
+        metavar="F",
+        help="share of objects (chosen by seed) viewed over the whole sphere with --sphere-roll "
+        "instead of --elevation/--roll (default %(default)s)",
+    )
+    p.add_argument(
+        "--sphere-roll",
+        type=float,
+        default=d.sphere_roll,
+        metavar="DEG",
+        help="roll of the whole-sphere objects, uniform in +-DEG (default %(default)s)",
+    )
     p.add_argument("--views", type=int, default=d.views, help="views per object (default %(default)s)")
     p.add_argument("--size", type=int, default=d.size, help="crop size in pixels (default %(default)s)")
-    p.add_argument("--render-size", type=int, default=d.render_size,
-                   help="full render size; default 2 x --size")
+    p.add_argument("--render-size", type=int, default=d.render_size, help="full render size; default 2 x --size")
     p.add_argument("--seed", type=int, default=0, help="everything (objects, cameras, lights, splits) follows it")
-    p.add_argument("--elevation", type=float, nargs=2, default=d.elevation, metavar=("MIN", "MAX"),
-                   help="camera elevation range in degrees, uniform on the sphere's area (default -10 80: "
-                        "tabletop; -90 90: whole sphere)")
+    p.add_argument(
+        "--elevation",
+        type=float,
+        nargs=2,
+        default=d.elevation,
+        metavar=("MIN", "MAX"),
+        help="camera elevation range in degrees, uniform on the sphere's area (default -10 80: "
+        "tabletop; -90 90: whole sphere)",
+    )
     p.add_argument("--roll", type=float, default=d.roll, help="in-plane roll, uniform in +-ROLL degrees (default 0)")
     p.add_argument("--distance", type=float, default=d.distance, help="camera distance in object radii (default 3)")
-    p.add_argument("--distance-jitter", type=float, default=d.distance_jitter,
-                   help="relative distance jitter, uniform in +-J (default %(default)s)")
-    p.add_argument("--margin", type=float, default=d.margin,
-                   help="crop margin on each side, as a fraction of the tight box (default %(default)s)")
-    p.add_argument("--up-axis", choices=("x", "y", "z"), default=d.up_axis,
-                   help="object axis that elevation is measured from (default z; ShapeNet/glTF: y)")
-    p.add_argument("--split-fractions", type=float, nargs=3, default=d.split_fractions,
-                   metavar=("TRAIN", "VAL", "TEST"), help="object split fractions (default 0.9 0.05 0.05)")
-    p.add_argument("--backgrounds", metavar="DIR", help="also write views_bg/ composited on random crops of these images")
-    p.add_argument("--builtin-backgrounds", action="store_true",
-                   help="also write views_bg/ composited on built-in procedural backgrounds")
+    p.add_argument(
+        "--distance-jitter",
+        type=float,
+        default=d.distance_jitter,
+        help="relative distance jitter, uniform in +-J (default %(default)s)",
+    )
+    p.add_argument(
+        "--margin",
+        type=float,
+        default=d.margin,
+        help="crop margin on each side, as a fraction of the tight box (default %(default)s)",
+    )
+    p.add_argument(
+        "--up-axis",
+        choices=("x", "y", "z"),
+        default=d.up_axis,
+        help="object axis that elevation is measured from (default z; ShapeNet/glTF: y)",
+    )
+    p.add_argument(
+        "--split-fractions",
+        type=float,
+        nargs=3,
+        default=d.split_fractions,
+        metavar=("TRAIN", "VAL", "TEST"),
+        help="object split fractions (default 0.9 0.05 0.05)",
+    )
+    p.add_argument(
+        "--backgrounds", metavar="DIR", help="also write views_bg/ composited on random crops of these images"
+    )
+    p.add_argument(
+        "--builtin-backgrounds",
+        action="store_true",
+        help="also write views_bg/ composited on built-in procedural backgrounds",
+    )
     p.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -58,12 +104,24 @@ def parser() -> argparse.ArgumentParser:
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(
-        size=args.size, views=args.views, render_size=args.render_size, elevation=tuple(args.elevation),
-        roll=args.roll, distance=args.distance, distance_jitter=args.distance_jitter, margin=args.margin,
-        up_axis=args.up_axis, procedural=args.procedural or 0, procedural_version=args.procedural_version,
-        texture_photos=args.texture_photos, sphere_fraction=args.sphere_fraction, sphere_roll=args.sphere_roll,
-        meshes=args.meshes, backgrounds=args.backgrounds,
-        builtin_backgrounds=args.builtin_backgrounds, split_fractions=tuple(args.split_fractions),
+        size=args.size,
+        views=args.views,
+        render_size=args.render_size,
+        elevation=tuple(args.elevation),
+        roll=args.roll,
+        distance=args.distance,
+        distance_jitter=args.distance_jitter,
+        margin=args.margin,
+        up_axis=args.up_axis,
+        procedural=args.procedural or 0,
+        procedural_version=args.procedural_version,
+        texture_photos=args.texture_photos,
+        sphere_fraction=args.sphere_fraction,
+        sphere_roll=args.sphere_roll,
+        meshes=args.meshes,
+        backgrounds=args.backgrounds,
+        builtin_backgrounds=args.builtin_backgrounds,
+        split_fractions=tuple(args.split_fractions),
     )
 
 

@@ -28,8 +28,9 @@ def look_at_views(azimuth_deg, elevation_deg, distance: float = Settings.distanc
     return R, -np.einsum("vij,vj->vi", R, centres)
 
 
-def render_crops(geometry, R: np.ndarray, t: np.ndarray, crop_size: int, rng: np.random.Generator,
-                 settings: Settings | None = None) -> np.ndarray:
+def render_crops(
+    geometry, R: np.ndarray, t: np.ndarray, crop_size: int, rng: np.random.Generator, settings: Settings | None = None
+) -> np.ndarray:
     """Renders ``geometry`` from cameras (R (V, 3, 3), t (V, 3)) with random lighting from ``rng`` and
     crops each view as data_gen does (its intrinsics, full render size and crop box): (V, S, S, 4)
     uint8 RGBA, alpha the object mask. ``settings``: data_gen's defaults at ``crop_size`` when None."""

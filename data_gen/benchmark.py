@@ -40,14 +40,17 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.objects < args.workers + 2:
         parser.error("--objects must exceed --workers by at least 2 for a steady-state rate")
-    settings = Settings(procedural=args.objects, views=args.views, size=args.size,
-                        procedural_version=args.procedural_version)
+    settings = Settings(
+        procedural=args.objects, views=args.views, size=args.size, procedural_version=args.procedural_version
+    )
     results = [measure(settings, args.workers) for _ in range(args.repeats)]
     steady = statistics.median(r[0] for r in results)
     overall = statistics.median(r[1] for r in results)
-    print(f"version {args.procedural_version}: {args.objects} objects x {args.views} views at {args.size}x{args.size} "
-          f"(render {settings.full_render_size}), {args.workers} workers, {os.cpu_count()} CPUs, "
-          f"median of {args.repeats}: {steady:.0f} views/s steady, {overall:.0f} views/s end to end")
+    print(
+        f"version {args.procedural_version}: {args.objects} objects x {args.views} views at {args.size}x{args.size} "
+        f"(render {settings.full_render_size}), {args.workers} workers, {os.cpu_count()} CPUs, "
+        f"median of {args.repeats}: {steady:.0f} views/s steady, {overall:.0f} views/s end to end"
+    )
 
 
 if __name__ == "__main__":

@@ -68,8 +68,11 @@ def sample_views(
     # Directions in a z-up frame, then carried to the object's up axis.
     dirs = np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], -1)
     up = _UP_AXES[up_axis]
-    z_up_to_object = {"z": np.eye(3), "y": np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0.0]]),
-                      "x": np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0.0]])}[up_axis]
+    z_up_to_object = {
+        "z": np.eye(3),
+        "y": np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0.0]]),
+        "x": np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0.0]]),
+    }[up_axis]
     centres = (dirs @ z_up_to_object.T) * dist[:, None]
     R = roll_matrices(roll) @ look_at(centres, up)
     t = -np.einsum("vij,vj->vi", R, centres)

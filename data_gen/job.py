@@ -72,8 +72,10 @@ class Settings:
         if self.texture_photos is not None and not Path(self.texture_photos).is_dir():
             raise ValueError(f"--texture-photos: {self.texture_photos} is not a folder")
         if not 0.0 <= self.distance_jitter < 1.0 or self.distance * (1.0 - self.distance_jitter) <= 1.0:
-            raise ValueError(f"--distance {self.distance} with --distance-jitter {self.distance_jitter} "
-                             "must keep the camera outside the unit sphere (distance * (1 - jitter) > 1)")
+            raise ValueError(
+                f"--distance {self.distance} with --distance-jitter {self.distance_jitter} "
+                "must keep the camera outside the unit sphere (distance * (1 - jitter) > 1)"
+            )
         if not 0.0 <= self.margin <= 1.0:
             raise ValueError(f"--margin must be in [0, 1], got {self.margin}")
         if self.up_axis not in ("x", "y", "z"):
@@ -177,8 +179,9 @@ def render_crops(settings: Settings, geometry, R: np.ndarray, t: np.ndarray, lig
     black, K (3, 3) of the full render, crop boxes (V, 4) [x0, y0, x1, y1])."""
     size = settings.full_render_size
     K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
-    rgb, mask = render.render_views(render.to_pyrender_mesh(geometry), R, t, K,
-                                    render.sample_lights(lights_rng, len(R)), size)
+    rgb, mask = render.render_views(
+        render.to_pyrender_mesh(geometry), R, t, K, render.sample_lights(lights_rng, len(R)), size
+    )
     boxes = writer.crop_boxes(mask, settings.margin)
     return np.stack([writer.crop_rgba(rgb[v], mask[v], boxes[v], settings.size) for v in range(len(R))]), K, boxes
 
@@ -189,9 +192,18 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
         geometry, centre, radius = load_object(settings, seed, spec)
         rngs = object_rngs(seed, spec)
         mode = view_mode(settings, seed, spec)
-        elevation, roll = ((-90.0, 90.0), settings.sphere_roll) if mode == "sphere" else (settings.elevation, settings.roll)
-        R, t = cameras.sample_views(rngs["cameras"], settings.views, elevation, roll,
-                                    settings.distance, settings.distance_jitter, settings.up_axis)
+        elevation, roll = (
+            ((-90.0, 90.0), settings.sphere_roll) if mode == "sphere" else (settings.elevation, settings.roll)
+        )
+        R, t = cameras.sample_views(
+            rngs["cameras"],
+            settings.views,
+            elevation,
+            roll,
+            settings.distance,
+            settings.distance_jitter,
+            settings.up_axis,
+        )
         crops, K, boxes = render_crops(settings, geometry, R, t, rngs["lights"])
         size = settings.full_render_size
         files = {f"views/{v:04d}.png": writer.encode_png(crops[v]) for v in range(len(R))}
@@ -201,8 +213,15 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
 
             composited = composite(crops[..., :3], crops[..., 3].astype(np.float32) / 255.0, backgrounds)
             files.update({f"views_bg/{v:04d}.png": writer.encode_png(composited[v]) for v in range(len(R))})
-        arrays = {"R": R, "t": t, "K": np.broadcast_to(K, (len(R), 3, 3)), "crop_box": boxes,
-                  "render_size": np.int64(size), "object_centre": centre, "object_radius": np.float64(radius)}
+        arrays = {
+            "R": R,
+            "t": t,
+            "K": np.broadcast_to(K, (len(R), 3, 3)),
+            "crop_box": boxes,
+            "render_size": np.int64(size),
+            "object_centre": centre,
+            "object_radius": np.float64(radius),
+        }
         writer.write_object(objects_dir, spec.name, files, arrays)
         return {"name": spec.name, "num_views": len(R), "views": mode}
     except Exception as error:  # noqa: BLE001 - any failure of one object is recorded, the run goes on
@@ -221,9 +240,14 @@ def versions() -> dict[str, str]:
     import pyrender
     import trimesh
 
-    return {"python": platform.python_version(), "numpy": np.__version__, "trimesh": trimesh.__version__,
-            "pyrender": pyrender.__version__, "opencv": cv2.__version__,
-            "gl_platform": os.environ.get("PYOPENGL_PLATFORM", "")}
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "trimesh": trimesh.__version__,
+        "pyrender": pyrender.__version__,
+        "opencv": cv2.__version__,
+        "gl_platform": os.environ.get("PYOPENGL_PLATFORM", ""),
+    }
 
 
 class _Manifest:
@@ -231,8 +255,13 @@ class _Manifest:
 
     def __init__(self, path: Path, settings: Settings, seed: int, specs: list[ObjectSpec], splits: dict[str, str]):
         self.path, self.specs, self.splits = path, specs, splits
-        self.header = {"format": writer.FORMAT, "format_version": writer.FORMAT_VERSION,
-                       "settings": settings.to_json(), "seed": seed, "versions": versions()}
+        self.header = {
+            "format": writer.FORMAT,
+            "format_version": writer.FORMAT_VERSION,
+            "settings": settings.to_json(),
+            "seed": seed,
+            "versions": versions(),
+        }
         self.results: dict[str, dict] = {}
         self.last_write = 0.0
 
@@ -242,8 +271,10 @@ class _Manifest:
         old = json.loads(self.path.read_text())
         for key in ("format", "format_version", "settings", "seed"):
             if old.get(key) != self.header[key]:
-                raise ValueError(f"--out {self.path.parent} holds a render with another {key} "
-                                 f"({old.get(key)!r}); use a new --out folder to render these settings")
+                raise ValueError(
+                    f"--out {self.path.parent} holds a render with another {key} "
+                    f"({old.get(key)!r}); use a new --out folder to render these settings"
+                )
 
     def data(self, complete: bool) -> dict:
         objects, failed = [], []
@@ -254,8 +285,15 @@ class _Manifest:
             if "error" in result:
                 failed.append({"name": spec.name, "source": spec.source, "error": result["error"]})
             else:
-                objects.append({"name": spec.name, "source": spec.source, "split": self.splits[spec.name],
-                                "num_views": result["num_views"], "views": result["views"]})
+                objects.append(
+                    {
+                        "name": spec.name,
+                        "source": spec.source,
+                        "split": self.splits[spec.name],
+                        "num_views": result["num_views"],
+                        "views": result["views"],
+                    }
+                )
         return {**self.header, "complete": complete, "objects": objects, "failed": failed}
 
     def write(self, complete: bool = False, force: bool = False) -> None:
@@ -317,13 +355,21 @@ def run(settings: Settings, seed: int, out: str | Path, workers: int = 1, progre
     pending = []
     for spec in specs:
         if (objects_dir / spec.name).is_dir():
-            manifest.results[spec.name] = {"name": spec.name, "num_views": settings.views,
-                                           "views": view_mode(settings, seed, spec)}
+            manifest.results[spec.name] = {
+                "name": spec.name,
+                "num_views": settings.views,
+                "views": view_mode(settings, seed, spec),
+            }
         else:
             pending.append(spec)
     manifest.write(force=True)
-    bar = tqdm(total=len(specs) * settings.views, initial=(len(specs) - len(pending)) * settings.views,
-               unit="view", disable=not progress, smoothing=0.1)
+    bar = tqdm(
+        total=len(specs) * settings.views,
+        initial=(len(specs) - len(pending)) * settings.views,
+        unit="view",
+        disable=not progress,
+        smoothing=0.1,
+    )
 
     def on_result(result: dict) -> None:
         manifest.results[result["name"]] = result

@@ -50,8 +50,9 @@ PRIMITIVES = {
     "cylinder": lambda rng: trimesh.creation.cylinder(radius=0.5, height=1.0, sections=24),
     "cone": lambda rng: trimesh.creation.cone(radius=0.5, height=1.0, sections=24),
     "sphere": lambda rng: trimesh.creation.icosphere(subdivisions=2, radius=0.5),
-    "torus": lambda rng: trimesh.creation.torus(major_radius=0.5, minor_radius=rng.uniform(0.1, 0.25),
-                                                major_sections=24, minor_sections=12),
+    "torus": lambda rng: trimesh.creation.torus(
+        major_radius=0.5, minor_radius=rng.uniform(0.1, 0.25), major_sections=24, minor_sections=12
+    ),
     "capsule": lambda rng: trimesh.creation.capsule(height=0.8, radius=0.3, count=[12, 12]),
     "extrusion": _star_extrusion,
 }
@@ -69,7 +70,9 @@ def procedural_texture(rng: np.random.Generator, size: int = TEXTURE_SIZE) -> np
     kind = rng.choice(["stripes", "checkers", "noise", "flat"])
     if kind == "stripes":
         theta = rng.uniform(0, np.pi)
-        weight = (np.sin(2 * np.pi * rng.integers(2, 7) * (np.cos(theta) * xx + np.sin(theta) * yy)) > 0).astype(np.float32)
+        weight = (np.sin(2 * np.pi * rng.integers(2, 7) * (np.cos(theta) * xx + np.sin(theta) * yy)) > 0).astype(
+            np.float32
+        )
     elif kind == "checkers":
         cells = rng.integers(2, 6)
         weight = ((np.floor(xx * cells) + np.floor(yy * cells)) % 2).astype(np.float32)
@@ -118,8 +121,9 @@ def _make_part(rng: np.random.Generator, anchor: np.ndarray, reach: float) -> tu
     return place_part(local, transform, texture, roughness=float(rng.uniform(0.4, 1.0)))
 
 
-def place_part(local: trimesh.Trimesh, transform: np.ndarray, texture: np.ndarray, roughness: float,
-               metallic: float = 0.0) -> tuple[trimesh.Trimesh, Part]:
+def place_part(
+    local: trimesh.Trimesh, transform: np.ndarray, texture: np.ndarray, roughness: float, metallic: float = 0.0
+) -> tuple[trimesh.Trimesh, Part]:
     """``local`` moved by ``transform`` (4, 4), with smoothed normals and box-projected UVs taken in
     its own frame (the texture moves with it). Returns (the placed mesh, its Part)."""
     placed = local.copy()

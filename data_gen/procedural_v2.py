@@ -41,8 +41,13 @@ def _ring_mesh(rings: np.ndarray, caps: bool = True) -> trimesh.Trimesh:
         first, last = len(vertices), len(vertices) + 1
         vertices = np.concatenate([vertices, rings[0].mean(0, keepdims=True), rings[-1].mean(0, keepdims=True)])
         ring0, ring1 = idx[0], idx[-1]
-        faces = np.concatenate([faces, np.stack([np.full(k, first), np.roll(ring0, -1), ring0], -1),
-                                np.stack([np.full(k, last), ring1, np.roll(ring1, -1)], -1)])
+        faces = np.concatenate(
+            [
+                faces,
+                np.stack([np.full(k, first), np.roll(ring0, -1), ring0], -1),
+                np.stack([np.full(k, last), ring1, np.roll(ring1, -1)], -1),
+            ]
+        )
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     if caps and mesh.volume < 0:
         mesh.invert()
@@ -54,8 +59,9 @@ def _star_section(rng: np.random.Generator, roughness: float) -> np.ndarray:
     theta = np.linspace(0.0, 2.0 * np.pi, _SECTIONS, endpoint=False)
     kind = rng.integers(3)
     if kind == 0:  # smooth random radius
-        radius = 1.0 + sum(rng.uniform(-roughness, roughness) * np.cos(f * theta + rng.uniform(0, 2 * np.pi))
-                           for f in (1, 2, 3))
+        radius = 1.0 + sum(
+            rng.uniform(-roughness, roughness) * np.cos(f * theta + rng.uniform(0, 2 * np.pi)) for f in (1, 2, 3)
+        )
     elif kind == 1:  # rounded rectangle (superellipse)
         aspect, power = rng.uniform(0.4, 1.0), rng.uniform(3.0, 8.0)
         radius = (np.abs(np.cos(theta)) ** power + np.abs(np.sin(theta) / aspect) ** power) ** (-1.0 / power)
@@ -133,8 +139,11 @@ def handle_arc(rng: np.random.Generator, span: float) -> trimesh.Trimesh:
     rings = []
     for a in angles:
         radial, tangent_normal = np.array([np.cos(a), 0, np.sin(a)]), np.array([0, 1.0, 0])
-        pts = centre + bend * radial + thickness * (np.cos(theta)[:, None] * radial * flat
-                                                    + np.sin(theta)[:, None] * tangent_normal)
+        pts = (
+            centre
+            + bend * radial
+            + thickness * (np.cos(theta)[:, None] * radial * flat + np.sin(theta)[:, None] * tangent_normal)
+        )
         rings.append(pts)
     return _ring_mesh(np.array(rings))
 
@@ -147,7 +156,9 @@ def blob(rng: np.random.Generator) -> trimesh.Trimesh:
     for _ in range(int(rng.integers(2, 6))):
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
-        radius += rng.uniform(0.03, 0.1) * np.sin(rng.uniform(0.7, 2.2) * (d @ axis) * np.pi + rng.uniform(0, 2 * np.pi))
+        radius += rng.uniform(0.03, 0.1) * np.sin(
+            rng.uniform(0.7, 2.2) * (d @ axis) * np.pi + rng.uniform(0, 2 * np.pi)
+        )
     mesh.vertices = 0.5 * d * radius[:, None] * rng.uniform(0.6, 1.0, 3)
     return mesh
 
@@ -170,7 +181,9 @@ def flat_part(rng: np.random.Generator) -> trimesh.Trimesh:
         width = rng.uniform(0.1, 0.3) * (1 - s ** rng.uniform(1.5, 4)) + 0.01
         ring = np.concatenate([np.stack([s * length, width], -1), np.stack([s[::-1] * length, -width[::-1]], -1)])
         ring[:, 0] -= length / 2
-        rings = np.stack([np.concatenate([ring, np.full((len(ring), 1), z)], -1) for z in (-thickness / 2, thickness / 2)])
+        rings = np.stack(
+            [np.concatenate([ring, np.full((len(ring), 1), z)], -1) for z in (-thickness / 2, thickness / 2)]
+        )
         return _ring_mesh(rings)
     section = _star_section(rng, 0.1)
     return _loft(section * [0.5, rng.uniform(0.15, 0.5)], np.ones(2), np.array([-thickness / 2, thickness / 2]))
@@ -180,7 +193,9 @@ def lofted(rng: np.random.Generator) -> trimesh.Trimesh:
     """A loft of a random section along a bent, tapering path (handles, bodies), or a plain extrusion."""
     levels = 2 if rng.random() < 0.4 else 8
     heights = np.linspace(-0.5, 0.5, levels)
-    radii = np.interp(heights, [-0.5, 0.5], rng.uniform(0.12, 0.3, 2)) if levels > 2 else np.full(2, rng.uniform(0.15, 0.4))
+    radii = (
+        np.interp(heights, [-0.5, 0.5], rng.uniform(0.12, 0.3, 2)) if levels > 2 else np.full(2, rng.uniform(0.15, 0.4))
+    )
     bend = rng.uniform(-0.25, 0.25, 2) * (levels > 2)
     offsets = bend[None] * (heights[:, None] + 0.5) ** 2
     return _loft(_star_section(rng, 0.15), radii, heights, offsets)
@@ -193,11 +208,18 @@ def _primitive(rng: np.random.Generator) -> trimesh.Trimesh:
     return mesh
 
 
-_SHAPES = {"blob": blob, "rounded_box": rounded_box, "flat": flat_part, "lofted": lofted, "primitive": _primitive,
-           "vessel": lambda rng: vessel(rng)[1]}
+_SHAPES = {
+    "blob": blob,
+    "rounded_box": rounded_box,
+    "flat": flat_part,
+    "lofted": lofted,
+    "primitive": _primitive,
+    "vessel": lambda rng: vessel(rng)[1],
+}
 
 
 # --- materials ---------------------------------------------------------------------------------
+
 
 def plain_colour(rng: np.random.Generator) -> np.ndarray:
     """RGB float32 (3,): 60% neutral (grey, white, black, low saturation), 40% any hue, moderate saturation."""
@@ -238,6 +260,7 @@ def random_finish(rng: np.random.Generator) -> tuple[float, float]:
 
 
 # --- assembly ----------------------------------------------------------------------------------
+
 
 def _frame(z_axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A random rotation (3, 3) whose third column is ``z_axis``."""
@@ -283,8 +306,11 @@ def _shapes(rng: np.random.Generator) -> list[tuple[trimesh.Trimesh, np.ndarray]
         head = flat_part(rng) if rng.random() < 0.6 else _SHAPES[str(rng.choice(["rounded_box", "primitive"]))](rng)
         head_size = rng.uniform(0.5, 1.1)
         head_extent = head_size * (head.bounds[1] - head.bounds[0]).max()
-        rotation = _frame(np.array([0, 0, 1.0]), rng) if rng.random() < 0.5 else trimesh.transformations.rotation_matrix(
-            np.pi / 2, [0, 1, 0])[:3, :3]
+        rotation = (
+            _frame(np.array([0, 0, 1.0]), rng)
+            if rng.random() < 0.5
+            else trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])[:3, :3]
+        )
         parts.append((head, _transform(rotation, head_size, [0, 0, handle_length / 2 + 0.4 * head_extent])))
         extras = int(rng.integers(0, 2))
     elif archetype == "toy":

@@ -118,12 +118,18 @@ def _atlas_primitive(parts: list[Part]):
     inset = 1.0 / texels  # keeps linear filtering inside each part's tile
     uvs = [np.stack([(k + inset + p.uvs[:, 0] * (1 - 2 * inset)) / n, p.uvs[:, 1]], -1) for k, p in enumerate(parts)]
     material = pyrender.MetallicRoughnessMaterial(
-        baseColorTexture=pyrender.Texture(source=np.concatenate([p.texture for p in parts], axis=1), source_channels="RGB"),
+        baseColorTexture=pyrender.Texture(
+            source=np.concatenate([p.texture for p in parts], axis=1), source_channels="RGB"
+        ),
         metallicFactor=float(np.mean([p.metallic for p in parts])),
-        roughnessFactor=float(np.mean([p.roughness for p in parts])))
-    return pyrender.Primitive(positions=np.concatenate([p.positions for p in parts]),
-                              normals=np.concatenate([p.normals for p in parts]),
-                              texcoord_0=np.concatenate(uvs).astype(np.float32), material=material)
+        roughnessFactor=float(np.mean([p.roughness for p in parts])),
+    )
+    return pyrender.Primitive(
+        positions=np.concatenate([p.positions for p in parts]),
+        normals=np.concatenate([p.normals for p in parts]),
+        texcoord_0=np.concatenate(uvs).astype(np.float32),
+        material=material,
+    )
 
 
 def to_pyrender_mesh(obj):
@@ -133,14 +139,18 @@ def to_pyrender_mesh(obj):
     if obj and isinstance(obj[0], Part):
         return pyrender.Mesh(primitives=[_atlas_primitive(obj)])
     # Per-face colours cannot be smooth-shaded in pyrender: those geometries are drawn flat.
-    return pyrender.Mesh(primitives=[
-        primitive for geometry in obj
-        for primitive in pyrender.Mesh.from_trimesh(geometry, smooth=geometry.visual.kind != "face").primitives
-    ])
+    return pyrender.Mesh(
+        primitives=[
+            primitive
+            for geometry in obj
+            for primitive in pyrender.Mesh.from_trimesh(geometry, smooth=geometry.visual.kind != "face").primitives
+        ]
+    )
 
 
-def render_views(mesh, R: np.ndarray, t: np.ndarray, K: np.ndarray, lights: dict[str, np.ndarray],
-                 render_size: int) -> tuple[np.ndarray, np.ndarray]:
+def render_views(
+    mesh, R: np.ndarray, t: np.ndarray, K: np.ndarray, lights: dict[str, np.ndarray], render_size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Renders ``mesh`` (pyrender.Mesh, object frame = world) from V OpenCV cameras.
 
     R (V, 3, 3), t (V, 3), K (3, 3), lights from :func:`sample_lights`.

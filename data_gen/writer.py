@@ -49,7 +49,7 @@ def crop_rgba(rgb: np.ndarray, mask: np.ndarray, box: np.ndarray, size: int) -> 
     h, w = mask.shape
     window = np.zeros((y1 - y0, x1 - x0, 4), np.uint8)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-    window[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = rgba[sy0:sy1, sx0:sx1]
+    window[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = rgba[sy0:sy1, sx0:sx1]
     interpolation = cv2.INTER_AREA if x1 - x0 >= size else cv2.INTER_LINEAR
     return cv2.resize(window, (size, size), interpolation=interpolation)
 

@@ -15,8 +15,9 @@ import os
 import re
 import shlex
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,7 +33,7 @@ UNSEEN_STREAM = 0xE5E7  # seeds the figures' objects apart from data_gen's (seed
 RESULTS_HEADER = (
     "# Results of the experiment scripts\n\n"
     "Each section below is written by the script it names (see experiments/README.md), with the exact\n"
-    "command and the date of the run. Sections still marked \"not run yet\" hold no numbers.\n"
+    'command and the date of the run. Sections still marked "not run yet" hold no numbers.\n'
 )
 
 
@@ -56,8 +57,10 @@ def write_section(results_path, name: str, title: str, body: str, command: str) 
     """
     path = Path(results_path)
     begin, end = markers(name)
-    section = (f"{begin}\n## {title}\n\nCommand: `{command}`\n\nDate: {datetime.date.today().isoformat()}\n\n"
-               f"{body.strip()}\n{end}")
+    section = (
+        f"{begin}\n## {title}\n\nCommand: `{command}`\n\nDate: {datetime.date.today().isoformat()}\n\n"
+        f"{body.strip()}\n{end}"
+    )
     text = path.read_text() if path.exists() else RESULTS_HEADER
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
     if pattern.search(text):
@@ -222,8 +225,10 @@ def train_or_reuse(config, workdir) -> Path:
         stored, wanted = (_flatten(json.loads(text)) for text in (stored_file.read_text(), config.to_json()))
         differing = sorted(key for key in set(stored) | set(wanted) if stored.get(key) != wanted.get(key))
         if differing:
-            raise ValueError(f"{workdir} holds a run with another config (differs in {', '.join(differing)}); "
-                             "delete it or pass another --runs folder")
+            raise ValueError(
+                f"{workdir} holds a run with another config (differs in {', '.join(differing)}); "
+                "delete it or pass another --runs folder"
+            )
     if checkpoint.latest_step(workdir) >= config.train.num_steps:
         print(f"reusing the finished run {workdir}", file=sys.stderr)
         return workdir

@@ -60,13 +60,19 @@ def download(folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     found = _cached_package(folder)
     if found is None:
-        result = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", PYBULLET, "-d", str(folder)],
-                                capture_output=True, text=True, check=False)
+        result = subprocess.run(
+            [sys.executable, "-m", "pip", "download", "--no-deps", PYBULLET, "-d", str(folder)],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
         found = _cached_package(folder)
         if found is None:
-            raise ValueError(f"could not download {PYBULLET} (offline?) and no wheel or sdist is cached in {folder}: "
-                             f"put one there (pip download --no-deps {PYBULLET} -d {folder}). pip said: "
-                             f"{(result.stderr.strip().splitlines() or ['nothing'])[-1]}")
+            raise ValueError(
+                f"could not download {PYBULLET} (offline?) and no wheel or sdist is cached in {folder}: "
+                f"put one there (pip download --no-deps {PYBULLET} -d {folder}). pip said: "
+                f"{(result.stderr.strip().splitlines() or ['nothing'])[-1]}"
+            )
     return found
 
 
@@ -94,11 +100,12 @@ class PybulletData:
 
             def read(name):
                 return archive.extractfile(name).read()
+
         prefixes = [n[: -len("bunny.obj")] for n in names if n.endswith("pybullet_data/bunny.obj")]
         if not prefixes:
             raise ValueError(f"{source} holds no pybullet_data/ folder")
         prefix = min(prefixes, key=len)
-        self._members = {n[len(prefix):] for n in names if n.startswith(prefix)}
+        self._members = {n[len(prefix) :] for n in names if n.startswith(prefix)}
         self._read = lambda member: read(prefix + member)
 
     def read(self, member: str) -> bytes:
@@ -204,8 +211,11 @@ def assemble_robot(data: PybulletData, urdf_member: str, scratch: Path):
                 continue
             member = str(robot_dir / mesh.get("filename").removeprefix("package://"))
             local = scratch / member
-            for name, content in _obj_with_materials(data, member).items() if member.endswith(".obj") else \
-                    [(Path(member).name, data.read(member))]:
+            for name, content in (
+                _obj_with_materials(data, member).items()
+                if member.endswith(".obj")
+                else [(Path(member).name, data.read(member))]
+            ):
                 _write_atomic(local.parent / name, content)
             scale = np.diag([*np.array(mesh.get("scale", "1 1 1").split(), float), 1.0])
             material = visual.find("material")
@@ -221,17 +231,21 @@ def assemble_robot(data: PybulletData, urdf_member: str, scratch: Path):
                 else:
                     factor = np.array(rgba.split(), float) if rgba else np.array(UNCOLOURED_RGBA)
                     geometry.visual = trimesh.visual.TextureVisuals(
-                        material=trimesh.visual.material.PBRMaterial(baseColorFactor=(factor * 255).astype(np.uint8)))
-                scene.add_geometry(geometry, geom_name=f"{link_name}_{k}_{g}",
-                                   transform=link_pose @ _origin(visual) @ scale)
+                        material=trimesh.visual.material.PBRMaterial(baseColorFactor=(factor * 255).astype(np.uint8))
+                    )
+                scene.add_geometry(
+                    geometry, geom_name=f"{link_name}_{k}_{g}", transform=link_pose @ _origin(visual) @ scale
+                )
     return scene
 
 
 def extract(data: PybulletData, meshes_dir: Path, scratch: Path) -> list[dict]:
     """Writes the dev meshes into ``meshes_dir`` (skipping files already there); returns their sources."""
     sources = []
-    for target, (member, rotation) in [*((f"random_urdfs/{i}.obj", (f"random_urdfs/{i}/{i}.obj", None))
-                                         for i in RANDOM_URDF_IDS), *SINGLE_MESHES.items()]:
+    for target, (member, rotation) in [
+        *((f"random_urdfs/{i}.obj", (f"random_urdfs/{i}/{i}.obj", None)) for i in RANDOM_URDF_IDS),
+        *SINGLE_MESHES.items(),
+    ]:
         sources.append({"file": target, "source": member, "to_z_up": "rpy 90 0 0" if rotation else "none"})
         if not (meshes_dir / target).exists():
             _extract_obj(data, member, meshes_dir / target, rotation)
@@ -249,18 +263,36 @@ def render(meshes_dir: Path, data_dir: Path, workers: int) -> None:
     """Renders every dataset of :data:`RENDERS` (data_gen resumes and skips finished objects)."""
     repo = Path(__file__).resolve().parent.parent
     for name, extra in RENDERS.items():
-        command = [sys.executable, "-m", "data_gen", "render", "--meshes", str(meshes_dir), "--out",
-                   str(data_dir / name), *RENDER_OPTIONS, *extra, "--workers", str(workers)]
+        command = [
+            sys.executable,
+            "-m",
+            "data_gen",
+            "render",
+            "--meshes",
+            str(meshes_dir),
+            "--out",
+            str(data_dir / name),
+            *RENDER_OPTIONS,
+            *extra,
+            "--workers",
+            str(workers),
+        ]
         print(" ".join(command), flush=True)
         subprocess.run(command, cwd=repo, check=True)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python experiments/dev_meshes.py", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python experiments/dev_meshes.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--cache", type=Path, default=default_cache(), help="root of dev_meshes/ and data/")
-    parser.add_argument("--pybullet-data", type=Path,
-                        help="an extracted pybullet_data folder, wheel or sdist to use instead of downloading")
+    parser.add_argument(
+        "--pybullet-data",
+        type=Path,
+        help="an extracted pybullet_data folder, wheel or sdist to use instead of downloading",
+    )
     parser.add_argument("--workers", type=int, default=2, help="render processes (default 2)")
     parser.add_argument("--no-render", action="store_true", help="only download and extract")
     args = parser.parse_args(argv)

@@ -15,6 +15,7 @@ import argparse
 
 import common
 import jax
+
 from effgrot_jax import encoders
 
 NAME = "encoders_table"
@@ -42,7 +43,9 @@ def parameter_count(name: str) -> int:
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     common.add_run_args(parser)
-    parser.add_argument("--encoders", default="taef2,taesd,sdvae", help=f"comma-separated, of {', '.join(encoders.NAMES)}")
+    parser.add_argument(
+        "--encoders", default="taef2,taesd,sdvae", help=f"comma-separated, of {', '.join(encoders.NAMES)}"
+    )
     parser.add_argument("--train-refs", default="16,32,64", help="training reference counts (one drawn per step)")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
@@ -63,13 +66,23 @@ def main(argv: list[str]) -> dict:
         spec = common.run_spec(train_refs, encoder=None if name == base.encoder.name else name)
         runs[name] = common.train_and_evaluate_run(args, spec)
         rows.append(common.acc15_row(label, runs[name]))
-    header = common.acc15_header("encoder (parameters)", next(iter(runs.values()))) if runs else \
-        ["encoder (parameters)", *(f"Acc@15, K={k}" for k in test_refs), *(f"median err (deg), K={k}" for k in test_refs)]
-    body = (f"Every run: `configs/{args.base_config}.py` with the encoder replaced, {args.steps} steps, training "
-            f"references {train_refs}, trained on `{args.data}`; tested on the test split of `{args.test_data}`"
-            + (" (random-init encoders: the base config says so)" if base.encoder.random_init else "") + ".\n\n"
-            + common.markdown_table(header, rows)
-            + ("\n\nRuns: " + ", ".join(f"`{r['workdir']}` (step {r['step']})" for r in runs.values()) if runs else ""))
+    header = (
+        common.acc15_header("encoder (parameters)", next(iter(runs.values())))
+        if runs
+        else [
+            "encoder (parameters)",
+            *(f"Acc@15, K={k}" for k in test_refs),
+            *(f"median err (deg), K={k}" for k in test_refs),
+        ]
+    )
+    body = (
+        f"Every run: `configs/{args.base_config}.py` with the encoder replaced, {args.steps} steps, training "
+        f"references {train_refs}, trained on `{args.data}`; tested on the test split of `{args.test_data}`"
+        + (" (random-init encoders: the base config says so)" if base.encoder.random_init else "")
+        + ".\n\n"
+        + common.markdown_table(header, rows)
+        + ("\n\nRuns: " + ", ".join(f"`{r['workdir']}` (step {r['step']})" for r in runs.values()) if runs else "")
+    )
     common.write_section(args.results, NAME, "Image encoder (paper Table 6)", body, common.command_line(NAME, argv))
     print(body)
     return runs

@@ -12,9 +12,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 import common
+import numpy as np
 
 NAME = "fig_attention"
 FIGURE = "attention.png"
@@ -65,8 +64,13 @@ def main(argv: list[str]) -> dict:
     geometry = common.unseen_objects(args.object + 1, args.seed)[args.object]
     azimuths = np.tile(np.arange(PER_RING) * 360.0 / PER_RING, len(RING_ELEVATIONS))
     elevations = np.repeat(RING_ELEVATIONS, PER_RING)
-    views = common.render_at(geometry, np.append(azimuths, args.query_az), np.append(elevations, args.query_el),
-                             trained.crop_size, np.random.default_rng([args.seed, args.object]))
+    views = common.render_at(
+        geometry,
+        np.append(azimuths, args.query_az),
+        np.append(elevations, args.query_el),
+        trained.crop_size,
+        np.random.default_rng([args.seed, args.object]),
+    )
     refs = common.Views(views.images[:-1], views.rotations[:-1])
     predicted, attention = common.predict(trained, refs, views.images[-1:])
     attention = attention[0]
@@ -76,16 +80,22 @@ def main(argv: list[str]) -> dict:
     order = np.argsort(-attention)
     table = common.markdown_table(
         ["rank", "reference azimuth", "elevation", "angle to query (deg)", "attention"],
-        [[r + 1, f"{azimuths[i]:.0f}", f"{elevations[i]:.0f}", float(distances[i]), f"{attention[i]:.3f}"]
-         for r, i in enumerate(order)])
+        [
+            [r + 1, f"{azimuths[i]:.0f}", f"{elevations[i]:.0f}", float(distances[i]), f"{attention[i]:.3f}"]
+            for r, i in enumerate(order)
+        ],
+    )
     correlation = rank_correlation(attention, distances)
-    body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}); unseen object {args.object} (seed {args.seed}); "
-            f"query at azimuth {args.query_az:g}, elevation {args.query_el:g}; prediction error {error:.1f} deg. "
-            f"Rank correlation of attention with the reference's angle to the query: {correlation:.2f} "
-            "(negative: nearer references get more attention).\n\n"
-            f"{table}\n\n" + common.figure_markdown(figure, args.results, "attention over references"))
-    common.write_section(args.results, NAME, "Attention over references (paper Figure 5)", body,
-                         common.command_line(NAME, argv))
+    body = (
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}); unseen object {args.object} (seed {args.seed}); "
+        f"query at azimuth {args.query_az:g}, elevation {args.query_el:g}; prediction error {error:.1f} deg. "
+        f"Rank correlation of attention with the reference's angle to the query: {correlation:.2f} "
+        "(negative: nearer references get more attention).\n\n"
+        f"{table}\n\n" + common.figure_markdown(figure, args.results, "attention over references")
+    )
+    common.write_section(
+        args.results, NAME, "Attention over references (paper Figure 5)", body, common.command_line(NAME, argv)
+    )
     print(table)
     return {"attention": attention, "distances": distances, "error": error, "correlation": correlation}
 

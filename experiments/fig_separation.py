@@ -13,9 +13,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 import common
+import numpy as np
 
 NAME = "fig_separation"
 FIGURE = "error_vs_separation.png"
@@ -60,27 +59,40 @@ def main(argv: list[str]) -> np.ndarray:
     azimuths = np.concatenate([query_az, ref_az])
     errors = np.zeros((args.objects, len(query_az), len(separations)))
     for number, geometry in enumerate(common.unseen_objects(args.objects, args.seed)):
-        views = common.render_at(geometry, azimuths, np.full(len(azimuths), args.elevation), crop,
-                                 np.random.default_rng([args.seed, number]))
+        views = common.render_at(
+            geometry, azimuths, np.full(len(azimuths), args.elevation), crop, np.random.default_rng([args.seed, number])
+        )
         latents = trained.encode(views.images)
-        ref_latents = latents[len(query_az):].reshape(len(query_az), len(separations), 2, *latents.shape[1:])
-        ref_rotations = views.rotations[len(query_az):].reshape(len(query_az), len(separations), 2, 3, 3)
+        ref_latents = latents[len(query_az) :].reshape(len(query_az), len(separations), 2, *latents.shape[1:])
+        ref_rotations = views.rotations[len(query_az) :].reshape(len(query_az), len(separations), 2, 3, 3)
         for q in range(len(query_az)):
             for s in range(len(separations)):
-                predicted, _ = common.predict_latents(trained, ref_latents[q, s], ref_rotations[q, s], latents[q:q + 1])
+                predicted, _ = common.predict_latents(
+                    trained, ref_latents[q, s], ref_rotations[q, s], latents[q : q + 1]
+                )
                 errors[number, q, s] = common.angle_deg(predicted[0], views.rotations[q])
     mean_errors = errors.mean(axis=1)
     figure = plot(separations, mean_errors, Path(args.figures) / FIGURE)
     table = common.markdown_table(
         ["separation (deg)", *(f"object {n}" for n in range(args.objects)), "mean", "nearest reference"],
-        [[f"{s:g}", *map(float, mean_errors[:, i]), float(mean_errors[:, i].mean()), float(s)]
-         for i, s in enumerate(separations)])
-    body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}); {args.objects} unseen procedural objects "
-            f"(seed {args.seed}), elevation {args.elevation:g}, {len(query_az)} query azimuths per object; "
-            "mean angular error (deg) of the query given only the two references.\n\n"
-            f"{table}\n\n" + common.figure_markdown(figure, args.results, "error vs angular separation"))
-    common.write_section(args.results, NAME, "Error vs angular separation of two references (paper Figure 6, left)",
-                         body, common.command_line(NAME, argv))
+        [
+            [f"{s:g}", *map(float, mean_errors[:, i]), float(mean_errors[:, i].mean()), float(s)]
+            for i, s in enumerate(separations)
+        ],
+    )
+    body = (
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}); {args.objects} unseen procedural objects "
+        f"(seed {args.seed}), elevation {args.elevation:g}, {len(query_az)} query azimuths per object; "
+        "mean angular error (deg) of the query given only the two references.\n\n"
+        f"{table}\n\n" + common.figure_markdown(figure, args.results, "error vs angular separation")
+    )
+    common.write_section(
+        args.results,
+        NAME,
+        "Error vs angular separation of two references (paper Figure 6, left)",
+        body,
+        common.command_line(NAME, argv),
+    )
     print(table)
     return errors
 

@@ -15,9 +15,9 @@ import argparse
 from pathlib import Path
 from typing import NamedTuple
 
+import common
 import numpy as np
 
-import common
 from effgrot_jax import rotations, viz
 
 NAME = "fig_sphere"
@@ -48,13 +48,26 @@ def layouts(rng: np.random.Generator) -> dict[str, Layout]:
     covered_az, covered_el = spread(32, (0.0, 80.0), (0.0, 360.0))
     cap_az, cap_el = spread(24, (0.0, 80.0), (-60.0, 60.0))
     return {
-        "A": Layout("A: azimuth ring at elevation 20", ring, np.full(len(ring), 20.0), ring + 18.0, np.full(len(ring), 20.0)),
-        "B": Layout("B: elevation arc at azimuth 30", np.full(len(meridian), 30.0), meridian,
-                    np.full(len(meridian) - 1, 30.0), meridian[:-1] + 7.5),
-        "C": Layout("C: query inside the covered upper hemisphere", covered_az, covered_el,
-                    rng.uniform(0.0, 360.0, 10), np.rad2deg(np.arcsin(rng.uniform(np.sin(0.3), np.sin(1.1), 10)))),
-        "D": Layout("D: query outside the coverage", cap_az, cap_el,
-                    rng.uniform(150.0, 210.0, 10), rng.uniform(10.0, 50.0, 10)),
+        "A": Layout(
+            "A: azimuth ring at elevation 20", ring, np.full(len(ring), 20.0), ring + 18.0, np.full(len(ring), 20.0)
+        ),
+        "B": Layout(
+            "B: elevation arc at azimuth 30",
+            np.full(len(meridian), 30.0),
+            meridian,
+            np.full(len(meridian) - 1, 30.0),
+            meridian[:-1] + 7.5,
+        ),
+        "C": Layout(
+            "C: query inside the covered upper hemisphere",
+            covered_az,
+            covered_el,
+            rng.uniform(0.0, 360.0, 10),
+            np.rad2deg(np.arcsin(rng.uniform(np.sin(0.3), np.sin(1.1), 10))),
+        ),
+        "D": Layout(
+            "D: query outside the coverage", cap_az, cap_el, rng.uniform(150.0, 210.0, 10), rng.uniform(10.0, 50.0, 10)
+        ),
     }
 
 
@@ -74,8 +87,13 @@ def main(argv: list[str]) -> dict:
     for number, geometry in enumerate(common.unseen_objects(args.objects, args.seed)):
         rng = np.random.default_rng([args.seed, number])
         for key, layout in layouts(rng).items():
-            views = common.render_at(geometry, np.concatenate([layout.ref_az, layout.query_az]),
-                                     np.concatenate([layout.ref_el, layout.query_el]), crop, rng)
+            views = common.render_at(
+                geometry,
+                np.concatenate([layout.ref_az, layout.query_az]),
+                np.concatenate([layout.ref_el, layout.query_el]),
+                crop,
+                rng,
+            )
             k = len(layout.ref_az)
             refs = common.Views(views.images[:k], views.rotations[:k])
             truth = views.rotations[k:]
@@ -86,25 +104,55 @@ def main(argv: list[str]) -> dict:
             errors[key]["model"].append(model_err)
             errors[key]["oracle"].append(oracle_err)
             path = Path(args.figures) / f"sphere_{key}_object{number}.png"
-            viz.plot_viewing_sphere(refs.rotations, truth, predicted, path,
-                                    title=f"{layout.title}; object {number}: median error {np.median(model_err):.1f} deg "
-                                          f"(nearest reference {np.median(oracle_err):.1f})")
+            viz.plot_viewing_sphere(
+                refs.rotations,
+                truth,
+                predicted,
+                path,
+                title=f"{layout.title}; object {number}: median error {np.median(model_err):.1f} deg "
+                f"(nearest reference {np.median(oracle_err):.1f})",
+            )
             if number == 0:
                 figures.append(common.figure_markdown(path, args.results, layout.title))
     rows = []
     for key, layout in layouts(np.random.default_rng(0)).items():
         model_err, oracle_err = (np.concatenate(errors[key][m]) for m in ("model", "oracle"))
-        rows.append([layout.title, len(layout.ref_az), len(layout.query_az), float(np.median(model_err)),
-                     rotations.accuracy_at(model_err, 15.0), float(np.median(oracle_err)),
-                     rotations.accuracy_at(oracle_err, 15.0)])
-    table = common.markdown_table(["layout", "K", "queries per object", "model median err (deg)", "model Acc@15",
-                                   "oracle median err (deg)", "oracle Acc@15"], rows)
-    body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}); {args.objects} unseen procedural objects rendered "
-            f"live (seed {args.seed}), numbers over all their queries. Grey: references, green: ground truth, "
-            "red: prediction. Object 0 below; the others in "
-            f"`{Path(args.figures).name}/sphere_<layout>_object<N>.png`.\n\n{table}\n\n" + "\n\n".join(figures))
-    common.write_section(args.results, NAME, "Viewing spheres for four reference layouts (paper Figure 4)", body,
-                         common.command_line(NAME, argv))
+        rows.append(
+            [
+                layout.title,
+                len(layout.ref_az),
+                len(layout.query_az),
+                float(np.median(model_err)),
+                rotations.accuracy_at(model_err, 15.0),
+                float(np.median(oracle_err)),
+                rotations.accuracy_at(oracle_err, 15.0),
+            ]
+        )
+    table = common.markdown_table(
+        [
+            "layout",
+            "K",
+            "queries per object",
+            "model median err (deg)",
+            "model Acc@15",
+            "oracle median err (deg)",
+            "oracle Acc@15",
+        ],
+        rows,
+    )
+    body = (
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}); {args.objects} unseen procedural objects rendered "
+        f"live (seed {args.seed}), numbers over all their queries. Grey: references, green: ground truth, "
+        "red: prediction. Object 0 below; the others in "
+        f"`{Path(args.figures).name}/sphere_<layout>_object<N>.png`.\n\n{table}\n\n" + "\n\n".join(figures)
+    )
+    common.write_section(
+        args.results,
+        NAME,
+        "Viewing spheres for four reference layouts (paper Figure 4)",
+        body,
+        common.command_line(NAME, argv),
+    )
     print(table)
     return errors
 

@@ -9,9 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 import common
+import numpy as np
 
 NAME = "fig_threshold"
 FIGURE = "accuracy_vs_threshold.png"
@@ -22,8 +21,10 @@ METHODS = {"model": "Eff-GRot", "oracle": "nearest-reference oracle"}
 
 def accuracy_curve(errors_by_object: dict, method: str, thresholds=THRESHOLDS) -> np.ndarray:
     """Percent of queries with error strictly below each threshold (T,), averaged over objects."""
-    per_object = [np.mean(errs[method][:, None] < np.asarray(thresholds)[None, :], axis=0) * 100.0
-                  for errs in errors_by_object.values()]
+    per_object = [
+        np.mean(errs[method][:, None] < np.asarray(thresholds)[None, :], axis=0) * 100.0
+        for errs in errors_by_object.values()
+    ]
     return np.mean(per_object, axis=0)
 
 
@@ -51,14 +52,24 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     trained, errors = common.evaluate_checkpoint(args)
     figure = plot(errors, Path(args.figures) / FIGURE)
-    rows = [[k, label, *accuracy_curve(by_object, method, TABLE_THRESHOLDS)]
-            for k, by_object in errors.items() for method, label in METHODS.items()]
+    rows = [
+        [k, label, *accuracy_curve(by_object, method, TABLE_THRESHOLDS)]
+        for k, by_object in errors.items()
+        for method, label in METHODS.items()
+    ]
     table = common.markdown_table(["K", "method", *(f"Acc@{t:g}" for t in TABLE_THRESHOLDS)], rows)
-    body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}), {len(next(iter(errors.values())))} objects of split "
-            f"`{args.split}` of `{args.data}`; accuracy averaged over objects.\n\n{table}\n\n"
-            + common.figure_markdown(figure, args.results, "accuracy vs threshold"))
-    common.write_section(args.results, NAME, "Accuracy vs threshold for several reference counts (paper Figure 6, right)",
-                         body, common.command_line(NAME, argv))
+    body = (
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}), {len(next(iter(errors.values())))} objects of split "
+        f"`{args.split}` of `{args.data}`; accuracy averaged over objects.\n\n{table}\n\n"
+        + common.figure_markdown(figure, args.results, "accuracy vs threshold")
+    )
+    common.write_section(
+        args.results,
+        NAME,
+        "Accuracy vs threshold for several reference counts (paper Figure 6, right)",
+        body,
+        common.command_line(NAME, argv),
+    )
     print(table)
     return errors
 

@@ -28,11 +28,43 @@ NAME = "generalisation"
 DEFAULT_ROOT = Path.home() / ".cache" / "effgrot_jax" / "data"
 # name -> the data_gen arguments that render it (data_gen version 1 objects: the shipped models' test objects)
 TEST_SETS = {
-    "procedural_test": ["--procedural-version", "1", "--procedural", "50", "--views", "150", "--size", "64",
-                        "--seed", "1", "--split-fractions", "0", "0", "1"],
-    "procedural_sphere_test": ["--procedural-version", "1", "--procedural", "50", "--views", "150", "--size", "64",
-                               "--seed", "3", "--elevation", "-90", "90", "--roll", "30",
-                               "--split-fractions", "0", "0", "1"],
+    "procedural_test": [
+        "--procedural-version",
+        "1",
+        "--procedural",
+        "50",
+        "--views",
+        "150",
+        "--size",
+        "64",
+        "--seed",
+        "1",
+        "--split-fractions",
+        "0",
+        "0",
+        "1",
+    ],
+    "procedural_sphere_test": [
+        "--procedural-version",
+        "1",
+        "--procedural",
+        "50",
+        "--views",
+        "150",
+        "--size",
+        "64",
+        "--seed",
+        "3",
+        "--elevation",
+        "-90",
+        "90",
+        "--roll",
+        "30",
+        "--split-fractions",
+        "0",
+        "0",
+        "1",
+    ],
 }
 DEV_MESHES = "dev_meshes_tabletop"
 
@@ -86,10 +118,28 @@ def table(results: dict, refs: list[int]) -> str:
         def cell(method, key="acc15", by_k=by_k):
             return " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)
 
-        rows.append([condition.label, results[condition.label]["objects"], cell("model"), cell("oracle"),
-                     cell("latent_nn"), cell("model", "acc5"), cell("model", "median_err"), condition.target])
-    header = ["condition", "objects", f"model Acc@15 (K={'/'.join(map(str, refs))})", "oracle", "latent NN",
-              "model Acc@5", "model median err (deg)", "target"]
+        rows.append(
+            [
+                condition.label,
+                results[condition.label]["objects"],
+                cell("model"),
+                cell("oracle"),
+                cell("latent_nn"),
+                cell("model", "acc5"),
+                cell("model", "median_err"),
+                condition.target,
+            ]
+        )
+    header = [
+        "condition",
+        "objects",
+        f"model Acc@15 (K={'/'.join(map(str, refs))})",
+        "oracle",
+        "latent NN",
+        "model Acc@5",
+        "model median err (deg)",
+        "target",
+    ]
     return common.markdown_table(header, rows)
 
 
@@ -101,9 +151,14 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--max-objects", type=int, default=None, help="first N objects of every test set")
     parser.add_argument("--query-jitter", type=float, default=0.1, help="crop-box shift and scale of the queries")
     parser.add_argument("--seed", type=int, default=0, help="backgrounds and jitter follow it")
-    parser.add_argument("--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one")
-    parser.add_argument("--inplane-aug", action="store_true",
-                        help="test-time augmentation: add in-plane rolled copies of every reference (own section)")
+    parser.add_argument(
+        "--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one"
+    )
+    parser.add_argument(
+        "--inplane-aug",
+        action="store_true",
+        help="test-time augmentation: add in-plane rolled copies of every reference (own section)",
+    )
     parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -122,10 +177,12 @@ def main(argv: list[str]) -> dict:
         results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
 
-    body = (f"Checkpoint `{args.checkpoint}`; Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
-            f"every other view a query, averaged over objects. Photos: the test split of `effgrot_jax.photos` "
-            f"(never used in training), behind references and queries; queries cropped with a box shifted and "
-            f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}")
+    body = (
+        f"Checkpoint `{args.checkpoint}`; Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"every other view a query, averaged over objects. Photos: the test split of `effgrot_jax.photos` "
+        f"(never used in training), behind references and queries; queries cropped with a box shifted and "
+        f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
+    )
     command = common.command_line(NAME, argv)
     section, title = NAME, "Generalisation: backgrounds, detector boxes, viewpoints, real meshes"
     if args.inplane_aug:

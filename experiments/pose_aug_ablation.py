@@ -24,15 +24,21 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     common.check_run_args(args)
     train_refs = common.parse_counts(args.train_refs, "--train-refs")
-    runs = {label: common.train_and_evaluate_run(args, common.run_spec(train_refs, rotation_augmentation=augment))
-            for label, augment in (("without", False), ("with", True))}
+    runs = {
+        label: common.train_and_evaluate_run(args, common.run_spec(train_refs, rotation_augmentation=augment))
+        for label, augment in (("without", False), ("with", True))
+    }
     rows = [common.acc15_row(label, results) for label, results in runs.items()]
-    body = (f"Every run: `configs/{args.base_config}.py`, {args.steps} steps, training references {train_refs}, "
-            f"trained on `{args.data}`; tested on {runs['with']['objects']} objects of `{args.test_data}` (test split).\n\n"
-            + common.markdown_table(common.acc15_header("rotation aug.", runs["with"]), rows)
-            + "\n\nRuns: " + ", ".join(f"`{r['workdir']}` (step {r['step']})" for r in runs.values()))
-    common.write_section(args.results, NAME, 'Rotation augmentation (paper Table 5, "pose aug")', body,
-                         common.command_line(NAME, argv))
+    body = (
+        f"Every run: `configs/{args.base_config}.py`, {args.steps} steps, training references {train_refs}, "
+        f"trained on `{args.data}`; tested on {runs['with']['objects']} objects of `{args.test_data}` (test split).\n\n"
+        + common.markdown_table(common.acc15_header("rotation aug.", runs["with"]), rows)
+        + "\n\nRuns: "
+        + ", ".join(f"`{r['workdir']}` (step {r['step']})" for r in runs.values())
+    )
+    common.write_section(
+        args.results, NAME, 'Rotation augmentation (paper Table 5, "pose aug")', body, common.command_line(NAME, argv)
+    )
     print(body)
     return runs
 

@@ -11,10 +11,15 @@ import json
 from pathlib import Path
 
 import common
+
 from effgrot_jax import protocol
 
 NAME = "refs_table"
-METHOD_LABELS = {"oracle": "nearest-reference oracle", "latent_nn": "latent nearest neighbour", "model": "Eff-GRot (ours)"}
+METHOD_LABELS = {
+    "oracle": "nearest-reference oracle",
+    "latent_nn": "latent nearest neighbour",
+    "model": "Eff-GRot (ours)",
+}
 
 
 def tables(results: dict) -> str:
@@ -22,11 +27,16 @@ def tables(results: dict) -> str:
     ks = list(results["refs"])
     acc15 = common.markdown_table(
         ["method", *(f"K={k}" for k in ks)],
-        [[label, *(results["refs"][k][m]["acc15"] for k in ks)] for m, label in METHOD_LABELS.items()])
+        [[label, *(results["refs"][k][m]["acc15"] for k in ks)] for m, label in METHOD_LABELS.items()],
+    )
     detail = common.markdown_table(
         ["K", "method", "Acc@5", "Acc@10", "Acc@15", "mean err (deg)", "median err (deg)"],
-        [[k, label, *(results["refs"][k][m][key] for key in protocol.METRICS)]
-         for k in ks for m, label in METHOD_LABELS.items()])
+        [
+            [k, label, *(results["refs"][k][m][key] for key in protocol.METRICS)]
+            for k in ks
+            for m, label in METHOD_LABELS.items()
+        ],
+    )
     return f"Acc@15 (percent, averaged over objects):\n\n{acc15}\n\nAll metrics:\n\n{detail}"
 
 
@@ -38,15 +48,31 @@ def main(argv: list[str]) -> dict:
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     trained, errors = common.evaluate_checkpoint(args)
-    results = {"checkpoint": args.checkpoint, "data": args.data, "split": args.split, "step": trained.step,
-               "encoder": trained.encoder_name, "inplane_aug": args.inplane_aug,
-               "objects": len(next(iter(errors.values()))), "refs": protocol.summarize(errors)}
-    body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}, encoder {trained.encoder_name}), "
-            f"{results['objects']} objects of split `{args.split}` of `{args.data}`; references by farthest-point "
-            "sampling, every other view a query" + (", references with in-plane augmentation" if args.inplane_aug else "")
-            + ".\n\n" + tables(results))
-    common.write_section(args.results, NAME, 'Accuracy vs number of references (paper Table 1, "ShapeNet")', body,
-                         common.command_line(NAME, argv))
+    results = {
+        "checkpoint": args.checkpoint,
+        "data": args.data,
+        "split": args.split,
+        "step": trained.step,
+        "encoder": trained.encoder_name,
+        "inplane_aug": args.inplane_aug,
+        "objects": len(next(iter(errors.values()))),
+        "refs": protocol.summarize(errors),
+    }
+    body = (
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}, encoder {trained.encoder_name}), "
+        f"{results['objects']} objects of split `{args.split}` of `{args.data}`; references by farthest-point "
+        "sampling, every other view a query"
+        + (", references with in-plane augmentation" if args.inplane_aug else "")
+        + ".\n\n"
+        + tables(results)
+    )
+    common.write_section(
+        args.results,
+        NAME,
+        'Accuracy vs number of references (paper Table 1, "ShapeNet")',
+        body,
+        common.command_line(NAME, argv),
+    )
     if args.out_json:
         Path(args.out_json).write_text(json.dumps(results, indent=2))
     print(protocol.format_table(results))

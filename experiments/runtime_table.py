@@ -41,8 +41,19 @@ def parse_records(lines) -> list[dict]:
 
 def run_benchmark(encoder: str, refs: int, queries: int, extra: list[str]) -> list[dict]:
     """One benchmark process per setting: its peak memory (a process high-water mark) is then this setting's."""
-    command = [sys.executable, "-m", "effgrot_jax.benchmark", "--encoder", encoder, "--refs", str(refs),
-               "--queries", str(queries), "--json", *extra]
+    command = [
+        sys.executable,
+        "-m",
+        "effgrot_jax.benchmark",
+        "--encoder",
+        encoder,
+        "--refs",
+        str(refs),
+        "--queries",
+        str(queries),
+        "--json",
+        *extra,
+    ]
     print("running", " ".join(command), file=sys.stderr)
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode:
@@ -64,9 +75,15 @@ def plot(records: list[dict], path: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, key, label in ((axes[0], "peak_mem_mb", "peak memory (MB)"), (axes[1], "ms_per_query", "ms per query")):
         for g, (encoder, queries) in enumerate(groups):
-            values = {int(r["refs"]): r[key] for r in records if (r["encoder"], int(r["queries"])) == (encoder, queries)}
-            ax.bar(np.arange(len(ks)) + (g - (len(groups) - 1) / 2) * width, [values.get(k, np.nan) for k in ks],
-                   width, label=f"{encoder}, {queries} quer{'y' if queries == 1 else 'ies'}")
+            values = {
+                int(r["refs"]): r[key] for r in records if (r["encoder"], int(r["queries"])) == (encoder, queries)
+            }
+            ax.bar(
+                np.arange(len(ks)) + (g - (len(groups) - 1) / 2) * width,
+                [values.get(k, np.nan) for k in ks],
+                width,
+                label=f"{encoder}, {queries} quer{'y' if queries == 1 else 'ies'}",
+            )
         ax.set_xticks(np.arange(len(ks)), [str(k) for k in ks])
         ax.set(xlabel="number of references K", ylabel=label)
         ax.grid(axis="y", alpha=0.3)
@@ -92,8 +109,14 @@ def main(argv: list[str]) -> list[dict]:
         records = parse_records(Path(args.from_json).read_text().splitlines())
         source = f"benchmark lines from `{args.from_json}`"
     else:
-        records = [r for e in args.encoders.split(",") if e.strip() for k in refs for q in queries
-                   for r in run_benchmark(e.strip(), k, q, args.benchmark_args.split())]
+        records = [
+            r
+            for e in args.encoders.split(",")
+            if e.strip()
+            for k in refs
+            for q in queries
+            for r in run_benchmark(e.strip(), k, q, args.benchmark_args.split())
+        ]
         source = f"measured here ({platform.machine()}, {os.cpu_count()} CPU cores)"
     if args.save_json:
         Path(args.save_json).write_text("".join(json.dumps(r) + "\n" for r in records))
@@ -101,15 +124,32 @@ def main(argv: list[str]) -> list[dict]:
     extra = [key for key in EXTRA_COLUMNS if any(key in r for r in records)]
     table = common.markdown_table(
         ["encoder", "queries", "K", "ms per query", "peak memory (MB)", *(EXTRA_COLUMNS[key] for key in extra)],
-        [[r["encoder"], r["queries"], r["refs"], float(r["ms_per_query"]), float(r["peak_mem_mb"]),
-          *(r.get(key, "") for key in extra)] for r in records])
+        [
+            [
+                r["encoder"],
+                r["queries"],
+                r["refs"],
+                float(r["ms_per_query"]),
+                float(r["peak_mem_mb"]),
+                *(r.get(key, "") for key in extra),
+            ]
+            for r in records
+        ],
+    )
     figure = plot(records, Path(args.figures) / FIGURE)
-    body = (f"Image to rotation per query (query encoding included, references onboarded beforehand), median "
-            f"after warm-up (and the minimum, least disturbed by other processes); peak memory of a process "
-            f"measuring only that setting; {source}.\n\n{table}\n\n"
-            + common.figure_markdown(figure, args.results, "runtime and peak memory vs number of references"))
-    common.write_section(args.results, NAME, "Runtime and peak memory vs number of references (paper Figure 8)",
-                         body, common.command_line(NAME, argv))
+    body = (
+        f"Image to rotation per query (query encoding included, references onboarded beforehand), median "
+        f"after warm-up (and the minimum, least disturbed by other processes); peak memory of a process "
+        f"measuring only that setting; {source}.\n\n{table}\n\n"
+        + common.figure_markdown(figure, args.results, "runtime and peak memory vs number of references")
+    )
+    common.write_section(
+        args.results,
+        NAME,
+        "Runtime and peak memory vs number of references (paper Figure 8)",
+        body,
+        common.command_line(NAME, argv),
+    )
     print(table)
     return records
 

@@ -37,7 +37,9 @@ def render_blobs(points: np.ndarray, colours: np.ndarray, radii: np.ndarray, R: 
         u, v = centre + scale * cam[p, 0], centre + scale * cam[p, 1]
         radius = radii[p] * size * (1.0 - 0.15 * cam[p, 2])
         colour = tuple(int(c) for c in colours[p]) + (255,)
-        cv2.circle(image, (int(u * 2**shift), int(v * 2**shift)), int(radius * 2**shift), colour, -1, cv2.LINE_AA, shift)
+        cv2.circle(
+            image, (int(u * 2**shift), int(v * 2**shift)), int(radius * 2**shift), colour, -1, cv2.LINE_AA, shift
+        )
     return image
 
 

@@ -6,7 +6,7 @@ from effgrot_jax import augment, backgrounds
 
 def _disc_views(n=4, size=32, radius=8):
     yy, xx = np.mgrid[0:size, 0:size]
-    mask = ((yy - (size - 1) / 2) ** 2 + (xx - (size - 1) / 2) ** 2 <= radius**2)
+    mask = (yy - (size - 1) / 2) ** 2 + (xx - (size - 1) / 2) ** 2 <= radius**2
     images = np.zeros((n, size, size, 3), np.uint8)
     images[:, mask] = (200, 40, 40)
     return images, np.repeat(mask[None], n, 0)

@@ -41,6 +41,8 @@ def test_latent_nn_distance_is_measured_on_standardised_latents():
     query = np.array([[[[90.0, 1.0]]]], np.float32)
     refs = np.asarray(rotations.random_rotations(jax.random.key(4), (2,)))
     _, raw_idx = baselines.latent_nearest_neighbour(ref_latents, refs, query)
-    _, std_idx = baselines.latent_nearest_neighbour(ref_latents, refs, query, mean=np.zeros(2), std=np.array([1e4, 1.0]))
+    _, std_idx = baselines.latent_nearest_neighbour(
+        ref_latents, refs, query, mean=np.zeros(2), std=np.array([1e4, 1.0])
+    )
     assert int(raw_idx[0]) == 0
     assert int(std_idx[0]) == 1

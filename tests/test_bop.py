@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from effgrot_jax import rotations
-from effgrot_jax.datasets.types import EvalObject
 from effgrot_jax.datasets import bop
 from effgrot_jax.datasets.crops import crop_square, mask_box, square_box
+from effgrot_jax.datasets.types import EvalObject
 
 HEIGHT, WIDTH = 120, 160
 COLOURS = {1: (255, 0, 0), 2: (0, 255, 0)}
@@ -40,9 +40,12 @@ def write_bop(root: Path, split: str, scene_id: int, num_images: int, seed: int)
             cv2.imwrite(str(scene / "mask_visib" / f"{im_id:06d}_{gt_index:06d}.png"), mask)
             R = R_all[im_id, gt_index]
             truth[(obj_id, im_id)] = R
-            gt[str(im_id)].append({"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": [0.0, 0.0, 800.0], "obj_id": obj_id})
-            info[str(im_id)].append({"bbox_obj": [x, y, w, h], "bbox_visib": [x, y, w, h], "px_count_visib": w * h,
-                                     "visib_fract": 1.0})
+            gt[str(im_id)].append(
+                {"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": [0.0, 0.0, 800.0], "obj_id": obj_id}
+            )
+            info[str(im_id)].append(
+                {"bbox_obj": [x, y, w, h], "bbox_visib": [x, y, w, h], "px_count_visib": w * h, "visib_fract": 1.0}
+            )
         cv2.imwrite(str(scene / "rgb" / f"{im_id:06d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
         camera[str(im_id)] = {"cam_K": [500.0, 0, WIDTH / 2, 0, 500.0, HEIGHT / 2, 0, 0, 1], "depth_scale": 1.0}
     for name, data in (("scene_gt", gt), ("scene_gt_info", info), ("scene_camera", camera)):

@@ -8,10 +8,9 @@ import chex
 import cv2
 import numpy as np
 import pytest
+from conftest import _random_rotations_np
 
 from effgrot_jax.datasets import co3d
-
-from conftest import _random_rotations_np
 
 HEIGHT, WIDTH = 60, 80
 
@@ -30,14 +29,20 @@ def test_conversion_projects_points_like_pytorch3d(fmt):
     rng = np.random.default_rng(0)
     R = _random_rotations_np(rng, 1)[0]
     T = np.array([0.1, -0.2, 5.0])
-    viewpoint = {"R": R.tolist(), "T": T.tolist(), "focal_length": [2.1, 1.9], "principal_point": [0.05, -0.1],
-                 "intrinsics_format": fmt}
+    viewpoint = {
+        "R": R.tolist(),
+        "T": T.tolist(),
+        "focal_length": [2.1, 1.9],
+        "principal_point": [0.05, -0.1],
+        "intrinsics_format": fmt,
+    }
     X = rng.uniform(-1, 1, (10, 3))
     R_cv, t_cv = co3d.pytorch3d_to_opencv(R, T)
     K = co3d.intrinsics_pixels(viewpoint, (HEIGHT, WIDTH))
     x = (X @ R_cv.T + t_cv) @ K.T
-    np.testing.assert_allclose(x[:, :2] / x[:, 2:], _p3d_pixels(X, R, T, [2.1, 1.9], [0.05, -0.1], fmt, HEIGHT, WIDTH),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        x[:, :2] / x[:, 2:], _p3d_pixels(X, R, T, [2.1, 1.9], [0.05, -0.1], fmt, HEIGHT, WIDTH), atol=1e-9
+    )
     np.testing.assert_allclose(R_cv @ R_cv.T, np.eye(3), atol=1e-9)
     assert np.linalg.det(R_cv) == pytest.approx(1.0)
 
@@ -69,20 +74,37 @@ def co3d_root(tmp_path):
             cv2.imwrite(str(root / image_path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             cv2.imwrite(str(root / mask_path), mask)
             truth[(seq, i)] = R[i]
-            frames.append({
-                "sequence_name": seq, "frame_number": i, "frame_timestamp": 0.1 * i,
-                "image": {"path": image_path, "size": [HEIGHT, WIDTH]},
-                "mask": {"path": mask_path, "mass": float(mask.sum() / 255)},
-                "viewpoint": {"R": R[i].tolist(), "T": [0.0, 0.0, 4.0], "focal_length": [2.0, 2.0],
-                              "principal_point": [0.0, 0.0], "intrinsics_format": "ndc_isotropic"},
-                "meta": {},
-            })
+            frames.append(
+                {
+                    "sequence_name": seq,
+                    "frame_number": i,
+                    "frame_timestamp": 0.1 * i,
+                    "image": {"path": image_path, "size": [HEIGHT, WIDTH]},
+                    "mask": {"path": mask_path, "mass": float(mask.sum() / 255)},
+                    "viewpoint": {
+                        "R": R[i].tolist(),
+                        "T": [0.0, 0.0, 4.0],
+                        "focal_length": [2.0, 2.0],
+                        "principal_point": [0.0, 0.0],
+                        "intrinsics_format": "ndc_isotropic",
+                    },
+                    "meta": {},
+                }
+            )
     frames.reverse()  # annotations need not be in frame order
     _jgz(root / "apple" / "frame_annotations.jgz", frames)
-    _jgz(root / "apple" / "sequence_annotations.jgz", [
-        {"sequence_name": s, "category": "apple", "video": {"path": f"apple/{s}/video.mp4", "length": 1.0},
-         "viewpoint_quality_score": 1.0} for s in ("seq_b", "seq_a")
-    ])
+    _jgz(
+        root / "apple" / "sequence_annotations.jgz",
+        [
+            {
+                "sequence_name": s,
+                "category": "apple",
+                "video": {"path": f"apple/{s}/video.mp4", "length": 1.0},
+                "viewpoint_quality_score": 1.0,
+            }
+            for s in ("seq_b", "seq_a")
+        ],
+    )
     return root, truth
 
 
@@ -115,7 +137,9 @@ def test_bad_inputs(co3d_root, tmp_path):
     with pytest.raises(ValueError, match="missing file"):
         co3d.list_sequences(root, "banana")
     with pytest.raises(ValueError, match="intrinsics_format"):
-        co3d.intrinsics_pixels({"focal_length": [1, 1], "principal_point": [0, 0], "intrinsics_format": "screen"}, (4, 4))
+        co3d.intrinsics_pixels(
+            {"focal_length": [1, 1], "principal_point": [0, 0], "intrinsics_format": "screen"}, (4, 4)
+        )
     (root / "apple" / "seq_a" / "images" / "frame000002.jpg").unlink()
     with pytest.raises(ValueError, match="frame000002.jpg"):
         co3d.load_co3d_sequence(root, "apple", "seq_a")

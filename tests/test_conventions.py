@@ -51,12 +51,15 @@ def test_project_points_both_ways(scene, convention):
         R_back, t_back = conventions.to_opencv_pose(R_c, t_c, convention)
         np.testing.assert_allclose(R_back, R, atol=1e-12)
         np.testing.assert_allclose(t_back, t, atol=1e-12)
-        np.testing.assert_allclose(conventions.to_opencv(conventions.from_opencv(R, convention), convention), R,
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            conventions.to_opencv(conventions.from_opencv(R, convention), convention), R, atol=1e-12
+        )
     # The other way: a pose made in the tool's own convention projects the same after conversion.
     R_tool, t_tool = conventions.from_opencv_pose(Rs[0], t, convention)
     R_cv, t_cv = conventions.to_opencv_pose(R_tool, t_tool, convention)
-    np.testing.assert_allclose(_pixels_opencv(R_cv, t_cv, points), _pixels(convention, R_tool, t_tool, points), atol=1e-6)
+    np.testing.assert_allclose(
+        _pixels_opencv(R_cv, t_cv, points), _pixels(convention, R_tool, t_tool, points), atol=1e-6
+    )
 
 
 def _up_and_right(R_cv, t_cv):

@@ -121,8 +121,9 @@ def test_same_seed_same_bytes_other_seed_differs(rendered, tmp_path):
     assert _all_files(tmp_path / "again") == _all_files(rendered)
     other = job.run(job.Settings(procedural=1, views=8, size=64), SEED + 1, tmp_path / "other", progress=False)
     assert other["objects"]
-    assert (tmp_path / "other/objects/proc_000000/views/0000.png").read_bytes() != \
-        (rendered / "objects/proc_000000/views/0000.png").read_bytes()
+    assert (tmp_path / "other/objects/proc_000000/views/0000.png").read_bytes() != (
+        rendered / "objects/proc_000000/views/0000.png"
+    ).read_bytes()
 
 
 @pytest.mark.slow
@@ -130,8 +131,12 @@ def test_resume_after_kill_gives_the_same_bytes(tmp_path):
     clean, resumed = tmp_path / "clean", tmp_path / "resumed"
     command = [sys.executable, "-m", "data_gen", "render", "--no-progress", *KILL_SETTINGS]
     main(["render", "--out", str(clean), "--no-progress", *KILL_SETTINGS])  # in-process, 1 worker
-    run = subprocess.Popen([*command, "--out", str(resumed), "--workers", "2"], start_new_session=True,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    run = subprocess.Popen(
+        [*command, "--out", str(resumed), "--workers", "2"],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     deadline = time.monotonic() + 120
     while not any((resumed / "objects").glob("proc_*")) and time.monotonic() < deadline and run.poll() is None:
         time.sleep(0.02)
@@ -159,7 +164,9 @@ def _write_mesh_folder(root: Path) -> None:
     red[..., 0] = 255
     from PIL import Image
 
-    box.visual = trimesh.visual.TextureVisuals(uv=np.random.default_rng(0).uniform(0, 1, (36, 2)), image=Image.fromarray(red))
+    box.visual = trimesh.visual.TextureVisuals(
+        uv=np.random.default_rng(0).uniform(0, 1, (36, 2)), image=Image.fromarray(red)
+    )
     box.export(textured / "model_normalized.obj")
     gso = root / "gso" / "Toy" / "meshes"
     gso.mkdir(parents=True)
@@ -169,8 +176,14 @@ def _write_mesh_folder(root: Path) -> None:
 def test_mesh_layouts_are_found(tmp_path):
     _write_mesh_folder(tmp_path)
     found = dict(meshes.find_meshes(tmp_path))
-    assert sorted(found) == ["gso_Toy", "plain_ball", "plain_corrupt", "plain_empty", "plain_green_faces",
-                            "shapenet_02691156_abc123"]
+    assert sorted(found) == [
+        "gso_Toy",
+        "plain_ball",
+        "plain_corrupt",
+        "plain_empty",
+        "plain_green_faces",
+        "shapenet_02691156_abc123",
+    ]
     assert found["shapenet_02691156_abc123"].name == "model_normalized.obj"
     normalised, centre, radius = meshes.load_mesh(found["gso_Toy"])
     vertices = np.concatenate([m.vertices for m in normalised])
@@ -180,12 +193,32 @@ def test_mesh_layouts_are_found(tmp_path):
 
 def test_bad_meshes_are_skipped_and_recorded(tmp_path):
     _write_mesh_folder(tmp_path / "meshes")
-    code = main(["render", "--out", str(tmp_path / "out"), "--meshes", str(tmp_path / "meshes"), "--views", "3",
-                 "--size", "32", "--no-progress", "--split-fractions", "0", "0", "1"])
+    code = main(
+        [
+            "render",
+            "--out",
+            str(tmp_path / "out"),
+            "--meshes",
+            str(tmp_path / "meshes"),
+            "--views",
+            "3",
+            "--size",
+            "32",
+            "--no-progress",
+            "--split-fractions",
+            "0",
+            "0",
+            "1",
+        ]
+    )
     assert code == 0
     manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
-    assert [o["name"] for o in manifest["objects"]] == ["gso_Toy", "plain_ball", "plain_green_faces",
-                                                      "shapenet_02691156_abc123"]
+    assert [o["name"] for o in manifest["objects"]] == [
+        "gso_Toy",
+        "plain_ball",
+        "plain_green_faces",
+        "shapenet_02691156_abc123",
+    ]
     assert {o["split"] for o in manifest["objects"]} == {"test"}
     failed = {f["name"]: f["error"] for f in manifest["failed"]}
     assert sorted(failed) == ["plain_corrupt", "plain_empty"] and all(failed.values())
@@ -197,14 +230,17 @@ def test_bad_meshes_are_skipped_and_recorded(tmp_path):
     assert np.mean(pixels[:, 1] > pixels[:, 0] + 30) > 0.9  # and the face colours
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--procedural", "2", "--elevation", "50", "10"], "--elevation"),
-    (["--procedural", "2", "--split-fractions", "0.5", "0.5", "0.5"], "--split-fractions"),
-    (["--procedural", "0"], "exactly one"),
-    (["--procedural", "2", "--distance", "1.05"], "--distance"),
-    (["--procedural", "2", "--sphere-fraction", "1.5"], "--sphere-fraction"),
-    (["--procedural", "2", "--texture-photos", "/nonexistent"], "--texture-photos"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--procedural", "2", "--elevation", "50", "10"], "--elevation"),
+        (["--procedural", "2", "--split-fractions", "0.5", "0.5", "0.5"], "--split-fractions"),
+        (["--procedural", "0"], "exactly one"),
+        (["--procedural", "2", "--distance", "1.05"], "--distance"),
+        (["--procedural", "2", "--sphere-fraction", "1.5"], "--sphere-fraction"),
+        (["--procedural", "2", "--texture-photos", "/nonexistent"], "--texture-photos"),
+    ],
+)
 def test_bad_options_are_reported(tmp_path, args, message):
     with pytest.raises(ValueError, match=message):
         job.run(_settings_from(args), 0, tmp_path, progress=False)
@@ -221,8 +257,24 @@ def test_composited_copies(tmp_path, option):
         (tmp_path / "bg").mkdir()
         cv2.imwrite(str(tmp_path / "bg" / "white.png"), np.full((50, 70, 3), 255, np.uint8))
         args.append(str(tmp_path / "bg"))
-    assert main(["render", "--out", str(tmp_path / "out"), "--procedural", "1", "--views", "3", "--size", "32",
-                 "--no-progress", *args]) == 0
+    assert (
+        main(
+            [
+                "render",
+                "--out",
+                str(tmp_path / "out"),
+                "--procedural",
+                "1",
+                "--views",
+                "3",
+                "--size",
+                "32",
+                "--no-progress",
+                *args,
+            ]
+        )
+        == 0
+    )
     ds = open_renders(tmp_path / "out")
     plain, composited = ds.load("proc_000000"), ds.load("proc_000000", composited=True)
     np.testing.assert_array_equal(plain.masks, composited.masks)

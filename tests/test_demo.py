@@ -8,7 +8,9 @@ import pytest
 
 from effgrot_jax import demo, predictor
 
-WEIGHTS = Path(os.environ.get("EFFGROT_WEIGHTS_DIR") or Path(__file__).resolve().parents[1] / ".." / "shared" / "weights")
+WEIGHTS = Path(
+    os.environ.get("EFFGROT_WEIGHTS_DIR") or Path(__file__).resolve().parents[1] / ".." / "shared" / "weights"
+)
 
 
 @pytest.mark.skipif(not (demo.PRETRAINED / predictor.METADATA).is_file(), reason="no shipped model")

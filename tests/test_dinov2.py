@@ -16,17 +16,33 @@ def _fake_dinov2(d, depth, mlp_hidden, seed=0, with_embeddings=True):
     state = {"norm.weight": r(d), "norm.bias": r(d)}
     if with_embeddings:
         state.update(
-            {"patch_embed.proj.weight": r(d, 3, 14, 14), "patch_embed.proj.bias": r(d), "cls_token": r(1, 1, d),
-             "pos_embed": r(1, 1370, d), "mask_token": r(1, d)}
+            {
+                "patch_embed.proj.weight": r(d, 3, 14, 14),
+                "patch_embed.proj.bias": r(d),
+                "cls_token": r(1, 1, d),
+                "pos_embed": r(1, 1370, d),
+                "mask_token": r(1, d),
+            }
         )
     for i in range(depth):
         b = f"blocks.{i}."
         state.update(
-            {b + "norm1.weight": r(d), b + "norm1.bias": r(d), b + "attn.qkv.weight": r(3 * d, d),
-             b + "attn.qkv.bias": r(3 * d), b + "attn.proj.weight": r(d, d), b + "attn.proj.bias": r(d),
-             b + "ls1.gamma": r(d), b + "norm2.weight": r(d), b + "norm2.bias": r(d),
-             b + "mlp.fc1.weight": r(mlp_hidden, d), b + "mlp.fc1.bias": r(mlp_hidden),
-             b + "mlp.fc2.weight": r(d, mlp_hidden), b + "mlp.fc2.bias": r(d), b + "ls2.gamma": r(d)}
+            {
+                b + "norm1.weight": r(d),
+                b + "norm1.bias": r(d),
+                b + "attn.qkv.weight": r(3 * d, d),
+                b + "attn.qkv.bias": r(3 * d),
+                b + "attn.proj.weight": r(d, d),
+                b + "attn.proj.bias": r(d),
+                b + "ls1.gamma": r(d),
+                b + "norm2.weight": r(d),
+                b + "norm2.bias": r(d),
+                b + "mlp.fc1.weight": r(mlp_hidden, d),
+                b + "mlp.fc1.bias": r(mlp_hidden),
+                b + "mlp.fc2.weight": r(d, mlp_hidden),
+                b + "mlp.fc2.bias": r(d),
+                b + "ls2.gamma": r(d),
+            }
         )
     return state
 
@@ -37,7 +53,12 @@ def _assert_placed(state, params, depth):
         for name, leaf in [("norm1", "scale"), ("norm2", "scale")]:
             np.testing.assert_array_equal(ours[name][leaf], state[b + name + ".weight"])
             np.testing.assert_array_equal(ours[name]["bias"], state[b + name + ".bias"])
-        for torch_name, our_name in [("attn.qkv", "attn_qkv"), ("attn.proj", "attn_proj"), ("mlp.fc1", "mlp_fc1"), ("mlp.fc2", "mlp_fc2")]:
+        for torch_name, our_name in [
+            ("attn.qkv", "attn_qkv"),
+            ("attn.proj", "attn_proj"),
+            ("mlp.fc1", "mlp_fc1"),
+            ("mlp.fc2", "mlp_fc2"),
+        ]:
             np.testing.assert_array_equal(ours[our_name]["kernel"], state[b + torch_name + ".weight"].T)
             np.testing.assert_array_equal(ours[our_name]["bias"], state[b + torch_name + ".bias"])
         np.testing.assert_array_equal(ours["ls1"], state[b + "ls1.gamma"])
@@ -94,7 +115,9 @@ def test_loaded_blocks_compute_like_dinov2(tmp_path):
     state = {k: v * 0.3 for k, v in _fake_dinov2(32, 2, 128, seed=1, with_embeddings=False).items()}
     save_file(state, str(tmp_path / "tiny.safetensors"))
     net = model.EffGRot(embed_dim=32, depth=2, num_heads=4, attention="full")
-    variables = dinov2.load_dinov2(tmp_path / "tiny.safetensors", model.init_variables(net, jax.random.key(0), (2, 2, 4)))
+    variables = dinov2.load_dinov2(
+        tmp_path / "tiny.safetensors", model.init_variables(net, jax.random.key(0), (2, 2, 4))
+    )
     tokens = np.random.default_rng(2).standard_normal((5, 32)).astype(np.float32)
     out, _ = net.apply({"params": variables["params"]}, jnp.asarray(tokens), 5, method=model.EffGRot.transform)
     out = net.apply({"params": variables["params"]}, out, method=lambda m, x: m.norm(x))
@@ -119,7 +142,9 @@ def test_shape_mismatch_raises(tiny):
     with pytest.raises(ValueError, match=r"blocks\.1\.mlp\.fc1\.weight.*\(32, 64\).*\(32, 128\)"):
         dinov2.load_dinov2(_save(state, tmp_path), variables)
     with pytest.raises(ValueError, match="norm1.weight.*shape"):
-        dinov2.load_dinov2(_save(_fake_dinov2(48, 2, 192, with_embeddings=False), tmp_path, "wide.safetensors"), variables)
+        dinov2.load_dinov2(
+            _save(_fake_dinov2(48, 2, 192, with_embeddings=False), tmp_path, "wide.safetensors"), variables
+        )
 
 
 def test_depth_missing_and_unexpected_keys(tiny):
@@ -130,7 +155,9 @@ def test_depth_missing_and_unexpected_keys(tiny):
         dinov2.load_dinov2(path, variables)
     _assert_placed(deeper, dinov2.load_dinov2(path, variables, truncate=True)["params"], 2)
     with pytest.raises(ValueError, match="depth 2.*1 blocks"):
-        dinov2.load_dinov2(_save(_fake_dinov2(32, 1, 128, with_embeddings=False), tmp_path, "shallow.safetensors"), variables)
+        dinov2.load_dinov2(
+            _save(_fake_dinov2(32, 1, 128, with_embeddings=False), tmp_path, "shallow.safetensors"), variables
+        )
     missing = _fake_dinov2(32, 2, 128, with_embeddings=False)
     del missing["blocks.0.ls2.gamma"]
     with pytest.raises(ValueError, match=r"missing `blocks\.0\.ls2\.gamma`"):

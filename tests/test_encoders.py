@@ -12,7 +12,9 @@ import pytest
 from effgrot_jax import encoders
 from effgrot_jax.encoders import taesd, weights
 
-REAL_WEIGHTS_DIR = Path(os.environ.get("EFFGROT_WEIGHTS_DIR") or Path(__file__).resolve().parents[1] / ".." / "shared" / "weights")
+REAL_WEIGHTS_DIR = Path(
+    os.environ.get("EFFGROT_WEIGHTS_DIR") or Path(__file__).resolve().parents[1] / ".." / "shared" / "weights"
+)
 PARITY_TOL = 1e-4
 
 
@@ -70,6 +72,7 @@ def test_encode_rejects_bad_images():
 
 # ---------------------------------------------------------------- parity with PyTorch (test-only extra)
 
+
 def _randomise_norms(module, torch, seed=0):
     """Non-trivial GroupNorm affine params, so a mix-up of scale and shift cannot pass unnoticed."""
     gen = torch.Generator().manual_seed(seed)
@@ -110,7 +113,7 @@ def test_taesd3_matches_diffusers_from_original_fp16_pth(tmp_path):
     torch = pytest.importorskip("torch")
     model = _tiny_autoencoder(torch, 16).half().float()  # weights exactly representable in fp16
     prefix = "encoder.layers."
-    state = {k[len(prefix):]: v.half() for k, v in model.state_dict().items() if k.startswith(prefix)}
+    state = {k[len(prefix) :]: v.half() for k, v in model.state_dict().items() if k.startswith(prefix)}
     torch.save(state, tmp_path / "taesd3_encoder.pth")
     enc = encoders.load_encoder("taesd3", tmp_path / "taesd3_encoder.pth")
     images = _images()
@@ -125,10 +128,23 @@ def _torch_taesd_encoder(torch, latent_channels, pool):
     class Block(nn.Module):
         def __init__(self, with_pool):
             super().__init__()
-            self.conv = nn.Sequential(nn.Conv2d(64, 64, 3, padding=1), nn.ReLU(), nn.Conv2d(64, 64, 3, padding=1),
-                                      nn.ReLU(), nn.Conv2d(64, 64, 3, padding=1))
-            self.pool = nn.Sequential(nn.Conv2d(64, 256, 1, bias=False), nn.GroupNorm(4, 256), nn.ReLU(),
-                                      nn.Conv2d(256, 64, 1, bias=False)) if with_pool else None
+            self.conv = nn.Sequential(
+                nn.Conv2d(64, 64, 3, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(64, 64, 3, padding=1),
+                nn.ReLU(),
+                nn.Conv2d(64, 64, 3, padding=1),
+            )
+            self.pool = (
+                nn.Sequential(
+                    nn.Conv2d(64, 256, 1, bias=False),
+                    nn.GroupNorm(4, 256),
+                    nn.ReLU(),
+                    nn.Conv2d(256, 64, 1, bias=False),
+                )
+                if with_pool
+                else None
+            )
 
         def forward(self, x):
             if self.pool is not None:
@@ -136,11 +152,23 @@ def _torch_taesd_encoder(torch, latent_channels, pool):
             return torch.relu(self.conv(x) + x)
 
     down = lambda: nn.Conv2d(64, 64, 3, padding=1, stride=2, bias=False)  # noqa: E731
-    return nn.Sequential(nn.Conv2d(3, 64, 3, padding=1), Block(False),
-                         down(), Block(False), Block(False), Block(False),
-                         down(), Block(False), Block(False), Block(False),
-                         down(), Block(pool), Block(pool), Block(pool),
-                         nn.Conv2d(64, latent_channels, 3, padding=1)).eval()
+    return nn.Sequential(
+        nn.Conv2d(3, 64, 3, padding=1),
+        Block(False),
+        down(),
+        Block(False),
+        Block(False),
+        Block(False),
+        down(),
+        Block(False),
+        Block(False),
+        Block(False),
+        down(),
+        Block(pool),
+        Block(pool),
+        Block(pool),
+        nn.Conv2d(64, latent_channels, 3, padding=1),
+    ).eval()
 
 
 def test_taef2_pool_branch_matches_torch_reference(tmp_path):
@@ -151,8 +179,9 @@ def test_taef2_pool_branch_matches_torch_reference(tmp_path):
     torch.save(model.state_dict(), tmp_path / "taef2_encoder.pth")
     enc = encoders.load_encoder("taef2", tmp_path / "taef2_encoder.pth")
     images = _images()
-    np.testing.assert_allclose(encoders.encode(enc, images), _torch_latents(torch, model, images),
-                               atol=PARITY_TOL, rtol=0)
+    np.testing.assert_allclose(
+        encoders.encode(enc, images), _torch_latents(torch, model, images), atol=PARITY_TOL, rtol=0
+    )
 
 
 @pytest.fixture(scope="module")
@@ -161,8 +190,13 @@ def sd15_vae():
     diffusers = pytest.importorskip("diffusers")
     torch.manual_seed(0)
     model = diffusers.AutoencoderKL(
-        down_block_types=("DownEncoderBlock2D",) * 4, up_block_types=("UpDecoderBlock2D",) * 4,
-        block_out_channels=(128, 256, 512, 512), layers_per_block=2, latent_channels=4, norm_num_groups=32).eval()
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        block_out_channels=(128, 256, 512, 512),
+        layers_per_block=2,
+        latent_channels=4,
+        norm_num_groups=32,
+    ).eval()
     _randomise_norms(model.encoder, torch)
     return torch, model
 
@@ -201,10 +235,13 @@ def test_sdvae_accepts_old_attention_key_names(tmp_path, sd15_vae):
 
 # ---------------------------------------------------------------- loading errors
 
+
 def test_wrong_file_for_name_and_broken_layout_are_clear_errors(tmp_path):
     torch = pytest.importorskip("torch")
-    state = {k: torch.tensor(v) for k, v in
-             encoders.layers.random_state_dict(jax.random.key(0), taesd.param_shapes(32, True)).items()}
+    state = {
+        k: torch.tensor(v)
+        for k, v in encoders.layers.random_state_dict(jax.random.key(0), taesd.param_shapes(32, True)).items()
+    }
     torch.save(state, tmp_path / "f2.pth")
     with pytest.raises(ValueError, match="32 latent channels"):
         encoders.load_encoder("taesd", tmp_path / "f2.pth")
@@ -219,11 +256,14 @@ def test_wrong_file_for_name_and_broken_layout_are_clear_errors(tmp_path):
 
 # ---------------------------------------------------------------- real TAEF2 weights
 
+
 @pytest.fixture(scope="module")
 def real_taef2():
     path = REAL_WEIGHTS_DIR / "taef2_encoder.pth"
     if not path.is_file():
-        pytest.skip(f"real TAEF2 weights absent: no {path} (set EFFGROT_WEIGHTS_DIR to the folder holding taef2_encoder.pth)")
+        pytest.skip(
+            f"real TAEF2 weights absent: no {path} (set EFFGROT_WEIGHTS_DIR to the folder holding taef2_encoder.pth)"
+        )
     return path, encoders.load_encoder("taef2", path)
 
 
@@ -241,8 +281,9 @@ def test_real_taef2_matches_torch_reference(real_taef2):
     model = _torch_taesd_encoder(torch, 32, pool=True)
     model.load_state_dict({k: v.float() for k, v in torch.load(path).items()})
     images = _images()
-    np.testing.assert_allclose(encoders.encode(enc, images), _torch_latents(torch, model, images),
-                               atol=PARITY_TOL, rtol=0)
+    np.testing.assert_allclose(
+        encoders.encode(enc, images), _torch_latents(torch, model, images), atol=PARITY_TOL, rtol=0
+    )
 
 
 def _drawn_image(size=64):
@@ -264,6 +305,7 @@ def test_real_taef2_latent_of_drawn_image_is_not_degenerate(real_taef2):
 
 
 # ---------------------------------------------------------------- weight lookup
+
 
 @pytest.fixture
 def lookup_env(tmp_path, monkeypatch):
@@ -313,8 +355,13 @@ def test_resolve_weights_offline_error_names_file_source_and_destination(tmp_pat
         encoders.resolve_weights("taesd")
     message = str(info.value)
     assert isinstance(info.value, FileNotFoundError)
-    for needle in ("taesd_encoder.pth", "https://github.com/madebyollin/taesd/raw/main/taesd_encoder.pth",
-                   str(cache), "EFFGROT_WEIGHTS_DIR", "network unreachable"):
+    for needle in (
+        "taesd_encoder.pth",
+        "https://github.com/madebyollin/taesd/raw/main/taesd_encoder.pth",
+        str(cache),
+        "EFFGROT_WEIGHTS_DIR",
+        "network unreachable",
+    ):
         assert needle in message
     with pytest.raises(encoders.WeightsNotFoundError, match="taesd_encoder.pth"):
         encoders.resolve_weights("taesd", download_missing=False)

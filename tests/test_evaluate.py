@@ -6,13 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import _random_rotations_np, render_blobs
 
 from effgrot_jax import datasets, encoders, evaluate, inplane, model, predictor, protocol, rotations
 from effgrot_jax.configs import tiny
 from effgrot_jax.datasets.types import EvalObject, ObjectViews
 from effgrot_jax.validation import parse_counts
-
-from conftest import _random_rotations_np, render_blobs
 
 
 def _blob_object(name: str, num_views: int, size: int = 32, seed: int = 0) -> ObjectViews:
@@ -154,7 +153,9 @@ def test_queries_are_seen_through_their_query_images(tiny_setup):
     for method in protocol.METHODS:
         np.testing.assert_array_equal(same[method], plain[method])
     np.testing.assert_array_equal(swapped["oracle"], plain["oracle"])  # the oracle never looks at images
-    assert not np.allclose(swapped["latent_nn"], plain["latent_nn"]) or not np.allclose(swapped["model"], plain["model"])
+    assert not np.allclose(swapped["latent_nn"], plain["latent_nn"]) or not np.allclose(
+        swapped["model"], plain["model"]
+    )
     with pytest.raises(ValueError, match="query_images"):
         protocol.check_inputs([obj._replace(query_images=obj.images[:3])], [4])
 
@@ -194,8 +195,9 @@ def cli(tiny_setup, make_renders, monkeypatch, tmp_path):
     data = make_renders(splits={"train": 1, "test": 2}, num_views=12, size=32)
     monkeypatch.setattr(predictor, "load", lambda path: trained)
     (tmp_path / "ckpt").mkdir()
-    return lambda *extra: evaluate.main(["--checkpoint", str(tmp_path / "ckpt"), "--data", str(data),
-                                         "--out", str(tmp_path / "results.json"), *extra]), tmp_path
+    return lambda *extra: evaluate.main(
+        ["--checkpoint", str(tmp_path / "ckpt"), "--data", str(data), "--out", str(tmp_path / "results.json"), *extra]
+    ), tmp_path
 
 
 def test_command_line_writes_the_documented_schema(cli, capsys):

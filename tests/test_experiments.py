@@ -15,11 +15,10 @@ import cv2
 import numpy as np
 import pytest
 import trimesh
-
 from conftest import write_renders
-from data_gen.meshes import find_meshes
 
 from data_gen import api as data_gen_api
+from data_gen.meshes import find_meshes
 from effgrot_jax import checkpoint
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
@@ -39,7 +38,9 @@ def workspace(tmp_path_factory):
     return {
         "train": write_renders(root / "train", {"train": 4, "val": 1}, num_views=24, size=32),
         "test": write_renders(root / "test", {"test": 2}, num_views=24, size=32, seed=1),
-        "runs": root / "runs", "results": results, "figures": root / "figures",
+        "runs": root / "runs",
+        "results": results,
+        "figures": root / "figures",
     }
 
 
@@ -48,8 +49,21 @@ def outputs(ws) -> list[str]:
 
 
 def run_args(ws, steps: int = 1) -> list[str]:
-    return ["--data", str(ws["train"]), "--test-data", str(ws["test"]), "--steps", str(steps), "--base-config", "tiny",
-            "--runs", str(ws["runs"]), "--test-refs", "4,8", *outputs(ws)]
+    return [
+        "--data",
+        str(ws["train"]),
+        "--test-data",
+        str(ws["test"]),
+        "--steps",
+        str(steps),
+        "--base-config",
+        "tiny",
+        "--runs",
+        str(ws["runs"]),
+        "--test-refs",
+        "4,8",
+        *outputs(ws),
+    ]
 
 
 def section_tables(ws, name: str) -> list[list[list[str]]]:
@@ -70,7 +84,9 @@ def test_write_section_rewrites_only_its_section(tmp_path):
     path = tmp_path / "RESULTS.md"
     path.write_text("# title\n\nkeep this\n\n<!-- begin b -->\nold b\n<!-- end b -->\n\ntail\n")
     common.write_section(path, "a", "Section A", "first", "python experiments/a.py")
-    common.write_section(path, "a", "Section A", "| x | y |\n| --- | --- |\n| 1 | 2.5 |", "python experiments/a.py --n 2")
+    common.write_section(
+        path, "a", "Section A", "| x | y |\n| --- | --- |\n| 1 | 2.5 |", "python experiments/a.py --n 2"
+    )
     common.write_section(path, "b", "Section B", "new b", "python experiments/b.py")
     text = path.read_text()
     assert text.count("<!-- begin a -->") == 1 and text.count("<!-- end a -->") == 1
@@ -83,8 +99,17 @@ def test_write_section_rewrites_only_its_section(tmp_path):
 
 
 def test_real_results_file_has_every_section():
-    for name in ("refs_table", "train_k_ablation", "pose_aug_ablation", "encoders_table", "runtime_table",
-                 "fig_sphere", "fig_attention", "fig_separation", "fig_threshold"):
+    for name in (
+        "refs_table",
+        "train_k_ablation",
+        "pose_aug_ablation",
+        "encoders_table",
+        "runtime_table",
+        "fig_sphere",
+        "fig_attention",
+        "fig_separation",
+        "fig_threshold",
+    ):
         assert (EXPERIMENTS / f"{name}.py").is_file()
         common.read_section(EXPERIMENTS / "RESULTS.md", name)
 
@@ -93,11 +118,13 @@ def test_real_results_file_has_every_section():
 
 
 def test_train_k_ablation_table_and_reuse(workspace, trained, monkeypatch):
-    (header, *rows), = section_tables(workspace, "train_k_ablation")
+    ((header, *rows),) = section_tables(workspace, "train_k_ablation")
     assert header == ["train K", "Acc@15, K=4", "Acc@15, K=8", "median err (deg), K=4", "median err (deg), K=8"]
     assert [r[0] for r in rows] == ["{4, 8}", "nearest-reference oracle", "latent nearest neighbour"]
     values = np.array([[float(c) for c in r[1:]] for r in rows])
-    assert np.all((values[:, :2] >= 0) & (values[:, :2] <= 100)) and np.all((values[:, 2:] >= 0) & (values[:, 2:] <= 180))
+    assert np.all((values[:, :2] >= 0) & (values[:, :2] <= 100)) and np.all(
+        (values[:, 2:] >= 0) & (values[:, 2:] <= 180)
+    )
     assert checkpoint.latest_step(trained) == 1
 
     from effgrot_jax import train
@@ -121,14 +148,14 @@ def test_pose_aug_ablation(workspace, trained):
     runs = script("pose_aug_ablation").main([*run_args(workspace), "--train-refs", "4,8"])
     assert Path(runs["with"]["workdir"]) == trained
     assert Path(runs["without"]["workdir"]).name == "ablation_refs4-8_noaug_s1"
-    (header, *rows), = section_tables(workspace, "pose_aug_ablation")
+    ((header, *rows),) = section_tables(workspace, "pose_aug_ablation")
     assert [r[0] for r in rows] == ["without", "with"] and len(header) == 5
 
 
 def test_encoders_table_trains_or_reuses_each_encoder(workspace, trained):
     runs = script("encoders_table").main([*run_args(workspace), "--train-refs", "4,8", "--encoders", "taesd"])
     assert Path(runs["taesd"]["workdir"]) == trained  # tiny's own encoder: the shared run
-    (header, row), = section_tables(workspace, "encoders_table")
+    ((header, row),) = section_tables(workspace, "encoders_table")
     assert row[0] == "TAESD (SD1.5 distilled), 1.22 M" and len(row) == len(header) == 5
 
 
@@ -139,14 +166,25 @@ def test_encoders_table_marks_missing_weights(workspace, tmp_path, monkeypatch):
     args[args.index("--runs") + 1] = str(tmp_path / "runs")
     assert script("encoders_table").main([*args, "--encoders", "taesd,sdvae"]) == {}
     assert not (tmp_path / "runs").exists()
-    (_, *rows), = section_tables(workspace, "encoders_table")
+    ((_, *rows),) = section_tables(workspace, "encoders_table")
     assert [r[1] for r in rows] == [script("encoders_table").NOT_RUN] * 2
 
 
 def test_refs_table(workspace, trained, tmp_path):
     out = tmp_path / "results.json"
-    results = script("refs_table").main(["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8",
-                                         "--out-json", str(out), *outputs(workspace)])
+    results = script("refs_table").main(
+        [
+            "--checkpoint",
+            str(trained),
+            "--data",
+            str(workspace["test"]),
+            "--refs",
+            "4,8",
+            "--out-json",
+            str(out),
+            *outputs(workspace),
+        ]
+    )
     assert json.loads(out.read_text())["objects"] == 2
     acc15, detail = section_tables(workspace, "refs_table")
     assert acc15[0] == ["method", "K=4", "K=8"] and len(acc15) == 4 and len(detail) == 1 + 2 * 3
@@ -155,10 +193,11 @@ def test_refs_table(workspace, trained, tmp_path):
 
 
 def test_fig_threshold(workspace, trained):
-    script("fig_threshold").main(["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8",
-                                  *outputs(workspace)])
+    script("fig_threshold").main(
+        ["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8", *outputs(workspace)]
+    )
     assert (workspace["figures"] / "accuracy_vs_threshold.png").stat().st_size > 0
-    (header, *rows), = section_tables(workspace, "fig_threshold")
+    ((header, *rows),) = section_tables(workspace, "fig_threshold")
     assert header[2:] == ["Acc@5", "Acc@10", "Acc@15", "Acc@20", "Acc@25", "Acc@30"] and len(rows) == 4
     for row in rows:
         values = [float(c) for c in row[2:]]
@@ -198,7 +237,7 @@ def test_fig_sphere(workspace, trained):
     script("fig_sphere").main(["--checkpoint", str(trained), "--objects", "1", *outputs(workspace)])
     for layout in "ABCD":
         assert (workspace["figures"] / f"sphere_{layout}_object0.png").stat().st_size > 0
-    (header, *rows), = section_tables(workspace, "fig_sphere")
+    ((header, *rows),) = section_tables(workspace, "fig_sphere")
     assert [r[0][0] for r in rows] == list("ABCD")
     oracle_median = {r[0][0]: float(r[header.index("oracle median err (deg)")]) for r in rows}
     assert oracle_median["A"] == pytest.approx(18.0, abs=0.1)  # queries halfway between refs 36 deg apart
@@ -212,17 +251,28 @@ def test_fig_attention(workspace, trained):
     np.testing.assert_allclose(out["attention"].sum(), 1.0, rtol=1e-5)
     assert np.all(out["distances"] > 0) and np.all(out["distances"] < 180)
     assert (workspace["figures"] / "attention.png").stat().st_size > 0
-    (header, *rows), = section_tables(workspace, "fig_attention")
+    ((header, *rows),) = section_tables(workspace, "fig_attention")
     assert len(rows) == 16 and [float(r[-1]) for r in rows] == sorted((float(r[-1]) for r in rows), reverse=True)
 
 
 def test_fig_separation(workspace, trained):
-    errors = script("fig_separation").main(["--checkpoint", str(trained), "--objects", "1", "--query-azimuths", "2",
-                                            "--separations", "10,40", *outputs(workspace)])
+    errors = script("fig_separation").main(
+        [
+            "--checkpoint",
+            str(trained),
+            "--objects",
+            "1",
+            "--query-azimuths",
+            "2",
+            "--separations",
+            "10,40",
+            *outputs(workspace),
+        ]
+    )
     chex.assert_shape(errors, (1, 2, 2))
     assert np.all((errors >= 0) & (errors <= 180))
     assert (workspace["figures"] / "error_vs_separation.png").stat().st_size > 0
-    (header, *rows), = section_tables(workspace, "fig_separation")
+    ((header, *rows),) = section_tables(workspace, "fig_separation")
     assert [r[0] for r in rows] == ["10", "40"] and [float(r[-1]) for r in rows] == [10.0, 40.0]
 
 
@@ -231,12 +281,15 @@ def test_fig_separation(workspace, trained):
 
 def test_runtime_table_from_saved_benchmark_lines(workspace, tmp_path):
     lines = tmp_path / "bench.jsonl"
-    records = [{"encoder": "taesd", "refs": k, "queries": q, "ms_per_query": 5.0 + k / 16 - q / 30, "peak_mem_mb": 200.0 + k}
-               for k in (16, 64) for q in (1, 30)]
+    records = [
+        {"encoder": "taesd", "refs": k, "queries": q, "ms_per_query": 5.0 + k / 16 - q / 30, "peak_mem_mb": 200.0 + k}
+        for k in (16, 64)
+        for q in (1, 30)
+    ]
     lines.write_text("benchmark: random weights\n" + "".join(json.dumps(r) + "\n" for r in records))
     script("runtime_table").main(["--from-json", str(lines), *outputs(workspace)])
     assert (workspace["figures"] / "runtime_vs_refs.png").stat().st_size > 0
-    (header, *rows), = section_tables(workspace, "runtime_table")
+    ((header, *rows),) = section_tables(workspace, "runtime_table")
     assert header[:5] == ["encoder", "queries", "K", "ms per query", "peak memory (MB)"] and len(rows) == 4
     assert [float(r[4]) for r in rows] == [216.0, 264.0, 216.0, 264.0]
 
@@ -256,17 +309,36 @@ def test_runtime_table_runs_one_benchmark_process_per_setting(workspace, monkeyp
     def fake_run(command, **_):
         commands.append(command)
         k, q = int(command[command.index("--refs") + 1]), int(command[command.index("--queries") + 1])
-        line = json.dumps({"encoder": command[command.index("--encoder") + 1], "refs": k, "queries": q,
-                           "ms_per_query": 1.0, "peak_mem_mb": 100.0 + k, "device": "cpu"})
+        line = json.dumps(
+            {
+                "encoder": command[command.index("--encoder") + 1],
+                "refs": k,
+                "queries": q,
+                "ms_per_query": 1.0,
+                "peak_mem_mb": 100.0 + k,
+                "device": "cpu",
+            }
+        )
         return runtime_table.subprocess.CompletedProcess(command, 0, stdout=line + "\n", stderr="")
 
     monkeypatch.setattr(runtime_table.subprocess, "run", fake_run)
-    records = runtime_table.main(["--encoders", "taesd,taef2", "--refs", "16,64", "--queries", "1",
-                                  "--benchmark-args", "--repeats 20", *outputs(workspace)])
+    records = runtime_table.main(
+        [
+            "--encoders",
+            "taesd,taef2",
+            "--refs",
+            "16,64",
+            "--queries",
+            "1",
+            "--benchmark-args",
+            "--repeats 20",
+            *outputs(workspace),
+        ]
+    )
     assert len(commands) == 4 and all(c[1:3] == ["-m", "effgrot_jax.benchmark"] and "--json" in c for c in commands)
     assert commands[0][-2:] == ["--repeats", "20"]
     assert [(r["encoder"], r["refs"]) for r in records] == [("taef2", 16), ("taef2", 64), ("taesd", 16), ("taesd", 64)]
-    (header, *rows), = section_tables(workspace, "runtime_table")
+    ((header, *rows),) = section_tables(workspace, "runtime_table")
     assert header[-1] == "device" and [r[-1] for r in rows] == ["cpu"] * 4
 
 
@@ -296,7 +368,8 @@ def _fake_pybullet_data(root: Path) -> Path:
     (data / "torus").mkdir()
     (data / "torus/torus_textured.obj").write_text(
         "mtllib torus_textured.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\n"
-        "f 1/1 3/3 2/2\nf 1/1 2/2 4/3\nf 1/1 4/3 3/3\nf 2/2 3/3 4/1\n")
+        "f 1/1 3/3 2/2\nf 1/1 2/2 4/3\nf 1/1 4/3 3/3\nf 2/2 3/3 4/1\n"
+    )
     (data / "torus/torus_textured.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd ../cube.png\n")
     cv2.imwrite(str(data / "cube.png"), np.full((8, 8, 3), (0, 0, 255), np.uint8))  # red (BGR)
     for robot, urdf, suffix in (("franka_panda", "panda.urdf", "obj"), ("xarm", "xarm6_with_gripper.urdf", "stl")):
@@ -316,8 +389,9 @@ def test_dev_meshes_extracts_z_up_meshes_and_one_mesh_per_robot(tmp_path):
     names = [name for name, _ in find_meshes(out)]
     assert len(names) == 56 and "franka_panda" in names and "xarm6" in names and "torus_textured" in names
     bunny = trimesh.load(out / "bunny.obj", process=False)
-    np.testing.assert_allclose(sorted(map(tuple, bunny.vertices)), sorted([(0, 0, 0), (1, 0, 0), (0, 0, 1), (0, -1, 0)]),
-                               atol=1e-6)  # y-up file turned z-up: (x, y, z) -> (x, -z, y)
+    np.testing.assert_allclose(
+        sorted(map(tuple, bunny.vertices)), sorted([(0, 0, 0), (1, 0, 0), (0, 0, 1), (0, -1, 0)]), atol=1e-6
+    )  # y-up file turned z-up: (x, y, z) -> (x, -z, y)
     untouched = trimesh.load(out / "random_urdfs/500.obj", process=False)
     np.testing.assert_allclose(np.ptp(untouched.vertices, axis=0), 1.0)
     assert "map_Kd cube.png" in (out / "torus_textured.mtl").read_text() and (out / "cube.png").is_file()
@@ -339,8 +413,13 @@ def test_dev_meshes_extracts_z_up_meshes_and_one_mesh_per_robot(tmp_path):
 
 def test_dev_meshes_offline_without_a_cached_download_is_a_clear_error(tmp_path, monkeypatch, capsys):
     dev_meshes = script("dev_meshes")
-    monkeypatch.setattr(dev_meshes.subprocess, "run", lambda *a, **k: subprocess.CompletedProcess(
-        a, 1, "", "ERROR: Could not find a version that satisfies the requirement pybullet==3.2.7"))
+    monkeypatch.setattr(
+        dev_meshes.subprocess,
+        "run",
+        lambda *a, **k: subprocess.CompletedProcess(
+            a, 1, "", "ERROR: Could not find a version that satisfies the requirement pybullet==3.2.7"
+        ),
+    )
     assert dev_meshes.main(["--cache", str(tmp_path), "--no-render"]) == 2
     message = capsys.readouterr().err
     assert "no wheel or sdist is cached" in message and str(tmp_path / "dev_meshes/download") in message

@@ -9,8 +9,12 @@ from effgrot_jax import encoders, input_pipeline, latent_cache
 
 def _cached(num_objects=6, views=20, variants=2, hwc=(2, 2, 3)):
     # Latent value encodes (object, view, variant), so the test can check which entry was taken.
-    latents = [np.stack([np.stack([np.full(hwc, o * 1000 + v * 10 + j, np.float32) for j in range(variants)])
-                         for v in range(views)]).astype(np.float32) for o in range(num_objects)]
+    latents = [
+        np.stack(
+            [np.stack([np.full(hwc, o * 1000 + v * 10 + j, np.float32) for j in range(variants)]) for v in range(views)]
+        ).astype(np.float32)
+        for o in range(num_objects)
+    ]
     rots = [np.tile(np.eye(3, dtype=np.float32), (views, 1, 1)) * (1 + o) for o in range(num_objects)]
     return latent_cache.CachedLatents([f"o{i}" for i in range(num_objects)], latents, rots)
 
@@ -75,15 +79,18 @@ def test_on_the_fly_batches_are_deterministic_with_fresh_backgrounds(make_render
     ds = renders.open_renders(path)
     objects = [ds.load(n) for n in ds.object_names("train")]
     encode = encoders.make_batched_encode(stub_encoder(), batch_size=16)
-    batches = input_pipeline.OnTheFlyBatches(objects, encode, seed=0, batch_objects=2, num_refs=(3,), num_queries=2,
-                                             crop_size=16, backgrounds="builtin")
+    batches = input_pipeline.OnTheFlyBatches(
+        objects, encode, seed=0, batch_objects=2, num_refs=(3,), num_queries=2, crop_size=16, backgrounds="builtin"
+    )
     first, again = batches(5), batches(5)
     chex.assert_shape(first["ref_latents"], (2, 3, 2, 2, 4))
     chex.assert_shape(first["query_rotations"], (2, 2, 3, 3))
     for key in first:
         np.testing.assert_array_equal(first[key], again[key])
     idx = input_pipeline.sample_indices(0, 5, [10] * 3, 2, (3,), 2)
-    np.testing.assert_allclose(first["ref_rotations"][0], objects[idx.objects[0]].rotations[idx.views[0, :3]], atol=1e-6)
+    np.testing.assert_allclose(
+        first["ref_rotations"][0], objects[idx.objects[0]].rotations[idx.views[0, :3]], atol=1e-6
+    )
     # The same views at another step lie on other backgrounds, so their latents differ.
     monkeypatch.setattr(input_pipeline, "sample_indices", lambda *args, **kwargs: idx)
     later = batches(6)

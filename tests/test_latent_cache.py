@@ -5,9 +5,9 @@ import json
 import chex
 import numpy as np
 import pytest
+from conftest import make_stub_encoder
 
 from effgrot_jax import latent_cache
-from conftest import make_stub_encoder
 from effgrot_jax.datasets import renders
 
 

@@ -75,7 +75,9 @@ def test_query_isolation(setup):
     chex.assert_trees_all_close(alone[0], together[2], atol=1e-5)
     refs = model.onboard(net, variables, ref_latents, ref_R)
     chex.assert_trees_all_close(
-        model.predict(net, variables, refs, query_latents[1:3]), model.predict(net, variables, refs, query_latents)[1:3], atol=1e-5
+        model.predict(net, variables, refs, query_latents[1:3]),
+        model.predict(net, variables, refs, query_latents)[1:3],
+        atol=1e-5,
     )
 
 
@@ -116,11 +118,15 @@ def test_jit_vmap_over_objects(setup, attention):
     objects = [_object(10 + i) for i in range(3)]
     ref_latents, ref_R, query_latents = (jnp.stack(x) for x in zip(*objects))
     over_objects = lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0, 0, 0)))  # noqa: E731
-    pred6d = over_objects(lambda v, a, b, c: model.forward_6d(net, v, a, b, c))(variables, ref_latents, ref_R, query_latents)
-    refs = jax.jit(jax.vmap(lambda v, a, b: model.onboard(net, v, a, b), in_axes=(None, 0, 0)))(variables, ref_latents, ref_R)
-    R, attn = jax.jit(jax.vmap(lambda v, r, q: model.predict(net, v, r, q, return_attention=True), in_axes=(None, 0, 0)))(
-        variables, refs, query_latents
+    pred6d = over_objects(lambda v, a, b, c: model.forward_6d(net, v, a, b, c))(
+        variables, ref_latents, ref_R, query_latents
     )
+    refs = jax.jit(jax.vmap(lambda v, a, b: model.onboard(net, v, a, b), in_axes=(None, 0, 0)))(
+        variables, ref_latents, ref_R
+    )
+    R, attn = jax.jit(
+        jax.vmap(lambda v, r, q: model.predict(net, v, r, q, return_attention=True), in_axes=(None, 0, 0))
+    )(variables, refs, query_latents)
     chex.assert_shape([pred6d, R, attn], [(3, Q, 6), (3, Q, 3, 3), (3, Q, K)])
     for i, (a, b, c) in enumerate(objects):
         chex.assert_trees_all_close(pred6d[i], model.forward_6d(net, variables, a, b, c), atol=1e-5)

@@ -84,7 +84,11 @@ def test_save_load_round_trip(tmp_path, attention):
     obj = predictor.onboard(_images(5), np.asarray(rotations.random_rotations(jax.random.key(2), (5,))))
     queries = _images(4, seed=3)
     predictor.save(tmp_path / "p", obj)
-    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["predictor.json", "references.safetensors", "variables.safetensors"]
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == [
+        "predictor.json",
+        "references.safetensors",
+        "variables.safetensors",
+    ]
     meta = json.loads((tmp_path / "p" / "predictor.json").read_text())
     assert meta["net"]["attention"] == attention and meta["crop_size"] == CROP and meta["num_references"] == 5
     loaded, loaded_obj = load_onboarded(tmp_path / "p", _encoder())

@@ -31,13 +31,26 @@ def _write_dataset(root: Path, splits=("train", "val", "test")) -> dict:
         rgba[:, :, SIZE // 2 :, 3] = 255
         files = {f"views/{v:04d}.png": writer.encode_png(rgba[v]) for v in range(VIEWS)}
         R = np.stack([_rotation_about_z(0.3 * v + i) for v in range(VIEWS)])
-        arrays = {"R": R, "t": np.tile([0.0, 0.0, 3.0], (VIEWS, 1)), "K": np.tile(np.eye(3), (VIEWS, 1, 1)),
-                  "crop_box": np.tile([0, 0, 32, 32], (VIEWS, 1)), "render_size": np.int64(32)}
+        arrays = {
+            "R": R,
+            "t": np.tile([0.0, 0.0, 3.0], (VIEWS, 1)),
+            "K": np.tile(np.eye(3), (VIEWS, 1, 1)),
+            "crop_box": np.tile([0, 0, 32, 32], (VIEWS, 1)),
+            "render_size": np.int64(32),
+        }
         (root / "objects").mkdir(parents=True, exist_ok=True)
         writer.write_object(root / "objects", name, files, arrays)
         objects.append({"name": name, "source": f"test:{i}", "split": split, "num_views": VIEWS})
-    manifest = {"format": "effgrot-renders", "format_version": 1, "settings": {}, "seed": 0, "versions": {},
-                "complete": True, "objects": objects, "failed": []}
+    manifest = {
+        "format": "effgrot-renders",
+        "format_version": 1,
+        "settings": {},
+        "seed": 0,
+        "versions": {},
+        "complete": True,
+        "objects": objects,
+        "failed": [],
+    }
     writer.write_json_atomic(root / "manifest.json", manifest)
     return manifest
 
@@ -80,11 +93,14 @@ def test_missing_view_is_reported(tmp_path):
         open_renders(tmp_path).load("obj0")
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda m: m.update(format="something-else"), "format"),
-    (lambda m: m.update(format_version=2), "format_version 2"),
-    (lambda m: m.update(objects=[]), "no objects"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda m: m.update(format="something-else"), "format"),
+        (lambda m: m.update(format_version=2), "format_version 2"),
+        (lambda m: m.update(objects=[]), "no objects"),
+    ],
+)
 def test_invalid_manifests(tmp_path, edit, message):
     manifest = _write_dataset(tmp_path)
     edit(manifest)

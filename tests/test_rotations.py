@@ -58,9 +58,7 @@ def test_geodesic_angles_of_known_rotations():
 
 
 def test_degenerate_6d_is_finite_with_finite_grads():
-    degenerate = jnp.array(
-        [[0.0] * 6, [1.0, 0, 0, 2.0, 0, 0], [0, 1.0, 0, 0, 0, 0], [0, 0, 1.0, 0, 0, -3.0]]
-    )
+    degenerate = jnp.array([[0.0] * 6, [1.0, 0, 0, 2.0, 0, 0], [0, 1.0, 0, 0, 0, 0], [0, 0, 1.0, 0, 0, -3.0]])
     R = rotations.rot6d_to_matrix(degenerate)
     assert np.all(np.isfinite(R))
     chex.assert_trees_all_close(jnp.swapaxes(R, -1, -2) @ R, jnp.broadcast_to(jnp.eye(3), R.shape), atol=1e-5)
@@ -68,7 +66,9 @@ def test_degenerate_6d_is_finite_with_finite_grads():
     target = rotations.random_rotations(jax.random.key(4), (4,))
     grads = jax.grad(lambda x: jnp.sum((rotations.rot6d_to_matrix(x) - target) ** 2))(degenerate)
     assert np.all(np.isfinite(grads))
-    angle_grads = jax.grad(lambda x: jnp.sum(rotations.geodesic_angle(rotations.rot6d_to_matrix(x), target)))(degenerate)
+    angle_grads = jax.grad(lambda x: jnp.sum(rotations.geodesic_angle(rotations.rot6d_to_matrix(x), target)))(
+        degenerate
+    )
     assert np.all(np.isfinite(angle_grads))
 
 

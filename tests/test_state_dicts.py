@@ -21,8 +21,8 @@ def test_matches_torch_for_dtypes_strides_offsets_and_shared_storage(tmp_path):
         "float": torch.randn(2, 3, 3, 3, generator=gen),
         "bf16": torch.randn(5, generator=gen).bfloat16(),
         "long": torch.arange(-3, 9),
-        "transposed": base.t(),             # strides (1, 6)
-        "offset_slice": base[2:5, 1:4],     # same storage as `transposed`, offset 13
+        "transposed": base.t(),  # strides (1, 6)
+        "offset_slice": base[2:5, 1:4],  # same storage as `transposed`, offset 13
         "scalar": torch.tensor(2.5),
         "empty": torch.zeros(0, 4),
         "parameter": torch.nn.Parameter(torch.ones(2, 2)),

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from effgrot_jax import configs, latent_cache, predictor, protocol, rotations, train
-from effgrot_jax.datasets import renders
 from effgrot_jax.configs import tiny
+from effgrot_jax.datasets import renders
 
 TINY_CONFIG = str(Path(configs.__file__).parent / "tiny.py")
 
@@ -28,8 +28,14 @@ def _env(tmp_root: Path, **extra) -> dict:
 
 
 def _train_command(data: Path, workdir: Path) -> list[str]:
-    return [sys.executable, "-m", "effgrot_jax.train", f"--config={TINY_CONFIG}",
-            f"--config.data.path={data}", f"--workdir={workdir}"]
+    return [
+        sys.executable,
+        "-m",
+        "effgrot_jax.train",
+        f"--config={TINY_CONFIG}",
+        f"--config.data.path={data}",
+        f"--workdir={workdir}",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +47,9 @@ def tmp_root(tmp_path_factory) -> Path:
 def reference_run(tiny_renders, tmp_root) -> Path:
     """The tiny config trained uninterrupted through the command line."""
     workdir = tmp_root / "reference"
-    result = subprocess.run(_train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True,
-                            text=True, timeout=300)
+    result = subprocess.run(
+        _train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     return workdir
 
@@ -131,8 +138,11 @@ def test_load_trained_from_workdir_and_checkpoint_folder(reference_run):
     assert trained.config.train.num_refs == (4, 8) and trained.net.embed_dim == 32
     earlier = predictor.load(reference_run / "checkpoints" / "30")
     assert earlier.step == 30
-    diff = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
-                        trained.variables["params"], earlier.variables["params"])
+    diff = jax.tree.map(
+        lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+        trained.variables["params"],
+        earlier.variables["params"],
+    )
     assert max(jax.tree.leaves(diff)) > 0
     std = trained.variables["latent_stats"]["std"]
     chex.assert_shape(std, (4,))
@@ -173,8 +183,9 @@ def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, 
 
 def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_renders, tmp_root):
     workdir = tmp_root / "killed"
-    process = subprocess.Popen(_train_command(tiny_renders, workdir), env=_env(tmp_root),
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        _train_command(tiny_renders, workdir), env=_env(tmp_root), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     metrics = workdir / "metrics.jsonl"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and process.poll() is None:
@@ -187,8 +198,9 @@ def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_rende
     steps = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
     assert steps and steps[-1] < 40, steps
 
-    result = subprocess.run(_train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True,
-                            text=True, timeout=300)
+    result = subprocess.run(
+        _train_command(tiny_renders, workdir), env=_env(tmp_root), capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     resumed, reference = predictor.load(workdir), predictor.load(reference_run)
     assert resumed.step == reference.step == 40
@@ -233,8 +245,9 @@ print(json.dumps({"diff": diff, "moved": moved, "loss1": l1, "loss4": l4, "devic
 
 def test_four_devices_match_one_device(tmp_root):
     env = _env(tmp_root, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    result = subprocess.run([sys.executable, "-c", _MULTI_DEVICE_SCRIPT], env=env, capture_output=True,
-                            text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", _MULTI_DEVICE_SCRIPT], env=env, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     out = json.loads(result.stdout.strip().splitlines()[-1])
     assert out["devices"] == [1, 4]
@@ -251,12 +264,15 @@ def _config(data_path):
     return config
 
 
-@pytest.mark.parametrize("case, message", [
-    ("missing", "does not exist"),
-    ("empty", "no manifest.json"),
-    ("version", "format_version 2 is not supported"),
-    ("few_views", "fewer views than K \\+ Q = 8 \\+ 4 = 12"),
-])
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("missing", "does not exist"),
+        ("empty", "no manifest.json"),
+        ("version", "format_version 2 is not supported"),
+        ("few_views", "fewer views than K \\+ Q = 8 \\+ 4 = 12"),
+    ],
+)
 def test_bad_dataset_is_refused_before_training(case, message, make_renders, tmp_path):
     if case == "missing":
         data = tmp_path / "nowhere"
@@ -279,10 +295,18 @@ def test_cache_from_another_encoder_is_refused(make_renders, tmp_path):
     from effgrot_jax import encoders, latent_cache
 
     encoder = encoders.random_encoder("taesd", 0)
-    folder = latent_cache.cache_dir(data, encoder.fingerprint, config.data.crop_size, latent_cache.background_key("none", 1))
+    folder = latent_cache.cache_dir(
+        data, encoder.fingerprint, config.data.crop_size, latent_cache.background_key("none", 1)
+    )
     folder.mkdir(parents=True)
-    info = {"cache_format_version": 1, "encoder_name": "taef2", "encoder_fingerprint": "taef2-0123456789ab",
-            "crop_size": 32, "backgrounds": "none", "variants": 1}
+    info = {
+        "cache_format_version": 1,
+        "encoder_name": "taef2",
+        "encoder_fingerprint": "taef2-0123456789ab",
+        "crop_size": 32,
+        "backgrounds": "none",
+        "variants": 1,
+    }
     (folder / "cache.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match="computed with encoder 'taef2'"):
         train.train_and_evaluate(config, tmp_path / "run", progress=False)
@@ -294,8 +318,13 @@ def test_unset_data_path_is_refused(tmp_path):
 
 
 def test_command_line_reports_bad_input_without_a_traceback(tmp_path, tmp_root):
-    result = subprocess.run(_train_command(tmp_path / "nowhere", tmp_path / "run"), env=_env(tmp_root),
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        _train_command(tmp_path / "nowhere", tmp_path / "run"),
+        env=_env(tmp_root),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode != 0
     assert "error: `config.data.path`" in result.stderr and "Traceback" not in result.stderr
 
@@ -303,7 +332,10 @@ def test_command_line_reports_bad_input_without_a_traceback(tmp_path, tmp_root):
 def test_two_datasets_with_corrupted_views_and_an_init_checkpoint(make_renders, stub_encoder, tmp_path):
     """Several comma-separated datasets train as one; a run starts from a trained model's params."""
     encoder = stub_encoder(channels=8)
-    first, second = make_renders(splits={"train": 3, "val": 1}, num_views=24), make_renders(splits={"train": 2}, num_views=24)
+    first, second = (
+        make_renders(splits={"train": 3, "val": 1}, num_views=24),
+        make_renders(splits={"train": 2}, num_views=24),
+    )
     config = tiny.get_config()
     config.data.update(path=f"{first},{second}", backgrounds="mix", background_variants=2)
     config.data.background_mix.update(photo=0.0)

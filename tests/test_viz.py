@@ -2,8 +2,8 @@ import jax
 import numpy as np
 import pytest
 
-from effgrot_jax import rotations, viz
 from data_gen.cameras import look_at
+from effgrot_jax import rotations, viz
 
 
 def test_viewpoint_is_the_camera_direction_in_object_coordinates():

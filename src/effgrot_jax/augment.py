@@ -52,8 +52,9 @@ class Corruption:
 NONE = Corruption(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
 
 
-def jitter_crops(images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, shift: float,
-                 scale: float) -> tuple[np.ndarray, np.ndarray]:
+def jitter_crops(
+    images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, shift: float, scale: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Re-crops views with a jittered box: uint8 (V, S, S, 3), float masks (V, S, S) -> the same shapes.
 
     What the jittered box sees outside the stored crop is empty (mask 0), so the background
@@ -87,7 +88,9 @@ def add_occluder(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator) 
     colour = tuple(float(c) for c in rng.uniform(0, 255, 3))
     out = image.copy()
     if rng.integers(2):
-        cv2.rectangle(out, (centre[0] - half_w, centre[1] - half_h), (centre[0] + half_w, centre[1] + half_h), colour, -1)
+        cv2.rectangle(
+            out, (centre[0] - half_w, centre[1] - half_h), (centre[0] + half_w, centre[1] + half_h), colour, -1
+        )
     else:
         cv2.ellipse(out, centre, (half_w, half_h), float(rng.uniform(0, 180)), 0, 360, colour, -1)
     return out
@@ -108,8 +111,13 @@ def photometric(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.round(x).clip(0, 255).astype(np.uint8)
 
 
-def corrupt_views(images: np.ndarray, masks: np.ndarray | None, rng: np.random.Generator,
-                  corruption: Corruption, backgrounds: BackgroundSource | None) -> np.ndarray:
+def corrupt_views(
+    images: np.ndarray,
+    masks: np.ndarray | None,
+    rng: np.random.Generator,
+    corruption: Corruption,
+    backgrounds: BackgroundSource | None,
+) -> np.ndarray:
     """Views as a detector would crop them: uint8 (V, S, S, 3) and masks (V, S, S) -> uint8 (V, S, S, 3).
 
     Order: crop-box jitter, background (none: black, as rendered), occluder, photometric changes;
@@ -119,10 +127,14 @@ def corrupt_views(images: np.ndarray, masks: np.ndarray | None, rng: np.random.G
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"corrupt_views: `images` must be uint8 (V, S, S, 3), got {images.dtype} {images.shape}")
-    needs_masks = corruption.shift > 0 or corruption.scale > 0 or corruption.occluder_prob > 0 or backgrounds is not None
+    needs_masks = (
+        corruption.shift > 0 or corruption.scale > 0 or corruption.occluder_prob > 0 or backgrounds is not None
+    )
     if masks is None:
         if needs_masks:
-            raise ValueError("corrupt_views: crop jitter, backgrounds and occluders need object masks; the views have none")
+            raise ValueError(
+                "corrupt_views: crop jitter, backgrounds and occluders need object masks; the views have none"
+            )
         masks = np.ones(images.shape[:3], np.float32)
     masks = np.asarray(masks, np.float32)
     original = images

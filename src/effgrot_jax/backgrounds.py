@@ -92,10 +92,12 @@ def random_crops(rng: np.random.Generator, pool: list[np.ndarray], n: int, size:
         h, w = image.shape[:2]
         side = int(rng.integers(max(1, min(h, w) // 2), min(h, w) + 1))
         y0, x0 = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
-        crop = image[y0:y0 + side, x0:x0 + side]
+        crop = image[y0 : y0 + side, x0 : x0 + side]
         if rng.integers(2):
             crop = crop[:, ::-1]
-        out[i] = cv2.resize(np.ascontiguousarray(crop), (size, size), interpolation=cv2.INTER_AREA if side >= size else cv2.INTER_LINEAR)
+        out[i] = cv2.resize(
+            np.ascontiguousarray(crop), (size, size), interpolation=cv2.INTER_AREA if side >= size else cv2.INTER_LINEAR
+        )
     return out
 
 
@@ -104,8 +106,10 @@ def composite(images: np.ndarray, masks: np.ndarray, backgrounds: np.ndarray) ->
     (bool, or float alpha in [0, 1]), ``backgrounds`` (V, S, S, 3) uint8 elsewhere -> uint8."""
     images, masks, backgrounds = np.asarray(images), np.asarray(masks), np.asarray(backgrounds)
     if images.shape != backgrounds.shape or images.shape[:-1] != masks.shape or images.shape[-1] != 3:
-        raise ValueError(f"composite: `images` {images.shape}, `masks` {masks.shape} and `backgrounds` "
-                         f"{backgrounds.shape} must be (V, S, S, 3), (V, S, S), (V, S, S, 3)")
+        raise ValueError(
+            f"composite: `images` {images.shape}, `masks` {masks.shape} and `backgrounds` "
+            f"{backgrounds.shape} must be (V, S, S, 3), (V, S, S), (V, S, S, 3)"
+        )
     alpha = masks.astype(np.float32)[..., None]
     if alpha.size and (alpha.min() < 0 or alpha.max() > 1):
         raise ValueError("composite: float `masks` must lie in [0, 1]")

@@ -61,8 +61,16 @@ def _get_encoder(name: str, random_weights: bool) -> tuple[encoders.Encoder, str
     return encoders.random_encoder(name, 0), "random"
 
 
-def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 20, warmup: int = 3,
-        random_weights: bool = False, attention: str = "query_isolation", net: model.EffGRot | None = None):
+def run(
+    encoder_name: str,
+    refs: list[int],
+    queries: list[int],
+    repeats: int = 20,
+    warmup: int = 3,
+    random_weights: bool = False,
+    attention: str = "query_isolation",
+    net: model.EffGRot | None = None,
+):
     """Yields one result dict per (refs, queries); `net` defaults to ViT-S (12 blocks, d=384, 6 heads)."""
     if repeats < 20:
         raise ValueError(f"`repeats` must be >= 20 for a stable median, got {repeats}")
@@ -87,12 +95,19 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
             images = rng.random((num_queries, CROP, CROP, 3), np.float32)
             total_ms, best_ms = _timings_ms(functools.partial(bundle.predict, onboarded, images), repeats, warmup)
             yield {
-                "encoder": encoder_name, "weights": weights_kind, "refs": num_refs, "queries": num_queries,
-                "ms_per_query": round(total_ms / num_queries, 3), "ms_per_call": round(total_ms, 3),
+                "encoder": encoder_name,
+                "weights": weights_kind,
+                "refs": num_refs,
+                "queries": num_queries,
+                "ms_per_query": round(total_ms / num_queries, 3),
+                "ms_per_call": round(total_ms, 3),
                 "min_ms_per_query": round(best_ms / num_queries, 3),
                 "encode_ms_per_query": round(encode_ms[num_queries] / num_queries, 3),
-                "peak_mem_mb": round(_peak_rss_mb(), 1), "peak_mem_source": "ru_maxrss (process RSS high-water mark)",
-                "attention": net.attention, "repeats": repeats, "load_avg_1min": round(os.getloadavg()[0], 2),
+                "peak_mem_mb": round(_peak_rss_mb(), 1),
+                "peak_mem_source": "ru_maxrss (process RSS high-water mark)",
+                "attention": net.attention,
+                "repeats": repeats,
+                "load_avg_1min": round(os.getloadavg()[0], 2),
                 "device": str(jax.devices()[0].platform),
             }
 
@@ -109,13 +124,20 @@ def main(argv=None) -> None:
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
     if not args.json:
-        print(f"{'encoder':8} {'weights':7} {'refs':>5} {'queries':>7} {'ms/query':>9} {'min ms/q':>8} {'encode ms/q':>11} {'peak RSS MB':>11}")
-    for row in run(args.encoder, args.refs, args.queries, args.repeats, args.warmup, args.random_weights, args.attention):
+        print(
+            f"{'encoder':8} {'weights':7} {'refs':>5} {'queries':>7} {'ms/query':>9} {'min ms/q':>8} {'encode ms/q':>11} {'peak RSS MB':>11}"
+        )
+    for row in run(
+        args.encoder, args.refs, args.queries, args.repeats, args.warmup, args.random_weights, args.attention
+    ):
         if args.json:
             print(json.dumps(row), flush=True)
         else:
-            print(f"{row['encoder']:8} {row['weights']:7} {row['refs']:5d} {row['queries']:7d} {row['ms_per_query']:9.2f} {row['min_ms_per_query']:8.2f} "
-                  f"{row['encode_ms_per_query']:11.2f} {row['peak_mem_mb']:11.1f}", flush=True)
+            print(
+                f"{row['encoder']:8} {row['weights']:7} {row['refs']:5d} {row['queries']:7d} {row['ms_per_query']:9.2f} {row['min_ms_per_query']:8.2f} "
+                f"{row['encode_ms_per_query']:11.2f} {row['peak_mem_mb']:11.1f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

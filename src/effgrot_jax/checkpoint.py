@@ -30,8 +30,13 @@ def manager(workdir, keep: int | None = None) -> ocp.CheckpointManager:
 
 
 def save(mgr: ocp.CheckpointManager, step: int, state, metadata: dict) -> None:
-    mgr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                           metadata=ocp.args.JsonSave(dict(metadata, step=step))), force=True)
+    mgr.save(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state), metadata=ocp.args.JsonSave(dict(metadata, step=step))
+        ),
+        force=True,
+    )
 
 
 def restore_state(mgr: ocp.CheckpointManager, step: int, target):
@@ -57,7 +62,9 @@ def complete_steps(directory) -> list[int]:
     directory = Path(directory)
     if not directory.is_dir():
         return []
-    return sorted(int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit() and (p / "metadata").exists())
+    return sorted(
+        int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit() and (p / "metadata").exists()
+    )
 
 
 def latest_step(workdir) -> int:
@@ -87,9 +94,12 @@ def read(path) -> tuple[dict, dict]:
     """
     directory, step = _resolve(path)
     mgr = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(read_only=True))
-    restored = mgr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                         metadata=ocp.args.JsonRestore()))
+    restored = mgr.restore(
+        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), metadata=ocp.args.JsonRestore())
+    )
     meta, state = restored["metadata"], restored["state"]
-    variables = {"params": state["params"],
-                 "latent_stats": {k: np.asarray(v) for k, v in state["latent_stats"].items()}}
+    variables = {
+        "params": state["params"],
+        "latent_stats": {k: np.asarray(v) for k, v in state["latent_stats"].items()},
+    }
     return dict(meta, config=config_from_json(meta["config"]), step=int(meta["step"])), variables

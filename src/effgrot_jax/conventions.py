@@ -99,11 +99,14 @@ def quaternion_to_matrix(q) -> np.ndarray:
     if q.shape[-1:] != (4,) or np.any(norm < 1e-6):
         raise ValueError(f"quaternions must be (..., 4) (w, x, y, z) with non-zero norm, got {q.tolist()}")
     w, x, y, z = np.moveaxis(q / norm, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
 
 
 def matrix_to_quaternion(R) -> np.ndarray:
@@ -117,12 +120,15 @@ def matrix_to_quaternion(R) -> np.ndarray:
     d0, d1, d2 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     sx, sy, sz = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
     xy, xz, yz = m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2]
-    outer = np.stack([  # 4 q_i q_j for i, j in (w, x, y, z)
-        np.stack([1 + trace, sx, sy, sz], -1),
-        np.stack([sx, 1 + 2 * d0 - trace, xy, xz], -1),
-        np.stack([sy, xy, 1 + 2 * d1 - trace, yz], -1),
-        np.stack([sz, xz, yz, 1 + 2 * d2 - trace], -1),
-    ], -2)
+    outer = np.stack(
+        [  # 4 q_i q_j for i, j in (w, x, y, z)
+            np.stack([1 + trace, sx, sy, sz], -1),
+            np.stack([sx, 1 + 2 * d0 - trace, xy, xz], -1),
+            np.stack([sy, xy, 1 + 2 * d1 - trace, yz], -1),
+            np.stack([sz, xz, yz, 1 + 2 * d2 - trace], -1),
+        ],
+        -2,
+    )
     pivot = np.argmax(np.diagonal(outer, axis1=-2, axis2=-1), axis=-1)[..., None, None]
     row = np.take_along_axis(outer, np.broadcast_to(pivot, outer.shape[:-2] + (1, 4)), axis=-2)[..., 0, :]
     q = row / np.linalg.norm(row, axis=-1, keepdims=True)

@@ -59,8 +59,9 @@ def render(out_dir: Path, num_objects: int, views: int, size: int, seed: int, sp
     fractions = {"train": (1.0, 0.0, 0.0), "test": (0.0, 0.0, 1.0)}[split]
     # Version 1 objects (textured primitives): the kind the README's test tables use; version 2 has
     # plain symmetric objects (cans, rounded boxes) whose rotation no single view decides.
-    settings = job.Settings(size=size, views=views, procedural=num_objects, split_fractions=fractions,
-                            procedural_version=1)
+    settings = job.Settings(
+        size=size, views=views, procedural=num_objects, split_fractions=fractions, procedural_version=1
+    )
     manifest = job.run(settings, seed, out_dir, progress=True)
     if not manifest["objects"]:
         raise RuntimeError(f"data_gen rendered no objects into {out_dir}: {manifest['failed'][:1]}")
@@ -110,10 +111,17 @@ def run(args: argparse.Namespace) -> dict:
     size = trained.crop_size
     test_dir = render(out / f"test_renders_{size}px_{args.views}v", args.objects, args.views, size, DEMO_SEED, "test")
     objects = datasets.load("renders", test_dir, split="test", crop_size=size)
-    print(f"model: {found} (step {trained.step}, encoder {trained.encoder_name}); {len(objects)} unseen objects",
-          file=sys.stderr)
-    results = {"checkpoint": str(found), "data": str(test_dir), "format": "renders", "split": "test",
-               **protocol.evaluate_objects(trained, objects, refs_list, progress=True)}
+    print(
+        f"model: {found} (step {trained.step}, encoder {trained.encoder_name}); {len(objects)} unseen objects",
+        file=sys.stderr,
+    )
+    results = {
+        "checkpoint": str(found),
+        "data": str(test_dir),
+        "format": "renders",
+        "split": "test",
+        **protocol.evaluate_objects(trained, objects, refs_list, progress=True),
+    }
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(protocol.format_table(results))
 
@@ -121,7 +129,10 @@ def run(args: argparse.Namespace) -> dict:
     shown = protocol.object_predictions(trained, objects[0], k)
     errors = np.asarray(protocol.angular_errors_deg(shown["model"], shown["query_rotations"]))
     figure = viz.plot_viewing_sphere(
-        shown["ref_rotations"], shown["query_rotations"], shown["model"], out / "viewing_sphere.png",
+        shown["ref_rotations"],
+        shown["query_rotations"],
+        shown["model"],
+        out / "viewing_sphere.png",
         title=f"{objects[0].name}: {k} references, model Acc@15 {100 * np.mean(errors < 15):.0f}%",
     )
     background = background_case(trained, objects, refs_list, k, out)
@@ -142,8 +153,17 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     onboarded = trained.onboard(obj.images[ref_idx], obj.rotations[ref_idx])
     shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
     predicted, attention = trained.predict(onboarded, obj.query_images[shown_idx], return_attention=True)
-    shown = [dict(crop=obj.query_images[i], R=np.asarray(r), attention=np.asarray(a), gt=obj.rotations[i],
-                  name=f"{obj.name} view {i}", trusted=True) for i, r, a in zip(shown_idx, predicted, attention)]
+    shown = [
+        dict(
+            crop=obj.query_images[i],
+            R=np.asarray(r),
+            attention=np.asarray(a),
+            gt=obj.rotations[i],
+            name=f"{obj.name} view {i}",
+            trusted=True,
+        )
+        for i, r, a in zip(shown_idx, predicted, attention)
+    ]
     viz.plot_prediction_check(shown, obj.images[ref_idx], out / "background_case.png")
     return results
 

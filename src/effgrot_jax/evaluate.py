@@ -52,11 +52,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", default="results.json")
     parser.add_argument("--split", default="test", help="renders: the split to evaluate")
     parser.add_argument("--inplane-aug", action="store_true", help="add in-plane rolled copies of every reference")
-    parser.add_argument("--objects", default="", help="comma-separated object names (renders, co3d sequences) or BOP obj ids")
+    parser.add_argument(
+        "--objects", default="", help="comma-separated object names (renders, co3d sequences) or BOP obj ids"
+    )
     parser.add_argument("--margin", type=float, default=0.1, help="bop/co3d: crop margin around the box")
     parser.add_argument("--bop-ref-split", default="train")
     parser.add_argument("--bop-query-split", default="test")
-    parser.add_argument("--detections", default=None, help="bop: detections JSON for the query crops (default: GT boxes)")
+    parser.add_argument(
+        "--detections", default=None, help="bop: detections JSON for the query crops (default: GT boxes)"
+    )
     parser.add_argument("--category", default="", help="co3d: comma-separated categories")
     parser.add_argument("--max-frames", type=int, default=200, help="co3d: frames per sequence (evenly spaced)")
     parser.add_argument("--max-sequences", type=int, default=None, help="co3d: sequences per category")
@@ -72,10 +76,17 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError(f"`--checkpoint` {args.checkpoint} does not exist")
     model = predictor.load(args.checkpoint)
     objects = datasets.load(
-        args.format, args.data, split=args.split, crop_size=model.crop_size,
-        objects=[o for o in args.objects.split(",") if o], margin=args.margin, bop_ref_split=args.bop_ref_split,
-        bop_query_split=args.bop_query_split, detections=args.detections,
-        categories=[c for c in args.category.split(",") if c], max_frames=args.max_frames,
+        args.format,
+        args.data,
+        split=args.split,
+        crop_size=model.crop_size,
+        objects=[o for o in args.objects.split(",") if o],
+        margin=args.margin,
+        bop_ref_split=args.bop_ref_split,
+        bop_query_split=args.bop_query_split,
+        detections=args.detections,
+        categories=[c for c in args.category.split(",") if c],
+        max_frames=args.max_frames,
         max_sequences=args.max_sequences,
     )
     protocol.check_inputs(objects, refs_list)

@@ -13,7 +13,8 @@ A batch is a dict of numpy arrays:
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,27 +30,41 @@ class BatchIndices(NamedTuple):
     num_refs: int
 
 
-def check_sampling(views_per_object: Sequence[int], names: Sequence[str], batch_objects: int,
-                   num_refs: Sequence[int], num_queries: int) -> None:
+def check_sampling(
+    views_per_object: Sequence[int], names: Sequence[str], batch_objects: int, num_refs: Sequence[int], num_queries: int
+) -> None:
     """Raises ValueError unless every batch can be drawn: enough objects, enough views per object."""
     if len(views_per_object) == 0:
         raise ValueError("the training split has no objects")
     if not num_refs or min(num_refs) < 1:
         raise ValueError(f"`config.train.num_refs` must be a non-empty list of positive counts, got {num_refs}")
     if batch_objects < 1 or num_queries < 1:
-        raise ValueError(f"`config.train.batch_objects` and `num_queries` must be >= 1, got {batch_objects}, {num_queries}")
+        raise ValueError(
+            f"`config.train.batch_objects` and `num_queries` must be >= 1, got {batch_objects}, {num_queries}"
+        )
     if len(views_per_object) < batch_objects:
-        raise ValueError(f"`config.train.batch_objects`={batch_objects} but the training split has only "
-                         f"{len(views_per_object)} objects")
+        raise ValueError(
+            f"`config.train.batch_objects`={batch_objects} but the training split has only "
+            f"{len(views_per_object)} objects"
+        )
     needed = max(num_refs) + num_queries
     short = [(name, v) for name, v in zip(names, views_per_object) if v < needed]
     if short:
-        raise ValueError(f"{len(short)} training objects have fewer views than K + Q = {max(num_refs)} + {num_queries} "
-                         f"= {needed}, e.g. {short[0][0]!r} with {short[0][1]}")
+        raise ValueError(
+            f"{len(short)} training objects have fewer views than K + Q = {max(num_refs)} + {num_queries} "
+            f"= {needed}, e.g. {short[0][0]!r} with {short[0][1]}"
+        )
 
 
-def sample_indices(seed: int, step: int, views_per_object: Sequence[int], batch_objects: int,
-                   num_refs: Sequence[int], num_queries: int, num_variants: int = 1) -> BatchIndices:
+def sample_indices(
+    seed: int,
+    step: int,
+    views_per_object: Sequence[int],
+    batch_objects: int,
+    num_refs: Sequence[int],
+    num_queries: int,
+    num_variants: int = 1,
+) -> BatchIndices:
     """The indices of batch ``step``: a pure function of its arguments."""
     rng = np.random.default_rng([seed, step])
     k = int(num_refs[rng.integers(len(num_refs))])
@@ -62,24 +77,34 @@ def sample_indices(seed: int, step: int, views_per_object: Sequence[int], batch_
 def split_refs_queries(latents: np.ndarray, rots: np.ndarray, num_refs: int) -> dict[str, np.ndarray]:
     """(B, K + Q, ...) latents and rotations -> the batch dict."""
     return {
-        "ref_latents": latents[:, :num_refs], "ref_rotations": rots[:, :num_refs],
-        "query_latents": latents[:, num_refs:], "query_rotations": rots[:, num_refs:],
+        "ref_latents": latents[:, :num_refs],
+        "ref_rotations": rots[:, :num_refs],
+        "query_latents": latents[:, num_refs:],
+        "query_rotations": rots[:, num_refs:],
     }
 
 
 class LatentBatches:
     """Batches from cached latents in RAM: ``batches(step) -> dict`` (see the module docstring)."""
 
-    def __init__(self, data: latent_cache.CachedLatents, seed: int, batch_objects: int,
-                 num_refs: Sequence[int], num_queries: int):
+    def __init__(
+        self, data: latent_cache.CachedLatents, seed: int, batch_objects: int, num_refs: Sequence[int], num_queries: int
+    ):
         self.data, self.seed = data, seed
         self.views_per_object = [len(r) for r in data.rotations]
         self.batch_objects, self.num_refs, self.num_queries = batch_objects, tuple(num_refs), num_queries
         check_sampling(self.views_per_object, data.names, batch_objects, self.num_refs, num_queries)
 
     def indices(self, step: int) -> BatchIndices:
-        return sample_indices(self.seed, step, self.views_per_object, self.batch_objects, self.num_refs,
-                              self.num_queries, self.data.latents[0].shape[1])
+        return sample_indices(
+            self.seed,
+            step,
+            self.views_per_object,
+            self.batch_objects,
+            self.num_refs,
+            self.num_queries,
+            self.data.latents[0].shape[1],
+        )
 
     def __call__(self, step: int) -> dict[str, np.ndarray]:
         idx = self.indices(step)
@@ -95,8 +120,17 @@ class OnTheFlyBatches:
     ``objects``: list of ObjectViews; ``encode``: float images (N, c, c, 3) -> latents (N, h, w, C).
     """
 
-    def __init__(self, objects: Sequence, encode, seed: int, batch_objects: int, num_refs: Sequence[int],
-                 num_queries: int, crop_size: int, backgrounds: str):
+    def __init__(
+        self,
+        objects: Sequence,
+        encode,
+        seed: int,
+        batch_objects: int,
+        num_refs: Sequence[int],
+        num_queries: int,
+        crop_size: int,
+        backgrounds: str,
+    ):
         self.objects, self.encode, self.seed, self.crop_size = list(objects), encode, seed, crop_size
         self.source = latent_cache.background_source(backgrounds)
         self.views_per_object = [len(o.rotations) for o in self.objects]
@@ -104,14 +138,23 @@ class OnTheFlyBatches:
         check_sampling(self.views_per_object, [o.name for o in self.objects], batch_objects, self.num_refs, num_queries)
 
     def __call__(self, step: int) -> dict[str, np.ndarray]:
-        idx = sample_indices(self.seed, step, self.views_per_object, self.batch_objects, self.num_refs, self.num_queries)
+        idx = sample_indices(
+            self.seed, step, self.views_per_object, self.batch_objects, self.num_refs, self.num_queries
+        )
         rng = np.random.default_rng([self.seed, step, 1])  # the backgrounds' stream, apart from the indices'
-        images = np.concatenate([
-            latent_cache.prepare_views(
-                self.objects[o].images[v], None if self.objects[o].masks is None else self.objects[o].masks[v],
-                self.crop_size, self.source, 1, rng)[:, 0]
-            for o, v in zip(idx.objects, idx.views)
-        ])
+        images = np.concatenate(
+            [
+                latent_cache.prepare_views(
+                    self.objects[o].images[v],
+                    None if self.objects[o].masks is None else self.objects[o].masks[v],
+                    self.crop_size,
+                    self.source,
+                    1,
+                    rng,
+                )[:, 0]
+                for o, v in zip(idx.objects, idx.views)
+            ]
+        )
         latents = self.encode(images).astype(np.float16)
         latents = latents.reshape(idx.views.shape + latents.shape[1:])
         rots = np.stack([np.asarray(self.objects[o].rotations, np.float32)[v] for o, v in zip(idx.objects, idx.views)])

@@ -57,8 +57,9 @@ def background_source(backgrounds: str, mix: augment.BackgroundMix | None = None
         return (mix or augment.BackgroundMix()).source()
     folder = Path(backgrounds)
     if not folder.is_dir():
-        raise ValueError(f"`config.data.backgrounds` must be 'none', 'builtin', 'mix' or a folder of images, "
-                         f"got {backgrounds!r}")
+        raise ValueError(
+            f"`config.data.backgrounds` must be 'none', 'builtin', 'mix' or a folder of images, got {backgrounds!r}"
+        )
     pool = bg.load_backgrounds(folder)
     return lambda rng, n, size: bg.random_crops(rng, pool, n, size)
 
@@ -69,8 +70,12 @@ def _folder_hash(folder) -> str:
     return hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:10]
 
 
-def background_key(backgrounds: str, variants: int, corruption: augment.Corruption = augment.NONE,
-                   mix: augment.BackgroundMix | None = None) -> str:
+def background_key(
+    backgrounds: str,
+    variants: int,
+    corruption: augment.Corruption = augment.NONE,
+    mix: augment.BackgroundMix | None = None,
+) -> str:
     """Short name of a view setting for the cache folder: ``none``, ``builtin4``, ``dir<hash>4``,
     ``mix<hash>4``; with a corruption, ``-c<hash>`` of its fields is appended."""
     if variants < 1:
@@ -97,8 +102,15 @@ def cache_dir(data_path, fingerprint: str, crop_size: int, view_key: str) -> Pat
     return Path(data_path) / "latents" / f"{safe_fingerprint}-{crop_size}-{view_key}"
 
 
-def prepare_views(images: np.ndarray, masks: np.ndarray | None, crop_size: int, source: BackgroundSource | None,
-                  variants: int, rng: np.random.Generator, corruption: augment.Corruption = augment.NONE) -> np.ndarray:
+def prepare_views(
+    images: np.ndarray,
+    masks: np.ndarray | None,
+    crop_size: int,
+    source: BackgroundSource | None,
+    variants: int,
+    rng: np.random.Generator,
+    corruption: augment.Corruption = augment.NONE,
+) -> np.ndarray:
     """Composites, corrupts and resizes views: uint8 (V, S, S, 3), masks (V, S, S) -> float32 (V, variants, c, c, 3) in [0, 1].
 
     Without a background source and corruption the views are used as stored (``variants`` must then be 1).
@@ -106,8 +118,9 @@ def prepare_views(images: np.ndarray, masks: np.ndarray | None, crop_size: int, 
     """
     num_views, size = images.shape[0], images.shape[1]
     if corruption != augment.NONE:
-        composites = np.stack([augment.corrupt_views(images, masks, rng, corruption, source) for _ in range(variants)],
-                              axis=1)
+        composites = np.stack(
+            [augment.corrupt_views(images, masks, rng, corruption, source) for _ in range(variants)], axis=1
+        )
     elif source is None:
         composites = images[:, None]
     else:
@@ -158,9 +171,20 @@ def _check_or_write_info(directory: Path, info: dict) -> None:
     write_atomic(info_file, lambda p: p.write_text(json.dumps(info, indent=1)))
 
 
-def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, backgrounds: str = "none",
-          variants: int = 1, batch_size: int = 64, progress: bool = True, corruption: augment.Corruption = augment.NONE,
-          mix: augment.BackgroundMix | None = None) -> Path:
+def build(
+    dataset,
+    data_path,
+    encoder,
+    names: Sequence[str],
+    *,
+    crop_size: int,
+    backgrounds: str = "none",
+    variants: int = 1,
+    batch_size: int = 64,
+    progress: bool = True,
+    corruption: augment.Corruption = augment.NONE,
+    mix: augment.BackgroundMix | None = None,
+) -> Path:
     """Encodes the views of ``names`` that are not cached yet (or whose renders changed); returns the folder.
 
     ``dataset``: an opened renders dataset (``.load(name) -> ObjectViews``). Raises ValueError if the
@@ -170,11 +194,17 @@ def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, 
     variants = 1 if backgrounds == "none" and corruption == augment.NONE else variants
     view_key = background_key(backgrounds, variants, corruption, mix)
     directory = cache_dir(data_path, encoder.fingerprint, crop_size, view_key)
-    _check_or_write_info(directory, {
-        "cache_format_version": CACHE_FORMAT_VERSION, "encoder_name": encoder.name,
-        "encoder_fingerprint": encoder.fingerprint, "crop_size": crop_size,
-        "backgrounds": view_key, "variants": variants,
-    })
+    _check_or_write_info(
+        directory,
+        {
+            "cache_format_version": CACHE_FORMAT_VERSION,
+            "encoder_name": encoder.name,
+            "encoder_fingerprint": encoder.fingerprint,
+            "crop_size": crop_size,
+            "backgrounds": view_key,
+            "variants": variants,
+        },
+    )
     digests = {name: _source_digest(data_path, name) for name in names}
     todo = [name for name in names if not _is_current(directory / f"{name}.npz", digests[name])]
     if not todo:
@@ -187,8 +217,9 @@ def build(dataset, data_path, encoder, names: Sequence[str], *, crop_size: int, 
         images = prepare_views(views.images, views.masks, crop_size, source, variants, rng, corruption)
         latents = encode(images.reshape((-1,) + images.shape[2:]))
         latents = latents.reshape(images.shape[:2] + latents.shape[1:]).astype(np.float16)
-        arrays = dict(latents=latents, rotations=np.asarray(views.rotations, np.float32),
-                      source_digest=np.asarray(digests[name]))
+        arrays = dict(
+            latents=latents, rotations=np.asarray(views.rotations, np.float32), source_digest=np.asarray(digests[name])
+        )
         write_atomic(directory / f"{name}.npz", lambda p, arrays=arrays: _savez(p, arrays))
     return directory
 

@@ -83,9 +83,7 @@ class Block(nn.Module):
         attended = jnp.einsum("hnm,mhc->nhc", weights.astype(v.dtype), v)
         return self.residual_updates(x, attended), jnp.swapaxes(weights, 0, 1)
 
-    def isolated_query(
-        self, x: jax.Array, ref_keys: jax.Array, ref_values: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
+    def isolated_query(self, x: jax.Array, ref_keys: jax.Array, ref_values: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Query tokens x (Q, d) attending to cached references (K, H, d/H) and to themselves.
 
         Returns (Q, d) and the attention over the K references and self, (Q, H, K + 1).
@@ -136,7 +134,9 @@ class EffGRot(nn.Module):
 
     def __post_init__(self):
         if self.embed_dim <= 0 or self.depth <= 0 or self.num_heads <= 0:
-            raise ValueError(f"EffGRot: embed_dim, depth, num_heads must be positive, got {self.embed_dim}, {self.depth}, {self.num_heads}")
+            raise ValueError(
+                f"EffGRot: embed_dim, depth, num_heads must be positive, got {self.embed_dim}, {self.depth}, {self.num_heads}"
+            )
         if self.embed_dim % self.num_heads:
             raise ValueError(f"EffGRot: embed_dim={self.embed_dim} must be divisible by num_heads={self.num_heads}")
         if self.attention not in ATTENTION_MODES:
@@ -188,7 +188,7 @@ class EffGRot(nn.Module):
         """Training path on standardised latents: (K,h,w,C), (K,3,3), (Q,h,w,C) -> 6D (Q, 6)."""
         refs = self.embed_references(ref_latents, ref_rotations)
         tokens, _ = self.transform(jnp.concatenate([refs, self.embed_queries(query_latents)]), refs.shape[0])
-        return self.head(tokens[refs.shape[0]:])
+        return self.head(tokens[refs.shape[0] :])
 
     def reference_keys_values(self, ref_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Isolation only: reference tokens (K, d) -> per-layer keys, values (depth, K, H, d/H)."""
@@ -338,7 +338,9 @@ def _predict(net, variables, references, query_latents, return_attention):
     if net.attention == "full":
         pred6d, weights = net.apply(params, references.tokens, queries, method=EffGRot.predict_full)
     else:
-        pred6d, weights = net.apply(params, queries, references.keys, references.values, method=EffGRot.predict_isolated)
+        pred6d, weights = net.apply(
+            params, queries, references.keys, references.values, method=EffGRot.predict_isolated
+        )
     R = rotations.rot6d_to_matrix(pred6d)
     if not return_attention:
         return R

@@ -18,10 +18,30 @@ import cv2
 
 # Stereo pairs (motorcycle_left/right) stay in one split; both splits mix colour and grey photos.
 SPLITS = {
-    "train": ("astronaut.png", "rocket.jpg", "hubble_deep_field.jpg", "retina.jpg", "ihc.png", "color.png",
-              "brick.png", "grass.png", "camera.png", "coins.png", "clock_motion.png", "page.png", "cell.png"),
-    "test": ("chelsea.png", "coffee.png", "motorcycle_left.png", "motorcycle_right.png", "gravel.png", "moon.png",
-             "text.png"),
+    "train": (
+        "astronaut.png",
+        "rocket.jpg",
+        "hubble_deep_field.jpg",
+        "retina.jpg",
+        "ihc.png",
+        "color.png",
+        "brick.png",
+        "grass.png",
+        "camera.png",
+        "coins.png",
+        "clock_motion.png",
+        "page.png",
+        "cell.png",
+    ),
+    "test": (
+        "chelsea.png",
+        "coffee.png",
+        "motorcycle_left.png",
+        "motorcycle_right.png",
+        "gravel.png",
+        "moon.png",
+        "text.png",
+    ),
 }
 
 

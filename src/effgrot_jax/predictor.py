@@ -70,8 +70,15 @@ def _predict_images(net, encoder_apply, encoder_params, variables, references, i
 class Predictor:
     """A trained net with its encoder. ``config`` and ``step``: the training run's, when known."""
 
-    def __init__(self, net: model.EffGRot, variables: dict, encoder, crop_size: int = 64,
-                 config: ml_collections.ConfigDict | None = None, step: int | None = None):
+    def __init__(
+        self,
+        net: model.EffGRot,
+        variables: dict,
+        encoder,
+        crop_size: int = 64,
+        config: ml_collections.ConfigDict | None = None,
+        step: int | None = None,
+    ):
         if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
             raise ValueError(f"`crop_size` must be a positive multiple of {encoders.DOWNSAMPLING}, got {crop_size}")
         channels, in_features = model.latent_channels(variables), model.latent_features(variables)
@@ -142,8 +149,10 @@ class Predictor:
 
     def _check_onboarded(self, onboarded) -> None:
         if not isinstance(onboarded, Onboarded):
-            raise ValueError("Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
-                             f"its result, got {type(onboarded).__name__}")
+            raise ValueError(
+                "Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
+                f"its result, got {type(onboarded).__name__}"
+            )
 
     def _pads_queries(self) -> bool:
         # Under query isolation a query ignores the others, so padding a chunk changes nothing.
@@ -153,8 +162,9 @@ class Predictor:
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)]."""
         self._check_onboarded(onboarded)
         predict = functools.partial(model.predict, self.net, self.variables, onboarded.references)
-        return map_in_chunks(lambda chunk: predict(chunk, return_attention), latents, BATCH_SIZE,
-                             pad=self._pads_queries())
+        return map_in_chunks(
+            lambda chunk: predict(chunk, return_attention), latents, BATCH_SIZE, pad=self._pads_queries()
+        )
 
     def predict(self, onboarded: Onboarded, images, return_attention: bool = False):
         """Rotations (Q, 3, 3) float32 numpy of query images (Q, H, W, 3); with ``return_attention``
@@ -162,10 +172,12 @@ class Predictor:
         prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
         self._check_onboarded(onboarded)
         images = self._prepare(images, "images")
-        predict = functools.partial(_predict_images, self.net, self.encoder.apply, self.encoder.params,
-                                    self.variables, onboarded.references)
-        return map_in_chunks(lambda chunk: predict(chunk, return_attention), images, BATCH_SIZE,
-                             pad=self._pads_queries())
+        predict = functools.partial(
+            _predict_images, self.net, self.encoder.apply, self.encoder.params, self.variables, onboarded.references
+        )
+        return map_in_chunks(
+            lambda chunk: predict(chunk, return_attention), images, BATCH_SIZE, pad=self._pads_queries()
+        )
 
     # ------------------------------------------------------------------ on disk
 
@@ -179,10 +191,15 @@ class Predictor:
             arrays = {"tokens": refs.tokens, "keys": refs.keys, "values": refs.values, "rotations": onboarded.rotations}
             _write_safetensors(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
-            "format": FORMAT, "format_version": FORMAT_VERSION, "net": model.net_fields(self.net),
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "net": model.net_fields(self.net),
             "crop_size": self.crop_size,
-            "encoder": {"name": self.encoder.name, "fingerprint": self.encoder.fingerprint,
-                        "random_init": self.encoder.fingerprint.startswith(f"{self.encoder.name}-random-")},
+            "encoder": {
+                "name": self.encoder.name,
+                "fingerprint": self.encoder.fingerprint,
+                "random_init": self.encoder.fingerprint.startswith(f"{self.encoder.name}-random-"),
+            },
             "config": None if self.config is None else json.loads(self.config.to_json()),
             "step": self.step,
             "num_references": None if onboarded is None else onboarded.num_references,
@@ -250,8 +267,9 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
         config = meta["config"]
         encoder = encoder or _encoder_for(config, meta["encoder_name"], bool(config.encoder.random_init))
         _check_fingerprint(encoder, meta["encoder_fingerprint"], path)
-        return Predictor(model.net_from_config(config.model), variables, encoder, int(config.data.crop_size),
-                         config, meta["step"]), None
+        return Predictor(
+            model.net_from_config(config.model), variables, encoder, int(config.data.crop_size), config, meta["step"]
+        ), None
     meta = _read_metadata(path)
     config = None if meta["config"] is None else checkpoint.config_from_json(meta["config"])
     encoder = encoder or _encoder_for(config, meta["encoder"]["name"], meta["encoder"]["random_init"])

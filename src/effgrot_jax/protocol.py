@@ -26,7 +26,7 @@ This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_j
 from __future__ import annotations
 
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import numpy as np
@@ -158,8 +158,9 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
     }
 
 
-def per_query_errors(predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False,
-                     latents=None) -> dict:
+def per_query_errors(
+    predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False, latents=None
+) -> dict:
     """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``.
 
     ``objects``: a sequence of ``ObjectViews`` (references by FPS, the other views are queries) or
@@ -175,8 +176,9 @@ def per_query_errors(predictor, objects, refs_list, inplane_aug: bool = False, p
         object_latents = encode_object(predictor, obj) if latents is None else latents[number]
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents)
-            errors[k][name] = {m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64)
-                               for m in METHODS}
+            errors[k][name] = {
+                m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64) for m in METHODS
+            }
         if progress:
             print(f"  [{number + 1}/{len(objects)}] {name}", file=sys.stderr, flush=True)
     return errors
@@ -197,12 +199,17 @@ def summarize(errors: dict) -> dict:
     return refs
 
 
-def evaluate_objects(predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False,
-                     latents=None) -> dict:
+def evaluate_objects(
+    predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False, latents=None
+) -> dict:
     """``{"encoder", "inplane_aug", "objects", "refs"}`` as in results.json (see ``effgrot_jax.evaluate``)."""
     errors = per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents)
-    return {"encoder": predictor.encoder_name, "inplane_aug": bool(inplane_aug), "objects": len(objects),
-            "refs": summarize(errors)}
+    return {
+        "encoder": predictor.encoder_name,
+        "inplane_aug": bool(inplane_aug),
+        "objects": len(objects),
+        "refs": summarize(errors),
+    }
 
 
 def format_table(results: dict) -> str:

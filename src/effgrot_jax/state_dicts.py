@@ -47,10 +47,13 @@ def _rebuild_tensor_v2(storage, storage_offset, size, stride, requires_grad=Fals
         return np.zeros(size, storage.dtype)
     last = storage_offset + sum((n - 1) * s for n, s in zip(size, stride))
     if last >= storage.size:
-        raise ValueError(f"tensor (size {size}, stride {stride}, offset {storage_offset}) "
-                         f"reads past its storage of {storage.size} elements")
+        raise ValueError(
+            f"tensor (size {size}, stride {stride}, offset {storage_offset}) "
+            f"reads past its storage of {storage.size} elements"
+        )
     view = np.lib.stride_tricks.as_strided(
-        storage[storage_offset:], shape=size, strides=tuple(s * storage.itemsize for s in stride), writeable=False)
+        storage[storage_offset:], shape=size, strides=tuple(s * storage.itemsize for s in stride), writeable=False
+    )
     return np.array(view)
 
 
@@ -77,11 +80,11 @@ class _StateDictUnpickler(pickle.Unpickler):
             return _ALLOWED_GLOBALS[(module, name)]
         except KeyError:
             raise pickle.UnpicklingError(
-                f"refusing to load global {module}.{name}: not part of a plain tensor state dict") from None
+                f"refusing to load global {module}.{name}: not part of a plain tensor state dict"
+            ) from None
 
     def persistent_load(self, pid):
-        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"
-                and isinstance(pid[1], _StorageType)):
+        if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage" and isinstance(pid[1], _StorageType)):
             raise pickle.UnpicklingError(f"unsupported persistent id {pid!r}")
         _, storage_type, key, _location, numel = pid
         if key not in self._storages:

@@ -59,8 +59,12 @@ class TrainState(NamedTuple):
 def make_optimizer(opt_config, num_steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """AdamW with linear warmup to ``lr`` and cosine decay to ``end_lr``; decay on weight matrices only."""
     schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0, peak_value=opt_config.lr, warmup_steps=opt_config.warmup_steps,
-        decay_steps=max(num_steps, opt_config.warmup_steps + 1), end_value=opt_config.end_lr)
+        init_value=0.0,
+        peak_value=opt_config.lr,
+        warmup_steps=opt_config.warmup_steps,
+        decay_steps=max(num_steps, opt_config.warmup_steps + 1),
+        end_value=opt_config.end_lr,
+    )
     decay_mask = lambda params: jax.tree.map(lambda p: p.ndim >= 2, params)  # noqa: E731
     adamw = optax.adamw(schedule, weight_decay=opt_config.weight_decay, mask=decay_mask)
     clip = optax.clip_by_global_norm(opt_config.grad_clip) if opt_config.grad_clip > 0 else optax.identity()
@@ -92,8 +96,9 @@ def object_loss(net, variables, ref_latents, ref_rotations, query_latents, query
     return loss, jnp.mean(errors < 15.0) * 100.0
 
 
-def train_step(state: TrainState, batch: dict, object_keys: jax.Array, *, net, optimizer, schedule,
-               rotation_augmentation: bool):
+def train_step(
+    state: TrainState, batch: dict, object_keys: jax.Array, *, net, optimizer, schedule, rotation_augmentation: bool
+):
     """One optimisation step on this device's objects; call inside a mapping over axis ``'batch'``.
 
     batch: see input_pipeline (B_local objects); object_keys (B_local,) PRNG keys, one per object.
@@ -130,8 +135,9 @@ def make_train_step(net, optimizer, schedule, mesh: Mesh, rotation_augmentation:
     Per-object augmentation keys are split from ``rng`` for the global batch before sharding, so
     the result does not depend on the number of devices.
     """
-    per_device = functools.partial(train_step, net=net, optimizer=optimizer, schedule=schedule,
-                                   rotation_augmentation=rotation_augmentation)
+    per_device = functools.partial(
+        train_step, net=net, optimizer=optimizer, schedule=schedule, rotation_augmentation=rotation_augmentation
+    )
     sharded = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS)), out_specs=(P(), P()))
 
     @functools.partial(jax.jit, donate_argnums=0)
@@ -167,12 +173,17 @@ def validate(bundle: predictor.Predictor, data: latent_cache.CachedLatents, refs
     Keys ``val/acc15@K``, ``val/oracle_acc15@K`` (averages over objects).
     """
     # Numbered names: objects of several datasets may share a name.
-    objects = [ObjectViews(f"{i}/{name}", None, rots, None) for i, (name, rots) in enumerate(zip(data.names, data.rotations))]
+    objects = [
+        ObjectViews(f"{i}/{name}", None, rots, None) for i, (name, rots) in enumerate(zip(data.names, data.rotations))
+    ]
     objects = objects[:max_objects]
     latents = [(x[:, 0], None) for x in data.latents[:max_objects]]
     results = protocol.evaluate_objects(bundle, objects, refs, latents=latents)["refs"]
-    return {f"val/{prefix}acc15@{k}": entry[method]["acc15"] for k, entry in results.items()
-            for prefix, method in (("", "model"), ("oracle_", "oracle"))}
+    return {
+        f"val/{prefix}acc15@{k}": entry[method]["acc15"]
+        for k, entry in results.items()
+        for prefix, method in (("", "model"), ("oracle_", "oracle"))
+    }
 
 
 # ----------------------------------------------------------------------------- the run
@@ -186,8 +197,10 @@ def _check_config(config) -> None:
     if config.data.crop_size % 8:
         raise ValueError(f"`config.data.crop_size` must be a multiple of 8, got {config.data.crop_size}")
     if config.train.batch_objects % jax.device_count():
-        raise ValueError(f"`config.train.batch_objects`={config.train.batch_objects} must be divisible by the "
-                         f"number of devices ({jax.device_count()})")
+        raise ValueError(
+            f"`config.train.batch_objects`={config.train.batch_objects} must be divisible by the "
+            f"number of devices ({jax.device_count()})"
+        )
 
 
 def _check_workdir(workdir: Path, encoder) -> None:
@@ -196,8 +209,10 @@ def _check_workdir(workdir: Path, encoder) -> None:
     if info_file.exists():
         stored = json.loads(info_file.read_text())
         if stored["fingerprint"] != encoder.fingerprint:
-            raise ValueError(f"workdir {workdir} was trained with encoder {stored['fingerprint']!r}, "
-                             f"but the config gives {encoder.fingerprint!r}; use another --workdir")
+            raise ValueError(
+                f"workdir {workdir} was trained with encoder {stored['fingerprint']!r}, "
+                f"but the config gives {encoder.fingerprint!r}; use another --workdir"
+            )
 
 
 def data_paths(config) -> list[Path]:
@@ -230,16 +245,26 @@ def _open_data(config, encoder, progress: bool):
         val_names = [n for n in dataset.object_names("val") if views[n] > max(config.eval.refs)]
         datasets.append((data_path, dataset, train_names, val_names))
     if sum(len(train) for _, _, train, _ in datasets) < t.batch_objects:
-        raise ValueError(f"`config.train.batch_objects`={t.batch_objects} but the training splits have only "
-                         f"{sum(len(train) for _, _, train, _ in datasets)} objects")
+        raise ValueError(
+            f"`config.train.batch_objects`={t.batch_objects} but the training splits have only "
+            f"{sum(len(train) for _, _, train, _ in datasets)} objects"
+        )
 
     train_parts, val_parts = [], []
     for data_path, dataset, train_names, val_names in datasets:
-        build = functools.partial(latent_cache.build, dataset, data_path, encoder, crop_size=d.crop_size,
-                                  backgrounds=d.backgrounds, variants=d.background_variants,
-                                  batch_size=d.encode_batch_size, progress=progress,
-                                  corruption=augment.Corruption(**d.corruption.to_dict()),
-                                  mix=augment.BackgroundMix(**d.background_mix.to_dict()))
+        build = functools.partial(
+            latent_cache.build,
+            dataset,
+            data_path,
+            encoder,
+            crop_size=d.crop_size,
+            backgrounds=d.backgrounds,
+            variants=d.background_variants,
+            batch_size=d.encode_batch_size,
+            progress=progress,
+            corruption=augment.Corruption(**d.corruption.to_dict()),
+            mix=augment.BackgroundMix(**d.background_mix.to_dict()),
+        )
         val_names = val_names[: config.eval.max_objects - sum(len(v.names) for v in val_parts)]
         if val_names:
             val_parts.append(latent_cache.load(build(val_names), val_names))
@@ -249,8 +274,9 @@ def _open_data(config, encoder, progress: bool):
     if d.on_the_fly_encoding:
         objects = [dataset.load(n) for _, dataset, train_names, _ in datasets for n in train_names]
         encode = encoders.make_batched_encode(encoder, d.encode_batch_size)
-        batches = input_pipeline.OnTheFlyBatches(objects, encode, config.seed, t.batch_objects, t.num_refs,
-                                                 t.num_queries, d.crop_size, d.backgrounds)
+        batches = input_pipeline.OnTheFlyBatches(
+            objects, encode, config.seed, t.batch_objects, t.num_refs, t.num_queries, d.crop_size, d.backgrounds
+        )
     else:
         batches = input_pipeline.LatentBatches(train_data, config.seed, t.batch_objects, t.num_refs, t.num_queries)
     return batches, val_data, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
@@ -263,8 +289,10 @@ def _load_init_checkpoint(config, encoder) -> predictor.Predictor:
     except ValueError as error:
         raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint}: {error}") from None
     if trained.net != model.net_from_config(config.model):
-        raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, "
-                         f"but `config.model` gives {model.net_from_config(config.model)}")
+        raise ValueError(
+            f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, "
+            f"but `config.model` gives {model.net_from_config(config.model)}"
+        )
     return trained
 
 
@@ -274,8 +302,10 @@ def check_finite(metrics_by_step: list[dict], first_step: int) -> None:
     for offset, metrics in enumerate(metrics_by_step):
         for name, value in metrics.items():
             if not np.isfinite(float(value)):
-                raise FloatingPointError(f"training diverged: `{name}` is {float(value)} at step {first_step + offset}; "
-                                         "the last checkpoint before it is kept")
+                raise FloatingPointError(
+                    f"training diverged: `{name}` is {float(value)} at step {first_step + offset}; "
+                    "the last checkpoint before it is kept"
+                )
 
 
 class MetricsLog:
@@ -287,7 +317,9 @@ class MetricsLog:
         if not enabled:
             return
         if self.path.exists():
-            kept = [line for line in self.path.read_text().splitlines() if line and json.loads(line)["step"] <= start_step]
+            kept = [
+                line for line in self.path.read_text().splitlines() if line and json.loads(line)["step"] <= start_step
+            ]
             self.path.write_text("".join(line + "\n" for line in kept))
         from tensorboardX import SummaryWriter
 
@@ -330,24 +362,32 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     state = replicate(init(net, optimizer, jax.random.key(config.seed), tuple(latent_shape), stats), mesh)
     if config.init.dinov2_path:
         variables = dinov2.load_dinov2(config.init.dinov2_path, {"params": state.params, "latent_stats": stats})
-        state = replicate(state._replace(params=variables["params"], opt_state=optimizer.init(variables["params"])), mesh)
+        state = replicate(
+            state._replace(params=variables["params"], opt_state=optimizer.init(variables["params"])), mesh
+        )
     if start_from is not None:
         params = jax.tree.map(jnp.asarray, start_from.variables["params"])
         state = replicate(state._replace(params=params, opt_state=optimizer.init(params)), mesh)
     mgr = checkpoint.manager(workdir, keep=config.checkpoint.keep)
     if mgr.latest_step() is not None:
         state = checkpoint.restore_state(mgr, mgr.latest_step(), state)
-    metadata = {"config": json.loads(config.to_json()), "encoder_name": encoder.name,
-                "encoder_fingerprint": encoder.fingerprint, "latent_shape": list(latent_shape)}
+    metadata = {
+        "config": json.loads(config.to_json()),
+        "encoder_name": encoder.name,
+        "encoder_fingerprint": encoder.fingerprint,
+        "latent_shape": list(latent_shape),
+    }
     step_fn = make_train_step(net, optimizer, schedule, mesh, config.train.rotation_augmentation)
-    state = train_loop(config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir,
-                       progress and is_main)
+    state = train_loop(
+        config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir, progress and is_main
+    )
     mgr.wait_until_finished()
     return state
 
 
-def train_loop(config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir,
-               progress) -> TrainState:
+def train_loop(
+    config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir, progress
+) -> TrainState:
     """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
     start, num_steps = int(local_copy(state.step)), config.train.num_steps
     log = MetricsLog(workdir, start, jax.process_index() == 0)
@@ -392,7 +432,8 @@ def maybe_initialize_distributed() -> None:
         jax.distributed.initialize(
             coordinator_address=env.get("JAX_COORDINATOR_ADDRESS") or env["COORDINATOR_ADDRESS"],
             num_processes=int(env["JAX_NUM_PROCESSES"]) if "JAX_NUM_PROCESSES" in env else None,
-            process_id=int(env["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in env else None)
+            process_id=int(env["JAX_PROCESS_ID"]) if "JAX_PROCESS_ID" in env else None,
+        )
     elif int(env.get("SLURM_NTASKS", "1")) > 1 or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1:
         jax.distributed.initialize()
 

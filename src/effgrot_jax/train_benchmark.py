@@ -39,8 +39,15 @@ def benchmark(config, warmup: int = 3, repeats: int = 5, steps: int = 10) -> dic
         views = k + t.num_queries
         latents = rng.normal(size=(t.batch_objects, views) + latent_shape).astype(np.float16)
         rots = np.asarray(rotations.random_rotations(jax.random.key(k), (t.batch_objects, views)))
-        batch = train.shard_batch({"ref_latents": latents[:, :k], "ref_rotations": rots[:, :k],
-                                   "query_latents": latents[:, k:], "query_rotations": rots[:, k:]}, mesh)
+        batch = train.shard_batch(
+            {
+                "ref_latents": latents[:, :k],
+                "ref_rotations": rots[:, :k],
+                "query_latents": latents[:, k:],
+                "query_rotations": rots[:, k:],
+            },
+            mesh,
+        )
         for i in range(warmup):
             state, metrics = step_fn(state, batch, jax.random.key(i))
         jax.block_until_ready(metrics)
@@ -53,9 +60,13 @@ def benchmark(config, warmup: int = 3, repeats: int = 5, steps: int = 10) -> dic
             times.append((time.perf_counter() - start) / steps)
         per_k[k] = statistics.median(times)
     mean_s = float(np.mean(list(per_k.values())))
-    return {"devices": jax.device_count(), "params": model.parameter_count(state.params),
-            "seconds_per_step": {str(k): round(v, 5) for k, v in per_k.items()},
-            "mean_seconds_per_step": round(mean_s, 5), "steps_per_s": round(1.0 / mean_s, 2)}
+    return {
+        "devices": jax.device_count(),
+        "params": model.parameter_count(state.params),
+        "seconds_per_step": {str(k): round(v, 5) for k, v in per_k.items()},
+        "mean_seconds_per_step": round(mean_s, 5),
+        "steps_per_s": round(1.0 / mean_s, 2),
+    }
 
 
 def main(argv=None) -> None:

@@ -55,8 +55,11 @@ def plot_viewing_sphere(ref_rotations, gt_rotations, pred_rotations, path, title
     ax3d.legend(loc="upper left", fontsize=8)
 
     ax2d = fig.add_subplot(1, 2, 2)
-    for points, style in ((refs, dict(c="0.35", s=14)), (gts, dict(c="tab:green", s=18)),
-                          (preds, dict(c="tab:red", s=18, marker="x"))):
+    for points, style in (
+        (refs, dict(c="0.35", s=14)),
+        (gts, dict(c="tab:green", s=18)),
+        (preds, dict(c="tab:red", s=18, marker="x")),
+    ):
         ax2d.scatter(*azimuth_elevation(points, up_axis), **style)
     (ga, ge), (pa, pe) = azimuth_elevation(gts, up_axis), azimuth_elevation(preds, up_axis)
     for x0, y0, x1, y1 in zip(ga, ge, pa, pe):
@@ -88,8 +91,14 @@ def draw_object_axes(ax, R, size: int, linestyle: str = "-", linewidth: float = 
     centre, length = (size - 1) / 2.0, 0.42 * size
     for i, colour in enumerate(AXIS_COLOURS):
         dx, dy = np.asarray(R, np.float64)[:2, i] * length
-        ax.plot([centre, centre + dx], [centre, centre + dy], color=colour, linestyle=linestyle, linewidth=linewidth,
-                solid_capstyle="round")
+        ax.plot(
+            [centre, centre + dx],
+            [centre, centre + dy],
+            color=colour,
+            linestyle=linestyle,
+            linewidth=linewidth,
+            solid_capstyle="round",
+        )
 
 
 def plot_prediction_check(shown: list[dict], ref_crops: np.ndarray, path, top: int = 3) -> Path:
@@ -168,8 +177,9 @@ def plot_camera_convention(path) -> Path:
     for ax in (front, side):
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle("R is the object-to-camera rotation in OpenCV camera axes: x_cam = R @ x_obj + t "
-                 "(BOP cam_R_m2c)", fontsize=10)
+    fig.suptitle(
+        "R is the object-to-camera rotation in OpenCV camera axes: x_cam = R @ x_obj + t (BOP cam_R_m2c)", fontsize=10
+    )
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

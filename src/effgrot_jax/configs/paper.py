@@ -15,14 +15,25 @@ def get_config() -> ml_collections.ConfigDict:
     config.seed = 0
 
     config.model = ml_collections.ConfigDict(
-        dict(embed_dim=384, depth=12, num_heads=6, mlp_ratio=4.0, layerscale_init=1.0,
-             attention="query_isolation", dtype="float32")
+        dict(
+            embed_dim=384,
+            depth=12,
+            num_heads=6,
+            mlp_ratio=4.0,
+            layerscale_init=1.0,
+            attention="query_isolation",
+            dtype="float32",
+        )
     )
     # Optional DINOv2 checkpoint loaded into the freshly initialised transformer.
     # Optional: a model this project trained (workdir, checkpoint or inference export) to start from
     # (fine-tuning: its params and latent statistics, a fresh optimiser).
-    config.init = ml_collections.ConfigDict(dict(dinov2_path=ml_collections.FieldReference(None, field_type=str),
-                                                 checkpoint=ml_collections.FieldReference(None, field_type=str)))
+    config.init = ml_collections.ConfigDict(
+        dict(
+            dinov2_path=ml_collections.FieldReference(None, field_type=str),
+            checkpoint=ml_collections.FieldReference(None, field_type=str),
+        )
+    )
 
     config.train = ml_collections.ConfigDict(
         dict(num_steps=2000, batch_objects=10, num_queries=30, num_refs=(64,), rotation_augmentation=True)
@@ -46,12 +57,20 @@ def get_config() -> ml_collections.ConfigDict:
             background_variants=4,  # cached latents per view, each on a different background
             # With backgrounds='mix': relative weights of black, one plain colour, built-in procedural
             # and photo backgrounds (random crops of the images in `photos`).
-            background_mix=ml_collections.ConfigDict(dict(
-                black=0.15, plain=0.1, builtin=0.2, photo=0.55, photos=ml_collections.FieldReference(None, field_type=str))),
+            background_mix=ml_collections.ConfigDict(
+                dict(
+                    black=0.15,
+                    plain=0.1,
+                    builtin=0.2,
+                    photo=0.55,
+                    photos=ml_collections.FieldReference(None, field_type=str),
+                )
+            ),
             # Detector-like crops (augment.Corruption): box shift/scale as a fraction of the crop,
             # photometric jitter, occluder probability; applied to every cached variant. All off: renders as they are.
-            corruption=ml_collections.ConfigDict(dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0,
-                                                    clean_prob=0.0)),
+            corruption=ml_collections.ConfigDict(
+                dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
+            ),
             on_the_fly_encoding=False,  # encode every batch with fresh backgrounds instead of the cache
             encode_batch_size=64,
         )

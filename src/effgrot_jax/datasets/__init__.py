@@ -5,17 +5,29 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from effgrot_jax.datasets import bop, co3d, renders
 
 FORMATS = ("renders", "bop", "co3d")
 
 
-def load(fmt: str, path, *, split: str = "test", crop_size: int = 64, objects: Sequence[str] | None = None,
-         margin: float = 0.1, bop_ref_split: str = "train", bop_query_split: str = "test", detections=None,
-         categories: Sequence[str] = (), max_frames: int = 200, max_sequences: int | None = None) -> list:
+def load(
+    fmt: str,
+    path,
+    *,
+    split: str = "test",
+    crop_size: int = 64,
+    objects: Sequence[str] | None = None,
+    margin: float = 0.1,
+    bop_ref_split: str = "train",
+    bop_query_split: str = "test",
+    detections=None,
+    categories: Sequence[str] = (),
+    max_frames: int = 200,
+    max_sequences: int | None = None,
+) -> list:
     """The evaluation objects of a data_gen folder (``renders``), a BOP dataset or a CO3D dataset.
 
     ``objects``: names to keep (renders objects, CO3D sequences) or BOP object ids (all if None or
@@ -42,8 +54,13 @@ def load(fmt: str, path, *, split: str = "test", crop_size: int = 64, objects: S
         return [dataset.load(n) for n in names]
     if fmt == "bop":
         return bop.load_bop_eval_objects(
-            path, obj_ids=None if wanted is None else [int(i) for i in wanted], ref_split=bop_ref_split,
-            query_split=bop_query_split, detections=detections, crop_size=crop_size, margin=margin,
+            path,
+            obj_ids=None if wanted is None else [int(i) for i in wanted],
+            ref_split=bop_ref_split,
+            query_split=bop_query_split,
+            detections=detections,
+            crop_size=crop_size,
+            margin=margin,
         )
     if not categories:
         raise ValueError("`--format co3d` needs `--category` (comma-separated CO3D categories)")

@@ -1,8 +1,8 @@
 """Reader of the data_gen output format, version 1 (see data_gen/README.md).
 
-    ds = open_renders("data/train")
-    for name in ds.object_names("train"):
-        views = ds.load(name)      # ObjectViews: images (V,S,S,3) uint8, rotations (V,3,3), masks (V,S,S)
+ds = open_renders("data/train")
+for name in ds.object_names("train"):
+    views = ds.load(name)      # ObjectViews: images (V,S,S,3) uint8, rotations (V,3,3), masks (V,S,S)
 """
 
 from __future__ import annotations
@@ -96,8 +96,10 @@ def open_renders(path: str | Path) -> RenderedDataset:
         got = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
         raise ValueError(f"{manifest_path}: format {got!r} is not {FORMAT!r}")
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{manifest_path}: format_version {manifest.get('format_version')!r} is not supported "
-                         f"(this reader reads version {FORMAT_VERSION})")
+        raise ValueError(
+            f"{manifest_path}: format_version {manifest.get('format_version')!r} is not supported "
+            f"(this reader reads version {FORMAT_VERSION})"
+        )
     if not manifest.get("objects"):
         raise ValueError(f"{manifest_path} lists no objects ({len(manifest.get('failed', []))} failed)")
     return RenderedDataset(root, manifest)

@@ -8,8 +8,9 @@ validates and encodes in batches.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -42,8 +43,10 @@ def _from_state_dict(name: str, state_dict) -> tuple[Any, Callable, int]:
         return sdvae.params_from_state_dict(state_dict), sdvae.apply, sdvae.LATENT_CHANNELS
     channels, pool = taesd.infer_variant(state_dict)
     if (channels, pool) != taesd.VARIANTS[name]:
-        raise ValueError(f"weights have {channels} latent channels (pool branch: {pool}), but {name!r} has "
-                         f"{taesd.VARIANTS[name][0]} (pool branch: {taesd.VARIANTS[name][1]}): wrong file for {name!r}?")
+        raise ValueError(
+            f"weights have {channels} latent channels (pool branch: {pool}), but {name!r} has "
+            f"{taesd.VARIANTS[name][0]} (pool branch: {taesd.VARIANTS[name][1]}): wrong file for {name!r}?"
+        )
     return taesd.params_from_state_dict(state_dict), taesd.apply, channels
 
 
@@ -102,5 +105,15 @@ def encode(encoder: Encoder, images, batch_size: int = 64) -> np.ndarray:
     return make_batched_encode(encoder, batch_size)(images)
 
 
-__all__ = ["Encoder", "NAMES", "WeightsNotFoundError", "encode", "from_config", "load_encoder", "load_state_dict",
-           "make_batched_encode", "random_encoder", "resolve_weights"]
+__all__ = [
+    "Encoder",
+    "NAMES",
+    "WeightsNotFoundError",
+    "encode",
+    "from_config",
+    "load_encoder",
+    "load_state_dict",
+    "make_batched_encode",
+    "random_encoder",
+    "resolve_weights",
+]

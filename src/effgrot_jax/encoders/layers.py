@@ -65,19 +65,27 @@ def check_state_dict(state_dict: dict[str, np.ndarray], expected_shapes: dict[st
     """Raises ValueError unless `state_dict` has exactly `expected_shapes` (PyTorch layout)."""
     missing = sorted(set(expected_shapes) - set(state_dict))
     unexpected = sorted(set(state_dict) - set(expected_shapes))
-    wrong = sorted(k for k in set(expected_shapes) & set(state_dict)
-                   if tuple(state_dict[k].shape) != tuple(expected_shapes[k]))
+    wrong = sorted(
+        k for k in set(expected_shapes) & set(state_dict) if tuple(state_dict[k].shape) != tuple(expected_shapes[k])
+    )
     if missing or unexpected or wrong:
-        details = [f"missing {missing[:5]}" if missing else "", f"unexpected {unexpected[:5]}" if unexpected else "",
-                   "wrong shapes " + ", ".join(f"{k}: {tuple(state_dict[k].shape)} != {tuple(expected_shapes[k])}"
-                                               for k in wrong[:5]) if wrong else ""]
+        details = [
+            f"missing {missing[:5]}" if missing else "",
+            f"unexpected {unexpected[:5]}" if unexpected else "",
+            "wrong shapes "
+            + ", ".join(f"{k}: {tuple(state_dict[k].shape)} != {tuple(expected_shapes[k])}" for k in wrong[:5])
+            if wrong
+            else "",
+        ]
         raise ValueError(f"weights do not match the {what} layout: " + "; ".join(d for d in details if d))
 
 
 def random_state_dict(key, shapes: dict[str, tuple]) -> dict[str, np.ndarray]:
     """PyTorch's default init in PyTorch layout: U(+-1/sqrt(fan_in)) for conv/linear weights and their
     biases; ones and zeros for norm layers (those whose weight is 1-D)."""
-    fan_in = {k[: -len(".weight")]: int(np.prod(s[1:])) for k, s in shapes.items() if k.endswith(".weight") and len(s) > 1}
+    fan_in = {
+        k[: -len(".weight")]: int(np.prod(s[1:])) for k, s in shapes.items() if k.endswith(".weight") and len(s) > 1
+    }
     names = sorted(shapes)
     # One draw for all tensors: one compilation instead of one per shape.
     sizes = [int(np.prod(shapes[n])) for n in names]
@@ -86,7 +94,7 @@ def random_state_dict(key, shapes: dict[str, tuple]) -> dict[str, np.ndarray]:
     for name, size in zip(names, sizes):
         layer, kind = name.rsplit(".", 1)
         if layer in fan_in:
-            state[name] = uniform[start:start + size].reshape(shapes[name]) / np.sqrt(fan_in[layer])
+            state[name] = uniform[start : start + size].reshape(shapes[name]) / np.sqrt(fan_in[layer])
         else:
             state[name] = np.full(shapes[name], 1.0 if kind == "weight" else 0.0, np.float32)
         start += size

@@ -8,8 +8,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from effgrot_jax.encoders.layers import (check_state_dict, conv2d, group_norm, map_in_chunks, random_state_dict,
-                                         to_jax_layout)
+from effgrot_jax.encoders.layers import (
+    check_state_dict,
+    conv2d,
+    group_norm,
+    map_in_chunks,
+    random_state_dict,
+    to_jax_layout,
+)
 
 BLOCK_CHANNELS = (128, 256, 512, 512)
 LAYERS_PER_BLOCK = 2
@@ -21,10 +27,16 @@ _OLD_ATTENTION_NAMES = {"query": "to_q", "key": "to_k", "value": "to_v", "proj_a
 
 
 def _resnet_shapes(name: str, cin: int, cout: int) -> dict[str, tuple]:
-    shapes = {f"{name}.norm1.weight": (cin,), f"{name}.norm1.bias": (cin,),
-              f"{name}.conv1.weight": (cout, cin, 3, 3), f"{name}.conv1.bias": (cout,),
-              f"{name}.norm2.weight": (cout,), f"{name}.norm2.bias": (cout,),
-              f"{name}.conv2.weight": (cout, cout, 3, 3), f"{name}.conv2.bias": (cout,)}
+    shapes = {
+        f"{name}.norm1.weight": (cin,),
+        f"{name}.norm1.bias": (cin,),
+        f"{name}.conv1.weight": (cout, cin, 3, 3),
+        f"{name}.conv1.bias": (cout,),
+        f"{name}.norm2.weight": (cout,),
+        f"{name}.norm2.bias": (cout,),
+        f"{name}.conv2.weight": (cout, cout, 3, 3),
+        f"{name}.conv2.bias": (cout,),
+    }
     if cin != cout:
         shapes.update({f"{name}.conv_shortcut.weight": (cout, cin, 1, 1), f"{name}.conv_shortcut.bias": (cout,)})
     return shapes
@@ -48,9 +60,16 @@ def param_shapes() -> dict[str, tuple]:
     for proj in ("to_q", "to_k", "to_v", "to_out.0"):
         shapes.update({f"{_ATTN}.{proj}.weight": (top, top), f"{_ATTN}.{proj}.bias": (top,)})
     moments = 2 * LATENT_CHANNELS
-    shapes.update({"encoder.conv_norm_out.weight": (top,), "encoder.conv_norm_out.bias": (top,),
-                   "encoder.conv_out.weight": (moments, top, 3, 3), "encoder.conv_out.bias": (moments,),
-                   "quant_conv.weight": (moments, moments, 1, 1), "quant_conv.bias": (moments,)})
+    shapes.update(
+        {
+            "encoder.conv_norm_out.weight": (top,),
+            "encoder.conv_norm_out.bias": (top,),
+            "encoder.conv_out.weight": (moments, top, 3, 3),
+            "encoder.conv_out.bias": (moments,),
+            "quant_conv.weight": (moments, moments, 1, 1),
+            "quant_conv.bias": (moments,),
+        }
+    )
     return shapes
 
 
@@ -100,7 +119,7 @@ def _normalise_keys(state_dict):
         if not key.startswith(("encoder.", "quant_conv.")):
             continue
         if key.startswith(_ATTN + "."):
-            proj, kind = key[len(_ATTN) + 1:].rsplit(".", 1)
+            proj, kind = key[len(_ATTN) + 1 :].rsplit(".", 1)
             key = f"{_ATTN}.{_OLD_ATTENTION_NAMES.get(proj, proj)}.{kind}"
             if kind == "weight" and value.ndim == 4:
                 value = value.reshape(value.shape[:2])

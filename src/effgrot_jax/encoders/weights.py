@@ -9,12 +9,16 @@ import urllib.request
 from pathlib import Path
 
 _TAESD_URL = "https://github.com/madebyollin/taesd/raw/main/{}"
-_SDVAE_URL = ("https://huggingface.co/stable-diffusion-v1-5/stable-diffusion-v1-5/resolve/main/"
-              "vae/diffusion_pytorch_model.safetensors")
+_SDVAE_URL = (
+    "https://huggingface.co/stable-diffusion-v1-5/stable-diffusion-v1-5/resolve/main/"
+    "vae/diffusion_pytorch_model.safetensors"
+)
 # name -> (local file name, download URL)
 WEIGHT_FILES = {
-    **{name: (f"{name}_encoder.pth", _TAESD_URL.format(f"{name}_encoder.pth"))
-       for name in ("taesd", "taesdxl", "taesd3", "taef1", "taef2")},
+    **{
+        name: (f"{name}_encoder.pth", _TAESD_URL.format(f"{name}_encoder.pth"))
+        for name in ("taesd", "taesdxl", "taesd3", "taef1", "taef2")
+    },
     "sdvae": ("sdvae_sd15.safetensors", _SDVAE_URL),
 }
 WEIGHTS_DIR_ENV = "EFFGROT_WEIGHTS_DIR"
@@ -68,15 +72,21 @@ def resolve_weights(name: str, path=None, download_missing: bool = True) -> Path
             return candidate
     dest = cache_dir() / file_name
     looked = ", ".join(str(c) for c in candidates)
-    advice = (f"Download {url} yourself and put it at {dest}, or in a folder named by ${WEIGHTS_DIR_ENV}, "
-              "or pass its path explicitly.")
+    advice = (
+        f"Download {url} yourself and put it at {dest}, or in a folder named by ${WEIGHTS_DIR_ENV}, "
+        "or pass its path explicitly."
+    )
     if not download_missing:
-        raise WeightsNotFoundError(f"weights for encoder {name!r} ({file_name}) not found (looked in: {looked}). {advice}")
+        raise WeightsNotFoundError(
+            f"weights for encoder {name!r} ({file_name}) not found (looked in: {looked}). {advice}"
+        )
     try:
         download(url, dest)
     except OSError as error:  # urllib's URLError/HTTPError are OSErrors
-        raise WeightsNotFoundError(f"weights for encoder {name!r} ({file_name}) not found (looked in: {looked}) "
-                                   f"and the download failed ({error}). {advice}") from error
+        raise WeightsNotFoundError(
+            f"weights for encoder {name!r} ({file_name}) not found (looked in: {looked}) "
+            f"and the download failed ({error}). {advice}"
+        ) from error
     return dest
 
 
