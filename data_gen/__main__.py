@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from data_gen import bop
 from data_gen.job import Settings, run
 
 
@@ -99,6 +100,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    bop.add_parser(commands)
     return parser
 
 
@@ -127,8 +129,10 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    settings = settings_from_args(args)
     try:
+        if args.command == "render-bop":
+            return bop.main(args)
+        settings = settings_from_args(args)
         manifest = run(settings, args.seed, args.out, workers=args.workers, progress=not args.no_progress)
     except (ValueError, RuntimeError) as error:  # bad options, or no GL platform
         print(f"error: {error}", file=sys.stderr)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import _random_rotations_np
 
+from effgrot_jax import crop_camera
 from effgrot_jax.datasets import co3d
 
 HEIGHT, WIDTH = 60, 80
@@ -111,7 +112,7 @@ def co3d_root(tmp_path):
 def test_sequence_loads_as_object_views_in_opencv_convention(co3d_root):
     root, truth = co3d_root
     assert co3d.list_sequences(root, "apple") == ["seq_a", "seq_b"]
-    views = co3d.load_co3d_sequence(root, "apple", "seq_a", crop_size=16, margin=0.0)
+    views = co3d.load_co3d_sequence(root, "apple", "seq_a", crop_size=16, margin=0.0, correction="none")
     assert views.name == "apple/seq_a"
     chex.assert_shape(views.images, (3, 16, 16, 3))
     chex.assert_shape(views.masks, (3, 16, 16))
@@ -122,11 +123,26 @@ def test_sequence_loads_as_object_views_in_opencv_convention(co3d_root):
     assert views.masks[:, 4:12].all() and not views.masks[:, 0].any()
 
 
+def test_off_centre_crops_are_labelled_in_their_crop_cameras(co3d_root):
+    root, truth = co3d_root
+    K = co3d.intrinsics_pixels(
+        {"focal_length": [2.0, 2.0], "principal_point": [0.0, 0.0], "intrinsics_format": "ndc_isotropic"},
+        (HEIGHT, WIDTH),
+    )
+    boxes = [[10 + 10 * i, 15, 30, 20] for i in range(3)]  # left of and above the principal point (40, 30)
+    rays = np.stack([crop_camera.box_crop_camera(K, b)[0] for b in boxes])
+    raw = np.stack([np.diag([-1.0, -1.0, 1.0]) @ truth[("seq_a", i)].T for i in range(3)])
+    views = co3d.load_co3d_sequence(root, "apple", "seq_a", crop_size=16)
+    np.testing.assert_allclose(views.rotations, np.swapaxes(rays, 1, 2) @ raw, atol=1e-5)
+    assert np.degrees(np.arccos((np.trace(views.rotations[0].T @ raw[0]) - 1) / 2)) > 5.0  # a real correction
+    assert np.all(np.abs(views.images[:, 8, 8].astype(int) - (250, 40, 40)) < 30)
+
+
 def test_frames_with_empty_masks_are_left_out_and_max_frames_subsamples(co3d_root):
     root, truth = co3d_root
     views = co3d.load_co3d_sequence(root, "apple", "seq_b", crop_size=16)
     assert len(views.images) == 1
-    sub = co3d.load_co3d_sequence(root, "apple", "seq_a", crop_size=16, max_frames=2)
+    sub = co3d.load_co3d_sequence(root, "apple", "seq_a", crop_size=16, max_frames=2, correction="none")
     np.testing.assert_allclose(sub.rotations[1], np.diag([-1.0, -1.0, 1.0]) @ truth[("seq_a", 2)].T, atol=1e-6)
 
 

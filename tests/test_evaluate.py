@@ -106,7 +106,9 @@ def test_evaluate_objects_schema_and_values(tiny_setup):
     assert results["objects"] == 2 and results["encoder"] == "pool"
     assert set(results["refs"]) == {"4", "8"}
     for k, entry in results["refs"].items():
-        assert set(entry) == {"model", "oracle", "latent_nn", "per_object"}
+        assert set(entry) == {"model", "oracle", "latent_nn", "symmetry_aware", "per_object"}
+        assert not entry["per_object"]["obj0"]["symmetric"]
+        assert entry["symmetry_aware"]["model"] == entry["model"]  # no symmetric object: the plain errors
         assert set(entry["per_object"]) == {"obj0", "obj1"}
         for method in protocol.METHODS:
             assert set(entry[method]) == set(protocol.METRICS)
@@ -127,6 +129,27 @@ def test_per_query_errors_match_oracle_definition(tiny_setup):
     best = np.rad2deg(rotations.pairwise_angles_np(obj.rotations[query_idx], obj.rotations[ref_idx]).min(axis=1))
     np.testing.assert_allclose(errors[4]["obj0"]["oracle"], best, atol=0.05)
     assert errors[4]["obj0"]["model"].shape == (16,)
+
+
+def test_symmetric_objects_get_the_symmetry_aware_error_too(tiny_setup):
+    from effgrot_jax import symmetry
+
+    trained, encoder, objects = tiny_setup
+    about_z = symmetry.symmetry_rotations({"symmetries_continuous": [{"axis": [0, 0, 1]}]}, step_deg=5.0)
+    marked = [objects[0]._replace(symmetries=about_z), objects[1]]
+    errors = protocol.per_query_errors(trained, marked, [4])[4]
+    assert "symmetry_aware" in errors["obj0"] and "symmetry_aware" not in errors["obj1"]
+    aware = errors["obj0"]["symmetry_aware"]
+    assert np.all(aware["model"] <= errors["obj0"]["model"] + 1e-3)  # the identity is in the group (float32 plain)
+    assert np.all(aware["oracle"] <= errors["obj0"]["oracle"] + 1e-3)
+    assert aware["model"].mean() < errors["obj0"]["model"].mean() - 1.0  # a group about z helps somewhere
+    results = protocol.evaluate_objects(trained, marked, [4])
+    per_object = results["refs"]["4"]["per_object"]
+    assert per_object["obj0"]["symmetric"] and not per_object["obj1"]["symmetric"]
+    assert per_object["obj0"]["symmetry_aware"]["model"] == protocol.metrics(aware["model"])
+    assert per_object["obj1"]["symmetry_aware"]["oracle"] == per_object["obj1"]["oracle"]
+    table = protocol.format_table(results)
+    assert "model~sym" in table and "symmetric objects (1)" in table and "obj0:" in table
 
 
 def test_inplane_aug_only_adds_references(tiny_setup):
@@ -230,9 +253,14 @@ def test_command_line_on_a_bop_dataset(cli, tmp_path):
     run, _ = cli
     root = tmp_path / "lm"
     (root / "models").mkdir(parents=True)
-    (root / "models" / "models_info.json").write_text(json.dumps({"1": {}, "2": {}}))
+    cylinder = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    (root / "models" / "models_info.json").write_text(json.dumps({"1": {}, "2": cylinder}))
     write_bop(root, "train", 0, 4, seed=0)
     write_bop(root, "test", 1, 3, seed=1)
     results = run("--format", "bop", "--data", str(root), "--refs", "2,4", "--objects", "2")
     assert results["objects"] == 1 and results["split"] == "test"
-    assert results["refs"]["4"]["per_object"]["obj_000002"]["queries"] == 3
+    entry = results["refs"]["4"]["per_object"]["obj_000002"]
+    assert entry["queries"] == 3 and entry["symmetric"]
+    assert entry["symmetry_aware"]["model"]["mean_err"] <= entry["model"]["mean_err"]
+    uncorrected = run("--format", "bop", "--data", str(root), "--refs", "4", "--correction", "none")
+    assert uncorrected["objects"] == 2

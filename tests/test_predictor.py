@@ -128,3 +128,23 @@ def test_bad_inputs_raise(onboarded):
         Predictor(predictor.net, predictor.variables, predictor.encoder, crop_size=20)
     with pytest.raises(ValueError, match="built for 4 channels"):
         Predictor(predictor.net, predictor.variables, predictor.encoder, crop_size=32)
+
+
+def test_full_frames_go_through_crop_cameras():
+    from effgrot_jax import crop_camera
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (4, 120, 160, 3), dtype=np.uint8)
+    boxes = [[2, 3, 30, 28], [120, 5, 36, 30], [4, 85, 32, 32], [125, 88, 30, 30]]  # near the four corners
+    K = np.array([[90.0, 0, 79.5], [0, 90.0, 59.5], [0, 0, 1]])
+    R = np.asarray(rotations.random_rotations(jax.random.key(2), (4,)))
+    predictor = _predictor()
+    crops, R_ray = crop_camera.cut_views(frames, boxes, K, CROP)
+    from_frames = predictor.onboard_frames(frames, boxes, K, R)
+    from_crops = predictor.onboard(crops, np.swapaxes(R_ray, 1, 2) @ R)
+    np.testing.assert_allclose(from_frames.references.tokens, from_crops.references.tokens, atol=1e-5)
+    predicted = predictor.predict_frames(from_frames, frames, boxes, K)
+    np.testing.assert_allclose(predicted, R_ray @ predictor.predict(from_crops, crops), atol=1e-5)
+    assert not np.allclose(predicted, predictor.predict(from_crops, crops), atol=1e-2)  # far off axis at the corners
+    with pytest.raises(ValueError, match="boxes_xywh"):
+        predictor.predict_frames(from_frames, frames, boxes[:3], K)

@@ -3,12 +3,15 @@
     python -m effgrot_jax.evaluate --checkpoint runs/cpu --data data/renders --refs 16,32,64 \
         --out results.json [--split test] [--inplane-aug]
     python -m effgrot_jax.evaluate --checkpoint DIR --format bop --data /data/lm \
-        [--bop-ref-split train] [--bop-query-split test] [--detections dets.json] [--objects 1,5]
+        [--bop-ref-split train] [--bop-query-split test] [--detections dets.json] [--objects 1,5] \
+        [--correction warp|rotate|none] [--min-visib-fract 0.1]
     python -m effgrot_jax.evaluate --checkpoint DIR --format co3d --data /data/co3d --category apple,bench
 
 ``--checkpoint``: a shipped predictor folder, a training workdir or a checkpoint folder
 (``predictor.load``). The protocol, methods and metrics are ``effgrot_jax.protocol``'s; the
-dataset formats ``effgrot_jax.datasets.load``'s.
+dataset formats ``effgrot_jax.datasets.load``'s. BOP and CO3D crops are cut in crop cameras
+(``--correction``, ``effgrot_jax.crop_camera``); objects with symmetries (BOP's ``models_info.json``)
+also get the symmetry-aware error (``symmetry_aware``, below).
 
 results.json::
 
@@ -25,7 +28,9 @@ results.json::
           "model":     {"acc5", "acc10", "acc15", "mean_err", "median_err"},   # object averages
           "oracle":    {...same keys...},
           "latent_nn": {...same keys...},
-          "per_object": {"<name>": {"queries": int, "model": {...}, "oracle": {...}, "latent_nn": {...}}}
+          "symmetry_aware": {"model": {...}, "oracle": {...}},   # min error over each object's symmetries
+          "per_object": {"<name>": {"queries": int, "symmetric": bool, "model": {...}, "oracle": {...},
+                                    "latent_nn": {...}, "symmetry_aware": {"model": {...}, "oracle": {...}}}}
         },
         ...
       }
@@ -39,7 +44,7 @@ import json
 import sys
 from pathlib import Path
 
-from effgrot_jax import datasets, predictor, protocol
+from effgrot_jax import crop_camera, datasets, predictor, protocol
 from effgrot_jax.validation import parse_counts
 
 
@@ -60,6 +65,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--bop-query-split", default="test")
     parser.add_argument(
         "--detections", default=None, help="bop: detections JSON for the query crops (default: GT boxes)"
+    )
+    parser.add_argument(
+        "--correction",
+        default="warp",
+        choices=crop_camera.CORRECTIONS,
+        help="bop/co3d: crop-camera correction of off-centre crops (default warp; none: uncorrected)",
+    )
+    parser.add_argument(
+        "--min-visib-fract",
+        type=float,
+        default=0.1,
+        help="bop: skip instances less visible than this (default %(default)s, BOP's rule)",
     )
     parser.add_argument("--category", default="", help="co3d: comma-separated categories")
     parser.add_argument("--max-frames", type=int, default=200, help="co3d: frames per sequence (evenly spaced)")
@@ -88,6 +105,8 @@ def run(args: argparse.Namespace) -> dict:
         categories=[c for c in args.category.split(",") if c],
         max_frames=args.max_frames,
         max_sequences=args.max_sequences,
+        correction=args.correction,
+        min_visib_fract=args.min_visib_fract,
     )
     protocol.check_inputs(objects, refs_list)
     print(f"evaluating {len(objects)} objects, refs {refs_list}, encoder {model.encoder_name}", file=sys.stderr)

@@ -7,12 +7,16 @@ CLIs) goes through it.
     obj = predictor.onboard(ref_images, ref_rotations)  # (K, H, W, 3), (K, 3, 3) -> Onboarded
     R = predictor.predict(obj, query_images)            # (Q, 3, 3) numpy
     R, attention = predictor.predict(obj, query_images, return_attention=True)   # attention (Q, K)
+    obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
+    R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
     predictor.latent_shape, predictor.embed_dim, predictor.crop_size, predictor.encoder_fingerprint
 
 Images are object-centred crops of any size; they are resized to ``crop_size`` x ``crop_size``
 with ``cv2.INTER_AREA``. Onboarding and prediction from latents (``onboard_latents``,
-``predict_latents``) skip the encoder.
+``predict_latents``) skip the encoder. Full frames with boxes and intrinsics go through crop
+cameras (``crop_camera.cut_views``: perspective crops, labels ``R_ray^T R`` in, predictions
+``R_ray R`` out), so objects away from the image centre are read as centred training views are.
 
 On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped model and for an
 onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
@@ -40,7 +44,7 @@ import numpy as np
 from flax import traverse_util
 from safetensors.numpy import load_file, save
 
-from effgrot_jax import checkpoint, encoders, model, rotations, validation
+from effgrot_jax import checkpoint, crop_camera, encoders, model, rotations, validation
 from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.files import write_bytes_atomic
 
@@ -178,6 +182,18 @@ class Predictor:
         return map_in_chunks(
             lambda chunk: predict(chunk, return_attention), images, BATCH_SIZE, pad=self._pads_queries()
         )
+
+    def onboard_frames(self, frames, boxes_xywh, K, frame_rotations, margin: float = 0.1) -> Onboarded:
+        """:meth:`onboard` from full frames (K, H, W, 3), object boxes (K, 4) ``[x, y, w, h]``,
+        intrinsics (3, 3) or (K, 3, 3) and the frames' object-to-camera rotations (K, 3, 3)."""
+        frame_rotations = rotations.check_rotations(frame_rotations, "frame_rotations")
+        crops, R_ray = crop_camera.cut_views(frames, boxes_xywh, K, self.crop_size, margin)
+        return self.onboard(crops, np.swapaxes(R_ray, 1, 2) @ frame_rotations)
+
+    def predict_frames(self, onboarded: Onboarded, frames, boxes_xywh, K, margin: float = 0.1) -> np.ndarray:
+        """Rotations (Q, 3, 3) float32 in the full frames' cameras of the objects in ``boxes_xywh``."""
+        crops, R_ray = crop_camera.cut_views(frames, boxes_xywh, K, self.crop_size, margin)
+        return (R_ray @ self.predict(onboarded, crops)).astype(np.float32)
 
     # ------------------------------------------------------------------ on disk
 

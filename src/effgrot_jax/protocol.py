@@ -19,6 +19,12 @@ Metrics (angular error = geodesic distance to the ground truth in degrees): ``ac
 ``median_err`` (degrees). Per object over its queries; the top-level numbers are the averages
 of the per-object numbers (every object weighs the same).
 
+Symmetric objects (``ObjectViews.symmetries``, e.g. from BOP's ``models_info.json``): beside the
+plain error, the symmetry-aware one, ``min_S angle(R_pred, R_gt S)`` over the object's symmetry
+group, for ``model`` and for the symmetry-aware ``oracle`` (the reference nearest under that
+distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without symmetries it is
+the plain error.
+
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
 ``encode``, ``onboard_latents``, ``predict_latents``, ``latent_stats``, ``encoder_name``) and records.
 """
@@ -31,11 +37,12 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from effgrot_jax import baselines, inplane, rotations
+from effgrot_jax import baselines, inplane, rotations, symmetry
 from effgrot_jax.datasets.types import EvalObject
 
 METHODS = ("model", "oracle", "latent_nn")
 METRICS = ("acc5", "acc10", "acc15", "mean_err", "median_err")
+SYMMETRY_AWARE = ("model", "oracle")  # methods also scored with the symmetry-aware error
 
 
 def metrics(errors_deg) -> dict:
@@ -82,6 +89,23 @@ def pool_and_queries(obj):
     if isinstance(obj, EvalObject):
         return obj.name, obj.references, obj.queries
     return obj.name, obj, None
+
+
+def object_symmetries(obj) -> np.ndarray | None:
+    """The symmetry rotations (S, 3, 3) of an ObjectViews or EvalObject (its queries'), or None."""
+    _, pool, queries = pool_and_queries(obj)
+    return (pool if queries is None else queries).symmetries
+
+
+def symmetry_aware_errors(predictions: dict, symmetries: np.ndarray) -> dict:
+    """``{method: (Q,) degrees}`` of :data:`SYMMETRY_AWARE` from :func:`object_predictions` output;
+    the oracle re-chooses its reference under the symmetry-aware distance."""
+    truth = predictions["query_rotations"]
+    chosen = {
+        "model": predictions["model"],
+        "oracle": symmetry.nearest_reference(predictions["ref_rotations"], truth, symmetries),
+    }
+    return {m: symmetry.symmetric_error_deg(chosen[m], truth, symmetries) for m in SYMMETRY_AWARE}
 
 
 def check_inputs(objects, refs_list) -> list[int]:
@@ -161,7 +185,8 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
 def per_query_errors(
     predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False, latents=None
 ) -> dict:
-    """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``.
+    """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``; a
+    symmetric object's entry also holds ``"symmetry_aware": {method: (Q,)}`` (:data:`SYMMETRY_AWARE`).
 
     ``objects``: a sequence of ``ObjectViews`` (references by FPS, the other views are queries) or
     :class:`EvalObject` (separate reference pool and queries); ``latents``: optional precomputed
@@ -179,6 +204,9 @@ def per_query_errors(
             errors[k][name] = {
                 m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64) for m in METHODS
             }
+            symmetries = object_symmetries(obj)
+            if symmetries is not None:
+                errors[k][name]["symmetry_aware"] = symmetry_aware_errors(out, symmetries)
         if progress:
             print(f"  [{number + 1}/{len(objects)}] {name}", file=sys.stderr, flush=True)
     return errors
@@ -188,12 +216,20 @@ def summarize(errors: dict) -> dict:
     """The ``refs`` part of results.json from :func:`per_query_errors` output."""
     refs = {}
     for k, by_object in errors.items():
-        per_object = {
-            name: {"queries": int(len(errs["model"])), **{m: metrics(errs[m]) for m in METHODS}}
-            for name, errs in by_object.items()
-        }
+        per_object = {}
+        for name, errs in by_object.items():
+            aware = errs.get("symmetry_aware", {m: errs[m] for m in SYMMETRY_AWARE})
+            per_object[name] = {
+                "queries": int(len(errs["model"])),
+                "symmetric": "symmetry_aware" in errs,
+                **{m: metrics(errs[m]) for m in METHODS},
+                "symmetry_aware": {m: metrics(aware[m]) for m in SYMMETRY_AWARE},
+            }
         refs[str(k)] = {
             **{m: average_metrics([o[m] for o in per_object.values()]) for m in METHODS},
+            "symmetry_aware": {
+                m: average_metrics([o["symmetry_aware"][m] for o in per_object.values()]) for m in SYMMETRY_AWARE
+            },
             "per_object": per_object,
         }
     return refs
@@ -213,10 +249,27 @@ def evaluate_objects(
 
 
 def format_table(results: dict) -> str:
-    """The object-averaged metrics of every K and method as a plain-text table."""
-    header = f"{'refs':>5} {'method':<10}" + "".join(f"{m:>11}" for m in METRICS)
+    """The object-averaged metrics of every K and method as a plain-text table; where any object is
+    symmetric, also the symmetry-aware rows (``model~sym``, ``oracle~sym``) and, per symmetric
+    object, its Acc@15 plain and symmetry-aware."""
+    header = f"{'refs':>5} {'method':<11}" + "".join(f"{m:>11}" for m in METRICS)
     lines = [header, "-" * len(header)]
+    symmetric = sorted(
+        {name for entry in results["refs"].values() for name, o in entry["per_object"].items() if o.get("symmetric")}
+    )
     for k, entry in results["refs"].items():
-        for method in METHODS:
-            lines.append(f"{k:>5} {method:<10}" + "".join(f"{entry[method][m]:>11.2f}" for m in METRICS))
+        rows = [(m, entry[m]) for m in METHODS]
+        if symmetric:
+            rows += [(f"{m}~sym", entry["symmetry_aware"][m]) for m in SYMMETRY_AWARE]
+        lines += [f"{k:>5} {label:<11}" + "".join(f"{row[m]:>11.2f}" for m in METRICS) for label, row in rows]
+    if symmetric:
+        lines += ["", f"symmetric objects ({len(symmetric)}): Acc@15 plain / symmetry-aware"]
+        for name in symmetric:
+            cells = [
+                f"K={k}: model {e['per_object'][name]['model']['acc15']:.1f} / "
+                f"{e['per_object'][name]['symmetry_aware']['model']['acc15']:.1f}, oracle "
+                f"{e['per_object'][name]['oracle']['acc15']:.1f} / {e['per_object'][name]['symmetry_aware']['oracle']['acc15']:.1f}"
+                for k, e in results["refs"].items()
+            ]
+            lines.append(f"  {name}: " + "; ".join(cells))
     return "\n".join(lines)

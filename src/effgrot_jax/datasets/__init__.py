@@ -27,6 +27,8 @@ def load(
     categories: Sequence[str] = (),
     max_frames: int = 200,
     max_sequences: int | None = None,
+    correction: str = "warp",
+    min_visib_fract: float = bop.MIN_VISIB_FRACT,
 ) -> list:
     """The evaluation objects of a data_gen folder (``renders``), a BOP dataset or a CO3D dataset.
 
@@ -35,6 +37,8 @@ def load(
     crop size). ``bop``: ``EvalObject``s, references from ``bop_ref_split`` cropped by ground-truth
     boxes, queries from ``bop_query_split`` cropped by ground truth or by ``detections`` (a path).
     ``co3d``: the sequences of ``categories``, ``max_frames`` frames each, ``max_sequences`` per category.
+    ``bop`` and ``co3d`` crop full frames in crop cameras by ``correction`` (``crop_camera.CORRECTIONS``);
+    ``bop`` skips instances with ``visib_fract`` below ``min_visib_fract``.
     """
     if fmt not in FORMATS:
         raise ValueError(f"unknown dataset format {fmt!r}; known: {', '.join(FORMATS)}")
@@ -61,6 +65,8 @@ def load(
             detections=detections,
             crop_size=crop_size,
             margin=margin,
+            min_visib_fract=min_visib_fract,
+            correction=correction,
         )
     if not categories:
         raise ValueError("`--format co3d` needs `--category` (comma-separated CO3D categories)")
@@ -70,7 +76,9 @@ def load(
         if wanted:
             names = [n for n in names if n in wanted]
         loaded += [
-            co3d.load_co3d_sequence(path, category, n, crop_size=crop_size, margin=margin, max_frames=max_frames)
+            co3d.load_co3d_sequence(
+                path, category, n, crop_size=crop_size, margin=margin, max_frames=max_frames, correction=correction
+            )
             for n in names[:max_sequences]
         ]
     return loaded

@@ -17,7 +17,8 @@ PyTorch3D's NDC rules: ``s = (W/2, H/2)`` for ``ndc_norm_image_bounds`` or ``min
 ``ndc_isotropic``; ``f_px = f_ndc * s``, ``c_px = (W/2, H/2) - p_ndc * s``.
 
 Frames are cropped square around the box of their mask (probability > 0.5); frames with an empty
-mask are left out.
+mask are left out. Crops and labels are in each crop's camera (``effgrot_jax.crop_camera``),
+from each frame's own intrinsics: ``correction`` as in ``datasets.bop`` (``warp`` by default).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from effgrot_jax.datasets.crops import crop_square, mask_box
+from effgrot_jax import crop_camera
+from effgrot_jax.datasets.crops import mask_box
 from effgrot_jax.datasets.types import ObjectViews
 
 _P3D_TO_CV = np.diag([-1.0, -1.0, 1.0])
@@ -90,9 +92,16 @@ def _read(root: Path, relative: str, flags: int) -> np.ndarray:
 
 
 def load_co3d_sequence(
-    root, category: str, sequence_name: str, crop_size: int = 64, margin: float = 0.1, max_frames: int | None = None
+    root,
+    category: str,
+    sequence_name: str,
+    crop_size: int = 64,
+    margin: float = 0.1,
+    max_frames: int | None = None,
+    correction: str = "warp",
 ) -> ObjectViews:
-    """One sequence as ``ObjectViews`` named ``<category>/<sequence>`` (OpenCV rotations, mask crops).
+    """One sequence as ``ObjectViews`` named ``<category>/<sequence>`` (OpenCV rotations in the
+    crop cameras, mask crops).
 
     ``max_frames``: keep that many frames, evenly spaced over the sequence.
     """
@@ -111,9 +120,11 @@ def load_co3d_sequence(
         if rgb.shape[:2] != mask.shape:
             raise ValueError(f"CO3D dataset: image and mask sizes differ for {frame['image']['path']}")
         R_cv, _ = pytorch3d_to_opencv(frame["viewpoint"]["R"], frame["viewpoint"]["T"])
-        images.append(crop_square(rgb, box, crop_size, margin))
-        masks.append(crop_square(mask, box, crop_size, margin))
-        rots.append(R_cv)
+        K = intrinsics_pixels(frame["viewpoint"], frame["image"].get("size", rgb.shape[:2]))
+        crop, R_ray = crop_camera.cut_view(rgb, box, crop_size, margin, K, correction)
+        images.append(crop)
+        masks.append(crop_camera.cut_view(mask, box, crop_size, margin, K, correction)[0])
+        rots.append(R_ray.T @ R_cv)
     if not images:
         raise ValueError(f"CO3D dataset: sequence {sequence_name!r} has no frame with a non-empty mask")
     return ObjectViews(

@@ -31,12 +31,7 @@ def crop_square(image: np.ndarray, box_xywh, size: int, margin: float = 0.1) -> 
     enlarging bilinear interpolation. Boolean images (masks) come back boolean (nearest).
     Returns (size, size[, C]) with the input's dtype.
     """
-    image = np.asarray(image)
-    if image.ndim not in (2, 3):
-        raise ValueError(f"`image` must be (H, W) or (H, W, C), got shape {image.shape}")
-    is_bool = image.dtype == np.bool_
-    if is_bool:
-        image = image.astype(np.uint8) * 255
+    image, is_bool = to_cv2_image(image)
     x0, y0, side = square_box(box_xywh, margin)
     height, width = image.shape[:2]
     region = np.zeros((side, side) + image.shape[2:], image.dtype)
@@ -48,8 +43,21 @@ def crop_square(image: np.ndarray, box_xywh, size: int, margin: float = 0.1) -> 
         interpolation = cv2.INTER_NEAREST
     else:
         interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
-    out = cv2.resize(region, (size, size), interpolation=interpolation)
-    if image.ndim == 3 and out.ndim == 2:  # cv2 drops a single channel axis
+    return from_cv2_image(cv2.resize(region, (size, size), interpolation=interpolation), image.ndim, is_bool)
+
+
+def to_cv2_image(image) -> tuple[np.ndarray, bool]:
+    """``image`` (H, W[, C]) as cv2 resamples it (boolean masks as 0/255 uint8), and whether it was boolean."""
+    image = np.asarray(image)
+    if image.ndim not in (2, 3):
+        raise ValueError(f"`image` must be (H, W) or (H, W, C), got shape {image.shape}")
+    is_bool = image.dtype == np.bool_
+    return (image.astype(np.uint8) * 255 if is_bool else image), is_bool
+
+
+def from_cv2_image(out: np.ndarray, ndim: int, is_bool: bool) -> np.ndarray:
+    """A cv2 result back in its input's form: the channel axis cv2 drops for C = 1, masks boolean."""
+    if ndim == 3 and out.ndim == 2:
         out = out[..., None]
     return out > 127 if is_bool else out
 
