@@ -33,6 +33,7 @@ flip that swaps their caps).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -41,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen import cameras, procedural, render, writer
+from data_gen import cameras, job, procedural, render, writer
 
 MM_PER_RADIUS = 50.0  # objects are about 100 mm across, like LINEMOD's
 _SPLIT_STREAMS = {"train": 1, "test": 2}
@@ -268,20 +269,24 @@ def _write_folder(final: Path, files: dict[str, bytes]) -> None:
     os.rename(tmp, final)
 
 
-def _twin_files(mesh, settings: BopSettings, R_c, t_c, lights) -> tuple[dict, dict]:
-    """The centred renders of the views, as data_gen's renders format writes an object."""
-    size = 2 * settings.twin_size
-    K = cameras.intrinsics(size, settings.distance * (1.0 - settings.distance_jitter))
-    rgb, mask = render.render_views(mesh, R_c, t_c, K, lights, size)
-    boxes = writer.crop_boxes(mask, settings.margin)
-    crops = [writer.crop_rgba(rgb[v], mask[v], boxes[v], settings.twin_size) for v in range(len(R_c))]
+def _twin_files(parts, settings: BopSettings, R_c, t_c, lights_rng) -> tuple[dict, dict]:
+    """The centred renders of the views, rendered, cropped and stored as data_gen's renders format
+    writes an object (``job.render_crops``); ``lights_rng`` draws the same lights as the frames'."""
+    crop_settings = job.Settings(
+        size=settings.twin_size,
+        distance=settings.distance,
+        distance_jitter=settings.distance_jitter,
+        margin=settings.margin,
+        procedural=1,
+    )
+    crops, K, boxes = job.render_crops(crop_settings, parts, R_c, t_c, lights_rng)
     files = {f"views/{v:04d}.png": writer.encode_png(c) for v, c in enumerate(crops)}
     arrays = {
         "R": R_c,
         "t": t_c,
         "K": np.broadcast_to(K, (len(R_c), 3, 3)),
         "crop_box": boxes,
-        "render_size": np.int64(size),
+        "render_size": np.int64(crop_settings.full_render_size),
         "object_centre": np.zeros(3),
         "object_radius": np.float64(1.0),
     }
@@ -325,6 +330,7 @@ def run(settings: BopSettings, seed: int, out, twin=None, progress: bool = True)
         for split, num_views in (("train", settings.train_views), ("test", settings.test_views)):
             rng = np.random.default_rng([seed, obj_id, _SPLIT_STREAMS[split]])
             R, t, R_c, t_c, R_ray = place_views(rng, settings, points, num_views)
+            twin_lights_rng = copy.deepcopy(rng)  # the twin draws the same lights
             lights = render.sample_lights(rng, num_views)
             scene = out / split / f"{obj_id:06d}"
             if not scene.is_dir():
@@ -335,7 +341,7 @@ def run(settings: BopSettings, seed: int, out, twin=None, progress: bool = True)
                 written += num_views
             bar.update(num_views)
             if twin is not None and split == "test":
-                twin_entries.append(_write_twin(Path(twin), mesh, settings, obj_id, R_c, t_c, lights))
+                twin_entries.append(_write_twin(Path(twin), parts, settings, obj_id, R_c, t_c, twin_lights_rng))
         _write_file_once(out / "models" / f"obj_{obj_id:06d}.ply", _ply_bytes(parts))
     bar.close()
     writer.write_json_atomic(out / "models" / "models_info.json", infos)
@@ -368,10 +374,10 @@ def run(settings: BopSettings, seed: int, out, twin=None, progress: bool = True)
     return {"objects": len(objects), "frames": written}
 
 
-def _write_twin(twin: Path, mesh, settings, obj_id, R_c, t_c, lights) -> dict:
+def _write_twin(twin: Path, parts, settings, obj_id, R_c, t_c, lights_rng) -> dict:
     name = f"obj_{obj_id:06d}"
     if not (twin / "objects" / name).is_dir():
-        files, arrays = _twin_files(mesh, settings, R_c, t_c, lights)
+        files, arrays = _twin_files(parts, settings, R_c, t_c, lights_rng)
         (twin / "objects").mkdir(parents=True, exist_ok=True)
         writer.write_object(twin / "objects", name, files, arrays)
     return {"name": name, "source": f"bop:{obj_id}", "split": "test", "num_views": len(R_c)}
