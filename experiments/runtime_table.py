@@ -52,6 +52,8 @@ def run_benchmark(encoder: str, refs: int, queries: int, extra: list[str]) -> li
         "--queries",
         str(queries),
         "--json",
+        "--no-shipped",
+        "--no-peer",
         *extra,
     ]
     print("running", " ".join(command), file=sys.stderr)
