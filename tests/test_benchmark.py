@@ -86,3 +86,11 @@ def test_variant_rows_compute_what_the_predictor_computes():
     (plain,) = benchmark.jax_settings("a", bundle, "random", [3], [2])
     (variant,) = benchmark.jax_settings("b", bundle, "random", [3], [2], runtime.JAX_DEFAULT_OPTIONS)
     np.testing.assert_allclose(variant.call(), plain.call(), atol=1e-4)
+
+
+def test_run_with_variants_labels_every_row():
+    net = model.EffGRot(embed_dim=32, depth=1, num_heads=2)
+    rows = benchmark.run("taesd", [2], [1], repeats=20, warmup=1, random_weights=True, net=net, rounds=2,
+                         xla_variants=True, bf16_variants=True)
+    assert [r["implementation"] for r in rows] == ["effgrot-jax"] + [
+        f"effgrot-jax, {label}" for label in [*benchmark.XLA_VARIANTS, *benchmark.BFLOAT16_VARIANTS]]

@@ -218,7 +218,7 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
         settings += jax_settings(f"effgrot-jax, {label}", predictor.Predictor(net, variables, encoder, CROP),
                                  weights_kind, refs, queries, options)
     for label, encoder_too in BFLOAT16_VARIANTS.items() if bf16_variants else ():
-        bf16 = predictor.Predictor(*bfloat16_variant(encoder, net, variables, encoder_too), CROP)
+        bf16 = predictor.Predictor(*bfloat16_variant(net, variables, encoder, encoder_too), CROP)
         settings += jax_settings(f"effgrot-jax, {label}", bf16, weights_kind, refs, queries)
     if shipped:
         settings += shipped_settings(refs, queries)
