@@ -27,19 +27,25 @@ import numpy as np
 from effgrot_jax import benchmark, encoders, runtime
 
 LIBRARIES = {
-    "YNNPACK": {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,"
-                                                        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"},
+    "YNNPACK": {
+        "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,"
+        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+    },
     "Eigen": {"xla_cpu_experimental_ynn_fusion_type": ""},
-    "oneDNN": {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_onednn": True,
-               "xla_cpu_experimental_onednn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"},
+    "oneDNN": {
+        "xla_cpu_experimental_ynn_fusion_type": "",
+        "xla_cpu_use_onednn": True,
+        "xla_cpu_experimental_onednn_fusion_type": "LIBRARY_FUSION_TYPE_DOT",
+    },
     "effgrot_jax.runtime": runtime.CPU_OPTIONS,
 }
 VIT_S_WEIGHT_BYTES = 85_000_000
 
 
 def _conv(x, w):
-    return jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                        preferred_element_type=jnp.float32)
+    return jax.lax.conv_general_dilated(
+        x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"), preferred_element_type=jnp.float32
+    )
 
 
 def _dot(a, b):
@@ -54,9 +60,19 @@ def cases(rng):
         x = jnp.asarray(rng.random((4, 64, 64, 64), np.float32), dtype)
         w = jnp.asarray(rng.standard_normal((3, 3, 64, 64), np.float32) / 24, dtype)
         name = jnp.dtype(dtype).name
-        out.append((f"matmul 2048^3 {name}", _dot, (a, b), 2 * 2048**3 / 1e9, "GFLOP/s", ("YNNPACK", "Eigen", "oneDNN")))
-        out.append((f"conv 3x3 64->64, 4 x 64x64, {name}", _conv, (x, w), 2 * 4 * 64 * 64 * 64 * 64 * 9 / 1e9, "GFLOP/s",
-                    ("YNNPACK", "Eigen")))
+        out.append(
+            (f"matmul 2048^3 {name}", _dot, (a, b), 2 * 2048**3 / 1e9, "GFLOP/s", ("YNNPACK", "Eigen", "oneDNN"))
+        )
+        out.append(
+            (
+                f"conv 3x3 64->64, 4 x 64x64, {name}",
+                _conv,
+                (x, w),
+                2 * 4 * 64 * 64 * 64 * 64 * 9 / 1e9,
+                "GFLOP/s",
+                ("YNNPACK", "Eigen"),
+            )
+        )
     weights = jnp.asarray(rng.random(VIT_S_WEIGHT_BYTES // 4, np.float32))
     out.append(("read 85 MB float32", jnp.sum, (weights,), VIT_S_WEIGHT_BYTES / 1e9, "GB/s", ("effgrot_jax.runtime",)))
     return out
@@ -78,9 +94,18 @@ def run(repeats: int = 12, rounds: int = 3) -> list[dict]:
     load_before = os.getloadavg()[0]
     times = benchmark.interleaved_ms([c[-1] for c in compiled], repeats, warmup=2, rounds=rounds)
     load = [round(load_before, 2), round(os.getloadavg()[0], 2)]
-    return [{"op": name, "library": library, "median_ms": round(float(np.median(t)), 3),
-             "rate": round(work / (float(np.median(t)) / 1e3), 1), "best_rate": round(work / (float(np.min(t)) / 1e3), 1),
-             "unit": unit, "load_avg_1min": load} for (name, library, work, unit, _), t in zip(compiled, times)]
+    return [
+        {
+            "op": name,
+            "library": library,
+            "median_ms": round(float(np.median(t)), 3),
+            "rate": round(work / (float(np.median(t)) / 1e3), 1),
+            "best_rate": round(work / (float(np.min(t)) / 1e3), 1),
+            "unit": unit,
+            "load_avg_1min": load,
+        }
+        for (name, library, work, unit, _), t in zip(compiled, times)
+    ]
 
 
 def main(argv=None) -> None:
@@ -95,10 +120,14 @@ def main(argv=None) -> None:
         return
     print("| op | library | median ms | median rate | best rate |\n| --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['op']} | {r['library']} | {r['median_ms']:.2f} | {r['rate']} {r['unit']} | {r['best_rate']} {r['unit']} |")
+        print(
+            f"| {r['op']} | {r['library']} | {r['median_ms']:.2f} | {r['rate']} {r['unit']} | {r['best_rate']} {r['unit']} |"
+        )
     best_conv = max(r["best_rate"] for r in rows if r["op"].startswith("conv"))
-    print(f"\nTAESD encoder at 64x64: {gflop:.2f} GFLOP per image -> {1e3 * gflop / best_conv:.1f} ms per image at the "
-          f"best convolution rate measured ({best_conv} GFLOP/s). load average before / after: {rows[0]['load_avg_1min']}")
+    print(
+        f"\nTAESD encoder at 64x64: {gflop:.2f} GFLOP per image -> {1e3 * gflop / best_conv:.1f} ms per image at the "
+        f"best convolution rate measured ({best_conv} GFLOP/s). load average before / after: {rows[0]['load_avg_1min']}"
+    )
 
 
 if __name__ == "__main__":

@@ -37,11 +37,20 @@ class PeerEffGRot(nn.Module):
         self.latent_proj = nn.Linear(latent_channels * (CROP // 8) ** 2, embed_dim)
         self.rotation_mlp = nn.Sequential(nn.Linear(6, embed_dim), nn.GELU(), nn.Linear(embed_dim, embed_dim))
         self.mask_token = nn.Parameter(torch.zeros(embed_dim))
-        layer = nn.TransformerEncoderLayer(embed_dim, num_heads, 4 * embed_dim, dropout=0.0, activation="gelu",
-                                           batch_first=True, norm_first=True, layer_norm_eps=1e-6)
+        layer = nn.TransformerEncoderLayer(
+            embed_dim,
+            num_heads,
+            4 * embed_dim,
+            dropout=0.0,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+            layer_norm_eps=1e-6,
+        )
         self.transformer = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
-        self.head = nn.Sequential(nn.LayerNorm(embed_dim, eps=1e-6), nn.Linear(embed_dim, embed_dim), nn.GELU(),
-                                  nn.Linear(embed_dim, 6))
+        self.head = nn.Sequential(
+            nn.LayerNorm(embed_dim, eps=1e-6), nn.Linear(embed_dim, embed_dim), nn.GELU(), nn.Linear(embed_dim, 6)
+        )
         self.register_buffer("ref_tokens", torch.zeros(0, embed_dim), persistent=False)
 
     def tokens(self, images: torch.Tensor) -> torch.Tensor:
@@ -78,10 +87,14 @@ def build(num_refs: int, latent_channels: int = 4, seed: int = 0) -> PeerEffGRot
 
 def _under(dtype: str, fn):
     """``fn`` run in inference mode, under bf16 autocast for ``dtype='bfloat16'``."""
+
     def call():
-        with torch.inference_mode(), (torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bfloat16"
-                                      else contextlib.nullcontext()):
+        with (
+            torch.inference_mode(),
+            torch.autocast("cpu", dtype=torch.bfloat16) if dtype == "bfloat16" else contextlib.nullcontext(),
+        ):
             return fn()
+
     return call
 
 
@@ -94,13 +107,24 @@ def settings(refs, queries, threads: int = THREADS) -> list[tuple[dict, object, 
         for dtype in DTYPES:
             for num_queries in queries:
                 images = torch.rand(num_queries, 3, CROP, CROP) * 2 - 1
-                row = {"implementation": f"PyTorch {torch.__version__.split('+')[0]} "
-                                         f"{'float32' if dtype == 'float32' else 'bf16 autocast'}",
-                       "encoder": "taesd (diffusers)", "weights": "random", "net": "d=384 x 12 blocks",
-                       "attention": "query_isolation (mask, no K/V cache)", "refs": num_refs,
-                       "queries": num_queries, "device": f"cpu, {threads} threads"}
-                out.append((row, _under(dtype, lambda p=peer, x=images: p(x)),
-                            _under(dtype, lambda p=peer, x=images: p.encoder(x))))
+                row = {
+                    "implementation": f"PyTorch {torch.__version__.split('+')[0]} "
+                    f"{'float32' if dtype == 'float32' else 'bf16 autocast'}",
+                    "encoder": "taesd (diffusers)",
+                    "weights": "random",
+                    "net": "d=384 x 12 blocks",
+                    "attention": "query_isolation (mask, no K/V cache)",
+                    "refs": num_refs,
+                    "queries": num_queries,
+                    "device": f"cpu, {threads} threads",
+                }
+                out.append(
+                    (
+                        row,
+                        _under(dtype, lambda p=peer, x=images: p(x)),
+                        _under(dtype, lambda p=peer, x=images: p.encoder(x)),
+                    )
+                )
     return out
 
 

@@ -40,11 +40,23 @@ def test_interleaved_timing_goes_round_robin():
 
 
 def test_table_has_one_line_per_implementation_and_a_column_per_query_count():
-    row = {"implementation": "A", "encoder": "taesd", "weights": "random", "net": "n", "refs": 64,
-           "min_ms_per_query": 1.0, "encode_ms_per_query": 0.5, "peak_mem_mb": 1.0, "repeats": 20, "rounds": 4,
-           "xla_flags": "", "load_avg_1min": [1.0, 1.0]}
+    row = {
+        "implementation": "A",
+        "encoder": "taesd",
+        "weights": "random",
+        "net": "n",
+        "refs": 64,
+        "min_ms_per_query": 1.0,
+        "encode_ms_per_query": 0.5,
+        "peak_mem_mb": 1.0,
+        "repeats": 20,
+        "rounds": 4,
+        "xla_flags": "",
+        "load_avg_1min": [1.0, 1.0],
+    }
     rows = [{**row, "queries": q, "ms_per_query": 10.0 / q} for q in (1, 30)] + [
-        {**row, "implementation": "B", "queries": 30, "ms_per_query": 2.0}]
+        {**row, "implementation": "B", "queries": 30, "ms_per_query": 2.0}
+    ]
     lines = benchmark.format_table(rows).splitlines()
     assert "batch of 30" in lines[0] and lines[2].startswith("| A |") and lines[3].startswith("| B |")
     assert "| 10.00 | 0.33 |" in lines[2] and "|  | 2.00 |" in lines[3]
@@ -90,7 +102,18 @@ def test_variant_rows_compute_what_the_predictor_computes():
 
 def test_run_with_variants_labels_every_row():
     net = model.EffGRot(embed_dim=32, depth=1, num_heads=2)
-    rows = benchmark.run("taesd", [2], [1], repeats=20, warmup=1, random_weights=True, net=net, rounds=2,
-                         xla_variants=True, bf16_variants=True)
+    rows = benchmark.run(
+        "taesd",
+        [2],
+        [1],
+        repeats=20,
+        warmup=1,
+        random_weights=True,
+        net=net,
+        rounds=2,
+        xla_variants=True,
+        bf16_variants=True,
+    )
     assert [r["implementation"] for r in rows] == ["effgrot-jax"] + [
-        f"effgrot-jax, {label}" for label in [*benchmark.XLA_VARIANTS, *benchmark.BFLOAT16_VARIANTS]]
+        f"effgrot-jax, {label}" for label in [*benchmark.XLA_VARIANTS, *benchmark.BFLOAT16_VARIANTS]
+    ]

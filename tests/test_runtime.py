@@ -65,7 +65,9 @@ def _forward(tmp_path, name, **env_changes):
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", runtime.OPT_OUT_VARIABLE)}
     env.update(env_changes)
     out = tmp_path / f"{name}.npz"
-    done = subprocess.run([sys.executable, "-c", FORWARD, str(out)], check=False, env=env, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-c", FORWARD, str(out)], check=False, env=env, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return json.loads(done.stdout.strip().splitlines()[-1]), np.load(out)
 

@@ -102,8 +102,14 @@ def _get_encoder(name: str, random_weights: bool) -> tuple[encoders.Encoder, str
     return encoders.random_encoder(name, 0), "random"
 
 
-def jax_settings(implementation: str, bundle: predictor.Predictor, weights_kind: str, refs: list[int],
-                 queries: list[int], compiler_options: dict | None = None) -> list[Setting]:
+def jax_settings(
+    implementation: str,
+    bundle: predictor.Predictor,
+    weights_kind: str,
+    refs: list[int],
+    queries: list[int],
+    compiler_options: dict | None = None,
+) -> list[Setting]:
     """One setting per (refs, queries) on random images and references: ``bundle.predict`` as a user
     calls it; with ``compiler_options`` (XLA options for these compilations only, overriding the
     process's), one call of the same computation jitted here with those options."""
@@ -125,15 +131,26 @@ def jax_settings(implementation: str, bundle: predictor.Predictor, weights_kind:
             if compiler_options is None:
                 call = functools.partial(bundle.predict, onboarded, images)
             else:
+
                 def call(r=onboarded.references, x=images):
                     return np.asarray(image_to_rotation(encoder.params, variables, r, check_images(x)))
-            settings.append(Setting(
-                {"implementation": implementation, "encoder": encoder.name, "weights": weights_kind,
-                 "net": f"d={net.embed_dim} x {net.depth} blocks", "attention": net.attention,
-                 "refs": num_refs, "queries": num_queries, "device": str(jax.devices()[0].platform)},
-                call,
-                lambda x=device_images: jax.block_until_ready(encode(encoder.params, x)),
-            ))
+
+            settings.append(
+                Setting(
+                    {
+                        "implementation": implementation,
+                        "encoder": encoder.name,
+                        "weights": weights_kind,
+                        "net": f"d={net.embed_dim} x {net.depth} blocks",
+                        "attention": net.attention,
+                        "refs": num_refs,
+                        "queries": num_queries,
+                        "device": str(jax.devices()[0].platform),
+                    },
+                    call,
+                    lambda x=device_images: jax.block_until_ready(encode(encoder.params, x)),
+                )
+            )
     return settings
 
 
@@ -147,8 +164,10 @@ def bfloat16_variant(net: model.EffGRot, variables: dict, encoder: encoders.Enco
 
     if encoder_too:
         apply_f32 = encoder.apply
-        encoder = encoder._replace(params=to_bf16(encoder.params),
-                                   apply=lambda params, images: apply_f32(params, images.astype(jnp.bfloat16)).astype(jnp.float32))
+        encoder = encoder._replace(
+            params=to_bf16(encoder.params),
+            apply=lambda params, images: apply_f32(params, images.astype(jnp.bfloat16)).astype(jnp.float32),
+        )
     return net.clone(dtype="bfloat16"), {**variables, "params": to_bf16(variables["params"])}, encoder
 
 
@@ -173,7 +192,9 @@ def peer_settings(refs: list[int], queries: list[int]) -> list[Setting]:
     try:
         spec.loader.exec_module(torch_peer)
     except ImportError as error:
-        print(f"note: no PyTorch peer ({error}); `pip install -e '.[parity]'` brings torch and diffusers", file=sys.stderr)
+        print(
+            f"note: no PyTorch peer ({error}); `pip install -e '.[parity]'` brings torch and diffusers", file=sys.stderr
+        )
         return []
     return [Setting(row, call, encode) for row, call, encode in torch_peer.settings(refs, queries)]
 
@@ -185,24 +206,41 @@ def measure(settings: list[Setting], repeats: int = 20, warmup: int = 3, rounds:
     load_before = os.getloadavg()[0]
     times = interleaved_ms([s.call for s in settings] + [s.encode for s in settings], repeats, warmup, rounds)
     rows = []
-    for setting, total, encode in zip(settings, times[:len(settings)], times[len(settings):]):
+    for setting, total, encode in zip(settings, times[: len(settings)], times[len(settings) :]):
         q = setting.row["queries"]
-        rows.append({
-            **setting.row,
-            "ms_per_query": round(float(np.median(total)) / q, 3), "ms_per_call": round(float(np.median(total)), 3),
-            "min_ms_per_query": round(float(np.min(total)) / q, 3),
-            "encode_ms_per_query": round(float(np.median(encode)) / q, 3),
-            "peak_mem_mb": round(_peak_rss_mb(), 1), "peak_mem_source": "ru_maxrss (process RSS high-water mark)",
-            "repeats": len(total), "rounds": rounds, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
-        })
+        rows.append(
+            {
+                **setting.row,
+                "ms_per_query": round(float(np.median(total)) / q, 3),
+                "ms_per_call": round(float(np.median(total)), 3),
+                "min_ms_per_query": round(float(np.min(total)) / q, 3),
+                "encode_ms_per_query": round(float(np.median(encode)) / q, 3),
+                "peak_mem_mb": round(_peak_rss_mb(), 1),
+                "peak_mem_source": "ru_maxrss (process RSS high-water mark)",
+                "repeats": len(total),
+                "rounds": rounds,
+                "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                "load_avg_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+            }
+        )
     return rows
 
 
-def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 20, warmup: int = 3,
-        random_weights: bool = False, attention: str = "query_isolation", net: model.EffGRot | None = None,
-        shipped: bool = False, peer: bool = False, rounds: int = 4, xla_variants: bool = False,
-        bf16_variants: bool = False) -> list[dict]:
+def run(
+    encoder_name: str,
+    refs: list[int],
+    queries: list[int],
+    repeats: int = 20,
+    warmup: int = 3,
+    random_weights: bool = False,
+    attention: str = "query_isolation",
+    net: model.EffGRot | None = None,
+    shipped: bool = False,
+    peer: bool = False,
+    rounds: int = 4,
+    xla_variants: bool = False,
+    bf16_variants: bool = False,
+) -> list[dict]:
     """Result rows, ours first (per refs, per queries), then the shipped model's, then the peer's.
     ``net`` defaults to ViT-S (12 blocks, d=384, 6 heads). ``xla_variants``: ours also compiled with
     :data:`XLA_VARIANTS` (before/after rows for effgrot_jax.runtime's options, in the same process). ``bf16_variants``:
@@ -213,10 +251,18 @@ def run(encoder_name: str, refs: list[int], queries: list[int], repeats: int = 2
     net = net or model.EffGRot(attention=attention)
     latent_shape = (CROP // encoders.DOWNSAMPLING, CROP // encoders.DOWNSAMPLING, encoder.latent_channels)
     variables = model.init_variables(net, jax.random.key(0), latent_shape)
-    settings = jax_settings("effgrot-jax", predictor.Predictor(net, variables, encoder, CROP), weights_kind, refs, queries)
+    settings = jax_settings(
+        "effgrot-jax", predictor.Predictor(net, variables, encoder, CROP), weights_kind, refs, queries
+    )
     for label, options in XLA_VARIANTS.items() if xla_variants else ():
-        settings += jax_settings(f"effgrot-jax, {label}", predictor.Predictor(net, variables, encoder, CROP),
-                                 weights_kind, refs, queries, options)
+        settings += jax_settings(
+            f"effgrot-jax, {label}",
+            predictor.Predictor(net, variables, encoder, CROP),
+            weights_kind,
+            refs,
+            queries,
+            options,
+        )
     for label, encoder_too in BFLOAT16_VARIANTS.items() if bf16_variants else ():
         bf16 = predictor.Predictor(*bfloat16_variant(net, variables, encoder, encoder_too), CROP)
         settings += jax_settings(f"effgrot-jax, {label}", bf16, weights_kind, refs, queries)
@@ -241,18 +287,32 @@ def format_table(rows: list[dict]) -> str:
     def batch(q):
         return "1 query" if q == 1 else f"batch of {q}"
 
-    lines = ["| implementation | encoder | net | refs | " + " | ".join(
-        [f"ms per query, {batch(q)}" for q in queries] + [f"min, {batch(q)}" for q in queries]
-        + [f"encoder alone, {batch(q)}" for q in queries]) + " |"]
+    lines = [
+        "| implementation | encoder | net | refs | "
+        + " | ".join(
+            [f"ms per query, {batch(q)}" for q in queries]
+            + [f"min, {batch(q)}" for q in queries]
+            + [f"encoder alone, {batch(q)}" for q in queries]
+        )
+        + " |"
+    ]
     lines.append("|" + " --- |" * (4 + 3 * len(queries)))
     for (implementation, encoder, weights, net, refs), group in groups.items():
-        lines.append(f"| {implementation} | {encoder}, {weights} weights | {net} | {refs} | " + " | ".join(
-            [cell(group, q, "ms_per_query") for q in queries] + [cell(group, q, "min_ms_per_query") for q in queries]
-            + [cell(group, q, "encode_ms_per_query") for q in queries]) + " |")
+        lines.append(
+            f"| {implementation} | {encoder}, {weights} weights | {net} | {refs} | "
+            + " | ".join(
+                [cell(group, q, "ms_per_query") for q in queries]
+                + [cell(group, q, "min_ms_per_query") for q in queries]
+                + [cell(group, q, "encode_ms_per_query") for q in queries]
+            )
+            + " |"
+        )
     last = rows[-1]
-    lines.append(f"\nload average (1 min) before / after: {last['load_avg_1min'][0]} / {last['load_avg_1min'][1]}; "
-                 f"{last['repeats']} calls per setting in {last['rounds']} interleaved rounds; "
-                 f"peak RSS {last['peak_mem_mb']} MB; XLA_FLAGS={last['xla_flags']!r}")
+    lines.append(
+        f"\nload average (1 min) before / after: {last['load_avg_1min'][0]} / {last['load_avg_1min'][1]}; "
+        f"{last['repeats']} calls per setting in {last['rounds']} interleaved rounds; "
+        f"peak RSS {last['peak_mem_mb']} MB; XLA_FLAGS={last['xla_flags']!r}"
+    )
     return "\n".join(lines)
 
 
@@ -268,15 +328,32 @@ def main(argv=None) -> None:
     parser.add_argument("--random-weights", action="store_true", help="skip looking for real weights")
     parser.add_argument("--no-shipped", action="store_true", help="leave out the shipped model's rows")
     parser.add_argument("--no-peer", action="store_true", help="leave out the PyTorch rows")
-    parser.add_argument("--xla-variants", action="store_true",
-                        help="also our rows compiled with jaxlib's default XLA CPU options and with YNNPACK off")
-    parser.add_argument("--bf16-variants", action="store_true",
-                        help="also our rows with the transformer, and with encoder and transformer, in bfloat16")
+    parser.add_argument(
+        "--xla-variants",
+        action="store_true",
+        help="also our rows compiled with jaxlib's default XLA CPU options and with YNNPACK off",
+    )
+    parser.add_argument(
+        "--bf16-variants",
+        action="store_true",
+        help="also our rows with the transformer, and with encoder and transformer, in bfloat16",
+    )
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
-    rows = run(args.encoder, args.refs, args.queries, args.repeats, args.warmup, args.random_weights, args.attention,
-               shipped=not args.no_shipped, peer=not args.no_peer, rounds=args.rounds, xla_variants=args.xla_variants,
-               bf16_variants=args.bf16_variants)
+    rows = run(
+        args.encoder,
+        args.refs,
+        args.queries,
+        args.repeats,
+        args.warmup,
+        args.random_weights,
+        args.attention,
+        shipped=not args.no_shipped,
+        peer=not args.no_peer,
+        rounds=args.rounds,
+        xla_variants=args.xla_variants,
+        bf16_variants=args.bf16_variants,
+    )
     print("\n".join(json.dumps(row) for row in rows) if args.json else format_table(rows), flush=True)
 
 

@@ -22,8 +22,10 @@ OPT_OUT_VARIABLE = "EFFGROT_XLA_DEFAULTS"
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
 # For A/B measurements (as compiler options of one compilation): jaxlib 0.10.2's own choice, and all
 # of YNNPACK off.
-JAX_DEFAULT_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,"
-                                                               "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+JAX_DEFAULT_OPTIONS = {
+    "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,"
+    "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
+}
 YNNPACK_OFF_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
