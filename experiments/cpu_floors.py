@@ -9,7 +9,9 @@ fusion for dots; jaxlib 0.10.2 has no oneDNN path for convolutions):
 - a 2048^3 matmul, float32 and bfloat16 inputs with float32 accumulation (GFLOP/s);
 - the TAESD encoder's main op, a 3x3 convolution 64 -> 64 channels at 64x64, on 4 images (the
   encoder's chunk), float32 and bfloat16 (GFLOP/s);
-- one 384 x 1536 matvec-sized dot per weight matrix of ViT-S is memory-bound: a sum over 85 MB of
+- the ViT-S pass of 1 and of 30 query latents against 64 cached references (queries/s; its
+  dots are YNNPACK's or Eigen's);
+- one query's pass is memory-bound (each weight matrix is used for one token): a sum over 85 MB of
   float32 (the ViT-S weights) gives the read bandwidth (GB/s).
 The encoder's FLOPs (XLA cost analysis) over the best convolution rate is its floor per image.
 """
@@ -17,6 +19,7 @@ The encoder's FLOPs (XLA cost analysis) over the best convolution rate is its fl
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 
@@ -24,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from effgrot_jax import benchmark, encoders, runtime
+from effgrot_jax import benchmark, encoders, model, rotations, runtime
 
 LIBRARIES = {
     "YNNPACK": {
@@ -53,7 +56,7 @@ def _dot(a, b):
 
 
 def cases(rng):
-    """(name, op, args, work, unit) per measured op; work per call in GFLOP or GB."""
+    """(name, op, args, work per call, unit, libraries) per measured op; work in GFLOP, GB or queries."""
     out = []
     for dtype in (jnp.float32, jnp.bfloat16):
         a, b = (jnp.asarray(rng.random((2048, 2048), np.float32), dtype) for _ in range(2))
@@ -71,6 +74,22 @@ def cases(rng):
                 2 * 4 * 64 * 64 * 64 * 64 * 9 / 1e9,
                 "GFLOP/s",
                 ("YNNPACK", "Eigen"),
+            )
+        )
+    net = model.EffGRot()  # ViT-S
+    variables = model.init_variables(net, jax.random.key(0), (8, 8, 4))
+    ref_latents = jnp.asarray(rng.random((64, 8, 8, 4), np.float32))
+    references = model.onboard(net, variables, ref_latents, rotations.random_rotations(jax.random.key(1), (64,)))
+    for num_queries in (1, 30):
+        latents = jnp.asarray(rng.random((num_queries, 8, 8, 4), np.float32))
+        out.append(
+            (
+                f"ViT-S pass of {num_queries} quer{'y' if num_queries == 1 else 'ies'}, 64 cached references",
+                functools.partial(model.predict, net),
+                (variables, references, latents),
+                num_queries,
+                "queries/s",
+                ("YNNPACK", "Eigen", "effgrot_jax.runtime"),
             )
         )
     weights = jnp.asarray(rng.random(VIT_S_WEIGHT_BYTES // 4, np.float32))
