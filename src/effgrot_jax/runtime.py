@@ -2,8 +2,9 @@
 
 jaxlib 0.10.2 sends CPU convolutions and dots to YNNPACK by default
 (``--xla_cpu_experimental_ynn_fusion_type`` = individual convolutions and dots). On this project's
-CPUs its convolutions are slower than XLA's own (Eigen) ones, while its fused dots are faster, so
-:data:`CPU_OPTIONS` keeps YNNPACK for dot fusions only (README, "Latency", has the measurements).
+CPUs, quiet, its convolutions are slower than XLA's own (Eigen) ones, while its fused dots are
+faster for a batch of queries, so :data:`CPU_OPTIONS` keeps YNNPACK for dot fusions only (README,
+"Latency", has the measurements and their limits).
 
 The options are appended to ``$XLA_FLAGS`` when ``effgrot_jax`` is imported, before JAX creates its
 CPU backend (XLA reads the variable then, once per process). An option already named in the
