@@ -5,7 +5,7 @@ shipped model and a plain PyTorch implementation, all timed in one process.
 
 Rows, one per (refs, queries) and implementation:
 - ``effgrot-jax``: the ``--encoder`` and a ViT-S net (12 blocks, d=384, 6 heads; random weights).
-- ``shipped``: the model in ``src/effgrot_jax/pretrained/cpu`` (TAEF2, d=256, 6 blocks), its weights
+- ``shipped``: the default shipped model (``predictor.DEFAULT_MODEL``, TAEF2, d=256, 6 blocks), its weights
   (``--no-shipped`` leaves it out).
 - ``PyTorch float32`` / ``PyTorch bf16 autocast``: ``experiments/torch_peer.py`` (diffusers
   AutoencoderTiny + ``nn.TransformerEncoder`` of ViT-S size, 2 threads); only with torch and
@@ -51,7 +51,7 @@ from effgrot_jax.validation import check_images
 CROP = 64
 XLA_VARIANTS = {"XLA: jaxlib defaults": runtime.JAX_DEFAULT_OPTIONS, "XLA: YNNPACK off": runtime.YNNPACK_OFF_OPTIONS}
 BFLOAT16_VARIANTS = {"bf16 transformer": False, "bf16 encoder + transformer": True}  # label: encoder in bf16 too
-SHIPPED = Path(__file__).resolve().parent / "pretrained" / "cpu"
+SHIPPED = predictor.DEFAULT_MODEL
 PEER = Path(__file__).resolve().parents[2] / "experiments" / "torch_peer.py"
 
 
