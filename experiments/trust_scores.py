@@ -1,16 +1,20 @@
 """Know when not to trust a prediction: which score flags errors above 30 degrees, without
 ground truth? Candidates (``effgrot_jax.confidence``): the angle from the prediction to the
-nearest reference (raw, and in units of the references' spacing), attention entropy, and the
-disagreement between the predictions of in-plane-rotated copies of the query.
+nearest reference (raw, and in units of the references' spacing), attention entropy, and (with
+``--inplane``, five predictions a query) the disagreement between the predictions of
+in-plane-rotated copies of the query.
 
     python experiments/trust_scores.py --checkpoint src/effgrot_jax/pretrained/cpu \
-        --data ~/.cache/effgrot_jax/data/procedural_test --max-objects 20 [--calibration-objects 10]
+        --data ~/.cache/effgrot_jax/data/procedural_test --max-objects 20 [--inplane] [--cache DIR]
 
-Per object and K (FPS references, every other view a query) each query gets every score. The
-threshold of each score is chosen on the first ``--calibration-objects`` objects (pooled over K:
-the one maximising caught share minus wrongly-flagged share) and reported on the others: the
-share of queries with error > 30 degrees that it flags (caught) and the share of the others
-(error <= 30) that it flags too (wrongly flagged), with the threshold-free AUROC beside.
+Conditions per object: ``fpsK``, K FPS references over all views, every other view a query (the
+evaluation protocol), for each K in ``--refs``; ``holeK`` (``--hole K``, 0 to skip): K FPS
+references among the views seen from outside an azimuth wedge of ``HOLE_DEG`` degrees, so the
+wedge's queries lie outside the references' coverage (the paper's Figure 4 D failure). The
+threshold of each score is chosen on the first ``--calibration-objects`` objects, pooled over
+the conditions (the one maximising caught share minus wrongly-flagged share), and reported on the
+others: the share of queries with error > 30 degrees it flags (caught) and the share of the others
+it flags too (good flagged), with the threshold-free AUROC beside.
 """
 
 from __future__ import annotations
@@ -22,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 import common
-from effgrot_jax import confidence, evaluate
+from effgrot_jax import confidence, evaluate, rotations, viz
 
 NAME = "trust_scores"
 BAD_DEG = 30.0
+HOLE_DEG = 90.0
 ROLL_ANGLES_DEG = (-20.0, -10.0, 10.0, 20.0)
 SCORES = {
     "reference_gap": "angle to the nearest reference / reference spacing",
@@ -35,41 +40,62 @@ SCORES = {
 }
 
 
-def object_scores(trained, encoder, obj, refs: list[int]) -> dict:
-    """{K: {"error": (Q,), score name: (Q,)}} for one ObjectViews."""
+def hole_split(view_rotations: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """References by FPS among the views seen from outside the azimuth wedge [0, HOLE_DEG) about
+    z; every other view is a query."""
+    azimuth, _ = viz.azimuth_elevation(viz.viewpoints(view_rotations))
+    outside = np.flatnonzero(azimuth % 360.0 >= HOLE_DEG)
+    ref_idx = outside[rotations.farthest_point_sampling(view_rotations[outside], k)]
+    return ref_idx, np.setdiff1d(np.arange(len(view_rotations)), ref_idx)
+
+
+def conditions(view_rotations: np.ndarray, refs: list[int], hole: int) -> dict:
+    """{label: (reference indices, query indices)}."""
+    out = {f"fps{k}": evaluate.split_references(view_rotations, k) for k in refs}
+    if hole:
+        out[f"hole{hole}"] = hole_split(view_rotations, hole)
+    return out
+
+
+def object_scores(trained, encoder, obj, refs: list[int], hole: int, inplane: bool) -> dict:
+    """{condition: {"error": (Q,), score name: (Q,)}} for one ObjectViews."""
     latents = common.encode(trained, encoder, obj.images)
     rolled = [common.encode(trained, encoder, evaluate.rotate_inplane(obj.images, obj.rotations, a)[0])
-              for a in ROLL_ANGLES_DEG]
+              for a in ROLL_ANGLES_DEG] if inplane else []
     out = {}
-    for k in refs:
-        ref_idx, query_idx = evaluate.split_references(obj.rotations, k)
+    for label, (ref_idx, query_idx) in conditions(obj.rotations, refs, hole).items():
         ref_rotations = obj.rotations[ref_idx]
         args = (trained, latents[ref_idx], ref_rotations)
         predicted, attention = common.predict_latents(*args, latents[query_idx])
-        rolled_predictions = np.stack([common.predict_latents(*args, r[query_idx])[0] for r in rolled])
-        out[k] = {
+        out[label] = {
             "error": common.angle_deg(predicted, obj.rotations[query_idx]),
             "reference_gap": confidence.reference_gap(predicted, ref_rotations),
             "nearest_ref_deg": confidence.nearest_reference_angle_deg(predicted, ref_rotations),
             "attention_entropy": confidence.attention_entropy(attention),
-            "inplane_disagreement_deg": confidence.inplane_disagreement_deg(predicted, rolled_predictions,
-                                                                            ROLL_ANGLES_DEG),
         }
+        if inplane:
+            rolled_predictions = np.stack([common.predict_latents(*args, r[query_idx])[0] for r in rolled])
+            out[label]["inplane_disagreement_deg"] = confidence.inplane_disagreement_deg(
+                predicted, rolled_predictions, ROLL_ANGLES_DEG)
     return out
 
 
-def cached_object_scores(cache, trained, encoder, obj, refs: list[int]) -> dict:
-    """:func:`object_scores`, kept in ``cache/<object>_K<refs>.npz`` when ``cache`` is given."""
-    path = None if cache is None else Path(cache) / f"{obj.name}_K{'-'.join(map(str, refs))}.npz"
+def cached_object_scores(cache, trained, encoder, obj, refs: list[int], hole: int, inplane: bool) -> dict:
+    """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` is given."""
+    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if inplane else "")
+    path = None if cache is None else Path(cache) / f"{obj.name}_{settings}.npz"
     if path is not None and path.is_file():
         with np.load(path) as stored:
-            return {k: {key.split("/", 1)[1]: stored[key] for key in stored.files if key.startswith(f"{k}/")}
-                    for k in refs}
-    scores = object_scores(trained, encoder, obj, refs)
+            scores = {}
+            for key in stored.files:
+                label, name = key.split("/", 1)
+                scores.setdefault(label, {})[name] = stored[key]
+            return scores
+    scores = object_scores(trained, encoder, obj, refs, hole, inplane)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp.npz")
-        np.savez(tmp, **{f"{k}/{key}": v for k, entry in scores.items() for key, v in entry.items()})
+        np.savez(tmp, **{f"{label}/{name}": v for label, entry in scores.items() for name, v in entry.items()})
         tmp.replace(path)
     return scores
 
@@ -101,26 +127,29 @@ def choose_threshold(scores: np.ndarray, bad: np.ndarray) -> float:
     return float(candidates[int(np.argmax(gains))])
 
 
-def pooled(per_object: dict, names, k=None) -> dict:
-    """Concatenated arrays over ``names`` objects (and all K, or one)."""
-    entries = [per_object[name][kk] for name in names for kk in per_object[name] if k is None or kk == k]
+def pooled(per_object: dict, names, label=None) -> dict:
+    """Arrays concatenated over the ``names`` objects and every condition (or only ``label``)."""
+    entries = [per_object[name][c] for name in names for c in per_object[name] if label is None or c == label]
     return {key: np.concatenate([e[key] for e in entries]) for key in entries[0]}
 
 
-def report(per_object: dict, calibration: list[str], held_out: list[str], refs: list[int]) -> tuple[str, dict]:
+def report(per_object: dict, calibration: list[str], held_out: list[str]) -> tuple[str, dict]:
     calib = pooled(per_object, calibration)
     if not (calib["error"] > BAD_DEG).any():
         raise ValueError(f"the calibration objects have no query with error > {BAD_DEG:g} deg: use more objects")
-    thresholds = {s: choose_threshold(calib[s], calib["error"] > BAD_DEG) for s in SCORES}
+    names = [s for s in SCORES if s in calib]
+    thresholds = {s: choose_threshold(calib[s], calib["error"] > BAD_DEG) for s in names}
+    labels = list(per_object[held_out[0]])
     rows = []
-    for s, label in SCORES.items():
-        for k in [None, *refs]:
-            data = pooled(per_object, held_out, k)
+    for s in names:
+        for label in [None, *labels]:
+            data = pooled(per_object, held_out, label)
             bad = data["error"] > BAD_DEG
             caught, wrong = flag_rates(data[s], bad, thresholds[s])
-            rows.append([label, "all" if k is None else k, f"{thresholds[s]:.3g}", int(bad.sum()), len(bad),
+            rows.append([SCORES[s], label or "all", f"{thresholds[s]:.3g}", int(bad.sum()), len(bad),
                          caught, wrong, f"{auroc(data[s], bad):.3f}"])
-    header = ["score", "K", "threshold", "queries > 30 deg", "queries", "caught (%)", "good flagged (%)", "AUROC"]
+    header = ["score", "condition", "threshold", "queries > 30 deg", "queries", "caught (%)", "good flagged (%)",
+              "AUROC"]
     return common.markdown_table(header, rows), thresholds
 
 
@@ -128,10 +157,11 @@ def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     common.add_checkpoint_args(parser)
     common.add_output_args(parser)
+    parser.add_argument("--hole", type=int, default=32, help="references of the coverage-hole condition (0: none)")
+    parser.add_argument("--inplane", action="store_true", help="also the in-plane disagreement (5x the predictions)")
     parser.add_argument("--calibration-objects", type=int, default=None,
                         help="objects the thresholds are chosen on (default: the first half)")
-    parser.add_argument("--cache", default=None,
-                        help="folder keeping each object's scores (reused by a rerun with the same --refs)")
+    parser.add_argument("--cache", default=None, help="folder keeping each object's scores, reused by a rerun")
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     trained, encoder = common.load_checkpoint(args.checkpoint)
@@ -141,17 +171,18 @@ def main(argv: list[str]) -> dict:
         raise ValueError(f"`--calibration-objects` must be between 1 and {len(objects) - 1}, got {n_calib}")
     per_object = {}
     for number, obj in enumerate(objects):
-        per_object[obj.name] = cached_object_scores(args.cache, trained, encoder, obj, refs)
+        per_object[obj.name] = cached_object_scores(args.cache, trained, encoder, obj, refs, args.hole, args.inplane)
         print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
     names = [obj.name for obj in objects]
-    table, thresholds = report(per_object, names[:n_calib], names[n_calib:], refs)
+    table, thresholds = report(per_object, names[:n_calib], names[n_calib:])
     body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}); `{args.data}` split `{args.split}`: thresholds chosen "
-            f"on the first {n_calib} objects (pooled over K), reported on the other {len(names) - n_calib}. A query is "
-            f"bad when its error exceeds {BAD_DEG:g} degrees; it is flagged when its score exceeds the threshold.\n\n"
-            f"{table}")
-    common.write_section(args.results, f"{NAME}_{Path(args.data).name}",
-                         f"Which score flags errors above 30 degrees ({Path(args.data).name})", body,
-                         common.command_line(NAME, argv))
+            f"on the first {n_calib} objects (pooled over the conditions), reported on the other {len(names) - n_calib}. "
+            f"A query is bad when its error exceeds {BAD_DEG:g} degrees and flagged when its score exceeds the "
+            f"threshold. Conditions: `fpsK` K FPS references over all views; `holeK` K FPS references from outside a "
+            f"{HOLE_DEG:g}-degree azimuth wedge (queries everywhere).\n\n{table}")
+    section = f"{NAME}_{Path(args.data).name}" + ("_inplane" if args.inplane else "")
+    common.write_section(args.results, section, f"Which score flags errors above 30 degrees ({Path(args.data).name})",
+                         body, common.command_line(NAME, argv))
     print(table)
     return {"thresholds": thresholds, "per_object": per_object}
 

@@ -85,7 +85,7 @@ def read_posed_photos(path, format: str | None = None, *, obj_id: int | None = N
     else:
         raise ValueError(f"`format` must be one of {FORMATS}, got {format!r}")
     if masks is not None:
-        photos = [p if p.mask is not None else p._replace(mask=_mask_for(p, Path(masks))) for p in photos]
+        photos = [p if p.mask is not None else p._replace(mask=mask_for(p, Path(masks))) for p in photos]
     if not photos:
         raise ValueError(f"posed photos {path}: no photos found")
     for photo in photos:
@@ -167,7 +167,7 @@ def box_from_xywh(values, source: str) -> tuple[float, float, float, float]:
     return (x, y, x + w, y + h)
 
 
-def _mask_for(photo: PosedPhoto, folder: Path) -> Path:
+def mask_for(photo: PosedPhoto, folder: Path) -> Path:
     path = folder / f"{photo.image.stem}.png"
     if not path.is_file():
         raise ValueError(f"{photo.source}: no mask {path} for image {photo.image.name} in `masks` {folder}")
