@@ -31,11 +31,13 @@ from effgrot_jax import confidence, evaluate, rotations, viz
 NAME = "trust_scores"
 BAD_DEG = 30.0
 HOLE_DEG = 90.0
+CACHE_VERSION = 2  # bump when the scores computed per object change
 ROLL_ANGLES_DEG = (-20.0, -10.0, 10.0, 20.0)
 SCORES = {
     "reference_gap": "angle to the nearest reference / reference spacing",
     "nearest_ref_deg": "angle to the nearest reference (deg)",
     "attention_entropy": "attention entropy / log K",
+    "attention_spread_deg": "attention-weighted angle to the references (deg)",
     "inplane_disagreement_deg": f"in-plane disagreement (deg, rolls {', '.join(f'{a:g}' for a in ROLL_ANGLES_DEG)})",
 }
 
@@ -72,6 +74,7 @@ def object_scores(trained, encoder, obj, refs: list[int], hole: int, inplane: bo
             "reference_gap": confidence.reference_gap(predicted, ref_rotations),
             "nearest_ref_deg": confidence.nearest_reference_angle_deg(predicted, ref_rotations),
             "attention_entropy": confidence.attention_entropy(attention),
+            "attention_spread_deg": confidence.attention_spread_deg(predicted, attention, ref_rotations),
         }
         if inplane:
             rolled_predictions = np.stack([common.predict_latents(*args, r[query_idx])[0] for r in rolled])
@@ -82,7 +85,7 @@ def object_scores(trained, encoder, obj, refs: list[int], hole: int, inplane: bo
 
 def cached_object_scores(cache, trained, encoder, obj, refs: list[int], hole: int, inplane: bool) -> dict:
     """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` is given."""
-    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if inplane else "")
+    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if inplane else "") + f"_v{CACHE_VERSION}"
     path = None if cache is None else Path(cache) / f"{obj.name}_{settings}.npz"
     if path is not None and path.is_file():
         with np.load(path) as stored:

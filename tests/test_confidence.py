@@ -28,6 +28,13 @@ def test_attention_entropy_is_zero_for_one_reference_and_one_for_uniform():
         confidence.attention_entropy(np.ones((3, 1)))
 
 
+def test_attention_spread_weighs_the_angles_to_the_references():
+    refs = _about_z([0.0, 40.0, 80.0])
+    attention = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.0]])
+    spread = confidence.attention_spread_deg(_about_z([0.0, 20.0]), attention, refs)
+    np.testing.assert_allclose(spread, [0.0, 20.0], atol=0.05)
+
+
 def test_inplane_disagreement_undoes_the_roll_of_rotate_inplane():
     R = np.asarray(rotations.random_rotations(jax.random.key(0), (6,)), np.float32)
     angles = (-20.0, 15.0)

@@ -5,6 +5,8 @@
   a prediction far from every reference is outside their coverage (the paper's Figure 4 D).
 - :func:`attention_entropy`: entropy of the last layer's attention over the references,
   divided by ``log K`` (0: one reference, 1: uniform).
+- :func:`attention_spread_deg`: the attention-weighted mean angle from the prediction to the
+  references: small when the references the query attends to agree with its answer.
 - :func:`inplane_disagreement_deg`: how far the predictions for in-plane-rotated copies of the
   query, rolled back, lie from the prediction for the query itself.
 
@@ -45,6 +47,13 @@ def attention_entropy(attention) -> np.ndarray:
     if p.ndim != 2 or p.shape[1] < 2:
         raise ValueError(f"`attention` must be (Q, K) with K >= 2, got shape {p.shape}")
     return -np.sum(p * np.log(np.clip(p, 1e-12, None)), axis=1) / np.log(p.shape[1])
+
+
+def attention_spread_deg(predicted, attention, ref_rotations) -> np.ndarray:
+    """Sum over references of attention (Q, K) times the angle (degrees) from each prediction
+    (Q, 3, 3) to that reference (K, 3, 3): (Q,)."""
+    angles = np.rad2deg(rotations.pairwise_angles_np(predicted, ref_rotations))
+    return np.sum(np.asarray(attention, np.float64) * angles, axis=1)
 
 
 def unroll(rolled_predictions, angles_deg) -> np.ndarray:
