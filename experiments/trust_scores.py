@@ -23,10 +23,10 @@ import argparse
 import sys
 from pathlib import Path
 
+import common
 import numpy as np
 
-import common
-from effgrot_jax import confidence, evaluate, rotations, viz
+from effgrot_jax import confidence, inplane, protocol, rotations, viz
 
 NAME = "trust_scores"
 BAD_DEG = 30.0
@@ -53,17 +53,20 @@ def hole_split(view_rotations: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarr
 
 def conditions(view_rotations: np.ndarray, refs: list[int], hole: int) -> dict:
     """{label: (reference indices, query indices)}."""
-    out = {f"fps{k}": evaluate.split_references(view_rotations, k) for k in refs}
+    out = {f"fps{k}": protocol.split_references(view_rotations, k) for k in refs}
     if hole:
         out[f"hole{hole}"] = hole_split(view_rotations, hole)
     return out
 
 
-def object_scores(trained, encoder, obj, refs: list[int], hole: int, inplane: bool) -> dict:
+def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool) -> dict:
     """{condition: {"error": (Q,), score name: (Q,)}} for one ObjectViews."""
-    latents = common.encode(trained, encoder, obj.images)
-    rolled = [common.encode(trained, encoder, evaluate.rotate_inplane(obj.images, obj.rotations, a)[0])
-              for a in ROLL_ANGLES_DEG] if inplane else []
+    latents = trained.encode(obj.images)
+    rolled = (
+        [trained.encode(inplane.rotate_inplane(obj.images, obj.rotations, a)[0]) for a in ROLL_ANGLES_DEG]
+        if with_inplane
+        else []
+    )
     out = {}
     for label, (ref_idx, query_idx) in conditions(obj.rotations, refs, hole).items():
         ref_rotations = obj.rotations[ref_idx]
@@ -71,21 +74,19 @@ def object_scores(trained, encoder, obj, refs: list[int], hole: int, inplane: bo
         predicted, attention = common.predict_latents(*args, latents[query_idx])
         out[label] = {
             "error": common.angle_deg(predicted, obj.rotations[query_idx]),
-            "reference_gap": confidence.reference_gap(predicted, ref_rotations),
-            "nearest_ref_deg": confidence.nearest_reference_angle_deg(predicted, ref_rotations),
-            "attention_entropy": confidence.attention_entropy(attention),
-            "attention_spread_deg": confidence.attention_spread_deg(predicted, attention, ref_rotations),
+            **confidence.scores(predicted, attention, ref_rotations),
         }
-        if inplane:
+        if with_inplane:
             rolled_predictions = np.stack([common.predict_latents(*args, r[query_idx])[0] for r in rolled])
             out[label]["inplane_disagreement_deg"] = confidence.inplane_disagreement_deg(
-                predicted, rolled_predictions, ROLL_ANGLES_DEG)
+                predicted, rolled_predictions, ROLL_ANGLES_DEG
+            )
     return out
 
 
-def cached_object_scores(cache, trained, encoder, obj, refs: list[int], hole: int, inplane: bool) -> dict:
+def cached_object_scores(cache, trained, obj, refs: list[int], hole: int, with_inplane: bool) -> dict:
     """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` is given."""
-    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if inplane else "") + f"_v{CACHE_VERSION}"
+    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if with_inplane else "") + f"_v{CACHE_VERSION}"
     path = None if cache is None else Path(cache) / f"{obj.name}_{settings}.npz"
     if path is not None and path.is_file():
         with np.load(path) as stored:
@@ -94,7 +95,7 @@ def cached_object_scores(cache, trained, encoder, obj, refs: list[int], hole: in
                 label, name = key.split("/", 1)
                 scores.setdefault(label, {})[name] = stored[key]
             return scores
-    scores = object_scores(trained, encoder, obj, refs, hole, inplane)
+    scores = object_scores(trained, obj, refs, hole, with_inplane)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp.npz")
@@ -149,10 +150,28 @@ def report(per_object: dict, calibration: list[str], held_out: list[str]) -> tup
             data = pooled(per_object, held_out, label)
             bad = data["error"] > BAD_DEG
             caught, wrong = flag_rates(data[s], bad, thresholds[s])
-            rows.append([SCORES[s], label or "all", f"{thresholds[s]:.3g}", int(bad.sum()), len(bad),
-                         caught, wrong, f"{auroc(data[s], bad):.3f}"])
-    header = ["score", "condition", "threshold", "queries > 30 deg", "queries", "caught (%)", "good flagged (%)",
-              "AUROC"]
+            rows.append(
+                [
+                    SCORES[s],
+                    label or "all",
+                    f"{thresholds[s]:.3g}",
+                    int(bad.sum()),
+                    len(bad),
+                    caught,
+                    wrong,
+                    f"{auroc(data[s], bad):.3f}",
+                ]
+            )
+    header = [
+        "score",
+        "condition",
+        "threshold",
+        "queries > 30 deg",
+        "queries",
+        "caught (%)",
+        "good flagged (%)",
+        "AUROC",
+    ]
     return common.markdown_table(header, rows), thresholds
 
 
@@ -162,30 +181,41 @@ def main(argv: list[str]) -> dict:
     common.add_output_args(parser)
     parser.add_argument("--hole", type=int, default=32, help="references of the coverage-hole condition (0: none)")
     parser.add_argument("--inplane", action="store_true", help="also the in-plane disagreement (5x the predictions)")
-    parser.add_argument("--calibration-objects", type=int, default=None,
-                        help="objects the thresholds are chosen on (default: the first half)")
+    parser.add_argument(
+        "--calibration-objects",
+        type=int,
+        default=None,
+        help="objects the thresholds are chosen on (default: the first half)",
+    )
     parser.add_argument("--cache", default=None, help="folder keeping each object's scores, reused by a rerun")
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
-    trained, encoder = common.load_checkpoint(args.checkpoint)
-    objects = common.load_test_objects(args.data, args.split, evaluate.crop_size_of(trained), args.max_objects)
+    trained = common.load_checkpoint(args.checkpoint)
+    objects = common.load_test_objects(args.data, args.split, trained.crop_size, args.max_objects)
     n_calib = len(objects) // 2 if args.calibration_objects is None else args.calibration_objects
     if not 1 <= n_calib < len(objects):
         raise ValueError(f"`--calibration-objects` must be between 1 and {len(objects) - 1}, got {n_calib}")
     per_object = {}
     for number, obj in enumerate(objects):
-        per_object[obj.name] = cached_object_scores(args.cache, trained, encoder, obj, refs, args.hole, args.inplane)
+        per_object[obj.name] = cached_object_scores(args.cache, trained, obj, refs, args.hole, args.inplane)
         print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
     names = [obj.name for obj in objects]
     table, thresholds = report(per_object, names[:n_calib], names[n_calib:])
-    body = (f"Checkpoint `{args.checkpoint}` (step {trained.step}); `{args.data}` split `{args.split}`: thresholds chosen "
-            f"on the first {n_calib} objects (pooled over the conditions), reported on the other {len(names) - n_calib}. "
-            f"A query is bad when its error exceeds {BAD_DEG:g} degrees and flagged when its score exceeds the "
-            f"threshold. Conditions: `fpsK` K FPS references over all views; `holeK` K FPS references from outside a "
-            f"{HOLE_DEG:g}-degree azimuth wedge (queries everywhere).\n\n{table}")
+    body = (
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}); `{args.data}` split `{args.split}`: thresholds chosen "
+        f"on the first {n_calib} objects (pooled over the conditions), reported on the other {len(names) - n_calib}. "
+        f"A query is bad when its error exceeds {BAD_DEG:g} degrees and flagged when its score exceeds the "
+        f"threshold. Conditions: `fpsK` K FPS references over all views; `holeK` K FPS references from outside a "
+        f"{HOLE_DEG:g}-degree azimuth wedge (queries everywhere).\n\n{table}"
+    )
     section = f"{NAME}_{Path(args.data).name}" + ("_inplane" if args.inplane else "")
-    common.write_section(args.results, section, f"Which score flags errors above 30 degrees ({Path(args.data).name})",
-                         body, common.command_line(NAME, argv))
+    common.write_section(
+        args.results,
+        section,
+        f"Which score flags errors above 30 degrees ({Path(args.data).name})",
+        body,
+        common.command_line(NAME, argv),
+    )
     print(table)
     return {"thresholds": thresholds, "per_object": per_object}
 

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from effgrot_jax import confidence, evaluate, rotations
+from effgrot_jax import confidence, inplane, rotations
 
 
 def _about_z(deg):
@@ -14,7 +14,9 @@ def _about_z(deg):
 def test_nearest_reference_angle_and_gap():
     refs = _about_z([0.0, 40.0, 80.0, 120.0])  # spacing 40 degrees
     predicted = _about_z([10.0, 40.0, 200.0])
-    np.testing.assert_allclose(confidence.nearest_reference_angle_deg(predicted, refs), [10, 0, 80], atol=0.05)  # arccos near 0
+    np.testing.assert_allclose(
+        confidence.nearest_reference_angle_deg(predicted, refs), [10, 0, 80], atol=0.05
+    )  # arccos near 0
     assert confidence.reference_spacing_deg(refs) == pytest.approx(40.0, abs=1e-3)
     np.testing.assert_allclose(confidence.reference_gap(predicted, refs), [0.25, 0.0, 2.0], atol=2e-3)
     with pytest.raises(ValueError, match="at least 2"):
@@ -39,7 +41,7 @@ def test_inplane_disagreement_undoes_the_roll_of_rotate_inplane():
     R = np.asarray(rotations.random_rotations(jax.random.key(0), (6,)), np.float32)
     angles = (-20.0, 15.0)
     # What a perfect model predicts for the rotated copies: the rolled ground truth.
-    rolled = np.stack([evaluate.rotate_inplane(np.zeros((6, 8, 8, 3), np.uint8), R, a)[1] for a in angles])
+    rolled = np.stack([inplane.rotate_inplane(np.zeros((6, 8, 8, 3), np.uint8), R, a)[1] for a in angles])
     np.testing.assert_allclose(confidence.inplane_disagreement_deg(R, rolled, angles), 0.0, atol=0.05)
     # Predictions that ignore the roll disagree by the mean roll angle.
     ignoring = np.stack([R, R])

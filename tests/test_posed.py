@@ -38,8 +38,14 @@ def _row(i, **extra):
 
 def test_json_table_reads_rotations_boxes_intrinsics(tmp_path):
     q = conventions.matrix_to_quaternion(ROTATIONS[2])
-    path = _table(tmp_path, [_row(0, box=[10, 5, 70, 55]), _row(1, K=[100, 100, 39.5, 29.5]),
-                             {"image": "photos/2.png", "quaternion": q.tolist()}])
+    path = _table(
+        tmp_path,
+        [
+            _row(0, box=[10, 5, 70, 55]),
+            _row(1, K=[100, 100, 39.5, 29.5]),
+            {"image": "photos/2.png", "quaternion": q.tolist()},
+        ],
+    )
     photos = posed.read_posed_photos(path)
     assert [p.image.name for p in photos] == ["0.png", "1.png", "2.png"]
     np.testing.assert_allclose(np.stack([p.rotation for p in photos]), ROTATIONS, atol=1e-9)
@@ -54,16 +60,19 @@ def test_table_in_another_convention_is_converted(tmp_path):
     np.testing.assert_allclose(photo.rotation, ROTATIONS[0], atol=1e-9)
 
 
-@pytest.mark.parametrize("bad, message", [
-    ({"R": (np.eye(3) * 2).tolist()}, "not a rotation"),
-    ({"R": np.diag([1.0, 1, -1]).tolist()}, "reflection"),
-    ({"R": [1, 0, 0]}, "9 finite numbers"),
-    ({"quaternion": [0.5, 0, 0, 0]}, "not a unit quaternion"),
-    ({"box": [10, 5, 90, 55]}, "not inside the 80x60 image"),
-    ({"image": "photos/missing.png"}, "does not exist"),
-    ({"K": [0, 100, 40, 30]}, "positive focal"),
-    ({"colour": "red"}, "unknown columns"),
-])
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        ({"R": (np.eye(3) * 2).tolist()}, "not a rotation"),
+        ({"R": np.diag([1.0, 1, -1]).tolist()}, "reflection"),
+        ({"R": [1, 0, 0]}, "9 finite numbers"),
+        ({"quaternion": [0.5, 0, 0, 0]}, "not a unit quaternion"),
+        ({"box": [10, 5, 90, 55]}, "not inside the 80x60 image"),
+        ({"image": "photos/missing.png"}, "does not exist"),
+        ({"K": [0, 100, 40, 30]}, "positive focal"),
+        ({"colour": "red"}, "unknown columns"),
+    ],
+)
 def test_bad_table_rows_name_the_file_and_line(tmp_path, bad, message):
     row = {**_row(1), **bad}
     if "quaternion" in bad:
@@ -89,7 +98,9 @@ def _colmap(tmp_path, image_lines, camera_line="1 PINHOLE 80 60 100 110 40 30"):
     model = tmp_path / "sparse" / "0"
     model.mkdir(parents=True)
     (model / "cameras.txt").write_text(f"# Camera list\n{camera_line}\n")
-    (model / "images.txt").write_text("# Image list with two lines of data per image:\n" + "\n".join(image_lines) + "\n")
+    (model / "images.txt").write_text(
+        "# Image list with two lines of data per image:\n" + "\n".join(image_lines) + "\n"
+    )
     for i in range(3):
         _write_image(tmp_path / "images" / f"im{i}.png")
     return model
@@ -148,7 +159,7 @@ def test_json_entries_give_the_line_of_each_entry(tmp_path):
     path = tmp_path / "a.json"
     path.write_text('{\n  "3": [1,\n 2],\n\n  "10": {"x": "}"}\n}')
     assert posed.json_entries(path) == [("3", [1, 2], 2), ("10", {"x": "}"}, 5)]
-    path.write_text('[1,\n 2,\n')
+    path.write_text("[1,\n 2,\n")
     with pytest.raises(ValueError, match=r"a.json:3: not valid JSON"):
         posed.json_entries(path)
 
@@ -158,8 +169,14 @@ def test_crops_centred_masked_and_off_centre_refused(tmp_path):
     mask[20:41, 30:51] = 255
     _write_image(tmp_path / "photos" / "0.png")
     cv2.imwrite(str(tmp_path / "m.png"), mask)
-    photo = posed.PosedPhoto(tmp_path / "photos" / "0.png", np.eye(3), None, np.array(
-        [[100.0, 0, 40], [0, 100, 30], [0, 0, 1]]), tmp_path / "m.png", "test:1")
+    photo = posed.PosedPhoto(
+        tmp_path / "photos" / "0.png",
+        np.eye(3),
+        None,
+        np.array([[100.0, 0, 40], [0, 100, 30], [0, 0, 1]]),
+        tmp_path / "m.png",
+        "test:1",
+    )
     crop = posed.cut_crop(photo, 32, margin=0.25)
     assert crop.shape == (32, 32, 3)
     assert crop[16, 16, 2] == 255 and crop[1, 1].max() == 0  # the object, on black

@@ -21,6 +21,10 @@ import numpy as np
 
 from effgrot_jax import rotations
 
+# The flag of ``python -m effgrot_jax.predict``: "not trusted" when this score exceeds the threshold,
+# chosen on 10 procedural test objects by experiments/trust_scores.py (see experiments/RESULTS.md).
+FLAG_SCORE, FLAG_THRESHOLD = "nearest_ref_deg", 18.4
+
 
 def nearest_reference_angle_deg(predicted, ref_rotations) -> np.ndarray:
     """Angle (degrees) from each prediction (Q, 3, 3) to its nearest reference (K, 3, 3): (Q,)."""
@@ -56,9 +60,19 @@ def attention_spread_deg(predicted, attention, ref_rotations) -> np.ndarray:
     return np.sum(np.asarray(attention, np.float64) * angles, axis=1)
 
 
+def scores(predicted, attention, ref_rotations) -> dict[str, np.ndarray]:
+    """Every score that needs no extra prediction, by name: (Q,) each."""
+    return {
+        "reference_gap": reference_gap(predicted, ref_rotations),
+        "nearest_ref_deg": nearest_reference_angle_deg(predicted, ref_rotations),
+        "attention_entropy": attention_entropy(attention),
+        "attention_spread_deg": attention_spread_deg(predicted, attention, ref_rotations),
+    }
+
+
 def unroll(rolled_predictions, angles_deg) -> np.ndarray:
     """Predictions for copies of the queries rotated in-plane by ``angles_deg`` (A,) (OpenCV's sense,
-    as ``evaluate.rotate_inplane``), (A, Q, 3, 3), carried back to the unrotated queries."""
+    as ``inplane.rotate_inplane``), (A, Q, 3, 3), carried back to the unrotated queries."""
     roll_back = np.asarray(rotations.inplane_rotation(np.deg2rad(np.asarray(angles_deg, np.float32))))
     return np.einsum("aij,aqjk->aqik", roll_back, np.asarray(rolled_predictions, np.float32))
 

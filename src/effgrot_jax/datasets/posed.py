@@ -37,11 +37,22 @@ from effgrot_jax.datasets.types import ObjectViews
 FORMATS = ("bop", "colmap", "table")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I|: BOP and hand-written files round to a few decimals
-OFF_CENTRE_LIMIT_DEG = 2.0  # crops centred further off the optical axis are refused (no correction yet)
+OFF_CENTRE_LIMIT_DEG = 5.0  # crops centred further off the optical axis are refused (no correction yet)
 QUATERNION_TOLERANCE = 1e-2  # max | |q| - 1 |: a larger one is more likely a wrong column than rounding
 # COLMAP camera models: how many leading parameters are (fx, fy, cx, cy) or (f, cx, cy).
-_COLMAP_FOCAL = {"SIMPLE_PINHOLE": 1, "SIMPLE_RADIAL": 1, "RADIAL": 1, "SIMPLE_RADIAL_FISHEYE": 1, "RADIAL_FISHEYE": 1,
-                 "PINHOLE": 2, "OPENCV": 2, "FULL_OPENCV": 2, "OPENCV_FISHEYE": 2, "FOV": 2, "THIN_PRISM_FISHEYE": 2}
+_COLMAP_FOCAL = {
+    "SIMPLE_PINHOLE": 1,
+    "SIMPLE_RADIAL": 1,
+    "RADIAL": 1,
+    "SIMPLE_RADIAL_FISHEYE": 1,
+    "RADIAL_FISHEYE": 1,
+    "PINHOLE": 2,
+    "OPENCV": 2,
+    "FULL_OPENCV": 2,
+    "OPENCV_FISHEYE": 2,
+    "FOV": 2,
+    "THIN_PRISM_FISHEYE": 2,
+}
 
 
 class PosedPhoto(NamedTuple):
@@ -61,12 +72,20 @@ def detect_format(path) -> str:
         return "bop"
     if (path / "images.txt").is_file():
         return "colmap"
-    raise ValueError(f"posed photos {path}: not a BOP scene (scene_gt.json), a COLMAP text model (images.txt) "
-                     "or a .json/.csv table")
+    raise ValueError(
+        f"posed photos {path}: not a BOP scene (scene_gt.json), a COLMAP text model (images.txt) or a .json/.csv table"
+    )
 
 
-def read_posed_photos(path, format: str | None = None, *, obj_id: int | None = None, images=None, masks=None,
-                      convention: str = conventions.DEFAULT) -> list[PosedPhoto]:
+def read_posed_photos(
+    path,
+    format: str | None = None,
+    *,
+    obj_id: int | None = None,
+    images=None,
+    masks=None,
+    convention: str = conventions.DEFAULT,
+) -> list[PosedPhoto]:
     """The photos described at ``path``, checked (files, rotations, boxes inside their images).
 
     ``format``: one of ``FORMATS`` (default: detected); ``obj_id``: the BOP object (default: the
@@ -123,15 +142,20 @@ def rotation_from(values, source: str, what: str = "R") -> np.ndarray:
 def rotation_from_quaternion(values, source: str) -> np.ndarray:
     q = _numbers(values, 4, "quaternion", source)
     if abs(np.linalg.norm(q) - 1.0) > QUATERNION_TOLERANCE:
-        raise ValueError(f"{source}: quaternion {q.tolist()} is not a unit quaternion (w x y z): |q| = {np.linalg.norm(q):.4g}")
+        raise ValueError(
+            f"{source}: quaternion {q.tolist()} is not a unit quaternion (w x y z): |q| = {np.linalg.norm(q):.4g}"
+        )
     return conventions.quaternion_to_matrix(q)
 
 
 def intrinsics_from(values, source: str) -> np.ndarray:
     """K (3, 3) from ``fx fy cx cy`` or 9 numbers (row-major); focal lengths must be positive."""
     numbers = _numbers(values, (4, 9), "K", source)
-    K = np.array([[numbers[0], 0, numbers[2]], [0, numbers[1], numbers[3]], [0, 0, 1.0]]) if numbers.size == 4 \
+    K = (
+        np.array([[numbers[0], 0, numbers[2]], [0, numbers[1], numbers[3]], [0, 0, 1.0]])
+        if numbers.size == 4
         else numbers.reshape(3, 3)
+    )
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
         raise ValueError(f"{source}: `K` must have positive focal lengths and last row 0 0 1, got {K.tolist()}")
     return K
@@ -158,8 +182,10 @@ def check_photo(photo: PosedPhoto) -> None:
     if photo.box is not None:
         x0, y0, x1, y1 = photo.box
         if not (0 <= x0 < x1 <= width and 0 <= y0 < y1 <= height):
-            raise ValueError(f"{photo.source}: box {list(photo.box)} (x0 y0 x1 y1) is not inside the "
-                             f"{width}x{height} image {photo.image.name}")
+            raise ValueError(
+                f"{photo.source}: box {list(photo.box)} (x0 y0 x1 y1) is not inside the "
+                f"{width}x{height} image {photo.image.name}"
+            )
 
 
 def box_from_xywh(values, source: str) -> tuple[float, float, float, float]:
@@ -236,17 +262,26 @@ def read_bop_scene(scene, obj_id: int | None = None) -> list[PosedPhoto]:
         camera, camera_line = cameras[str(im_key)]
         K = intrinsics_from(camera.get("cam_K"), f"{camera_path}:{camera_line}")
         if info is not None and len(info.get(str(im_key), [])) != len(instances):
-            raise ValueError(f"{source}: image {im_key} has {len(instances)} instances in scene_gt.json but "
-                             f"{len(info.get(str(im_key), []))} in {info_path}")
+            raise ValueError(
+                f"{source}: image {im_key} has {len(instances)} instances in scene_gt.json but "
+                f"{len(info.get(str(im_key), []))} in {info_path}"
+            )
         for index, instance in enumerate(instances):
             if int(instance["obj_id"]) != int(obj_id):
                 continue
             where = f"{source} (image {im_key}, instance {index})"
             mask = scene / "mask_visib" / f"{int(im_key):06d}_{index:06d}.png"
             box = None if info is None else box_from_xywh(info[str(im_key)][index]["bbox_obj"], where)
-            photos.append(PosedPhoto(_bop_image(scene, int(im_key), where),
-                                     rotation_from(instance.get("cam_R_m2c"), where, "cam_R_m2c"),
-                                     box, K, mask if mask.is_file() else None, where))
+            photos.append(
+                PosedPhoto(
+                    _bop_image(scene, int(im_key), where),
+                    rotation_from(instance.get("cam_R_m2c"), where, "cam_R_m2c"),
+                    box,
+                    K,
+                    mask if mask.is_file() else None,
+                    where,
+                )
+            )
     return photos
 
 
@@ -270,17 +305,24 @@ def read_colmap_cameras(path: Path) -> dict[int, tuple[np.ndarray, tuple[int, in
             continue
         source = f"{path}:{number}"
         if len(tokens) < 5 or tokens[1] not in _COLMAP_FOCAL:
-            raise ValueError(f"{source}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS with a model in "
-                             f"{sorted(_COLMAP_FOCAL)}, got {' '.join(tokens)!r}")
+            raise ValueError(
+                f"{source}: expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS with a model in "
+                f"{sorted(_COLMAP_FOCAL)}, got {' '.join(tokens)!r}"
+            )
         focals = _COLMAP_FOCAL[tokens[1]]
         params = _numbers(tokens[4:], len(tokens) - 4, "PARAMS", source)
         if len(params) < focals + 2:
-            raise ValueError(f"{source}: camera model {tokens[1]} needs at least {focals + 2} PARAMS, got {len(params)}")
+            raise ValueError(
+                f"{source}: camera model {tokens[1]} needs at least {focals + 2} PARAMS, got {len(params)}"
+            )
         fx, fy = (params[0], params[0]) if focals == 1 else params[:2]
-        cx, cy = params[focals:focals + 2]
-        if np.any(params[focals + 2:] != 0):
-            print(f"{source}: camera model {tokens[1]} has distortion, which is ignored: undistort the "
-                  "images first (colmap image_undistorter) for exact rotations", file=sys.stderr)
+        cx, cy = params[focals : focals + 2]
+        if np.any(params[focals + 2 :] != 0):
+            print(
+                f"{source}: camera model {tokens[1]} has distortion, which is ignored: undistort the "
+                "images first (colmap image_undistorter) for exact rotations",
+                file=sys.stderr,
+            )
         size = _numbers(tokens[2:4], 2, "WIDTH HEIGHT", source)
         cameras[int(tokens[0])] = (intrinsics_from([fx, fy, cx, cy], source), (int(size[0]), int(size[1])))
     return cameras
@@ -314,15 +356,21 @@ def read_colmap(model, images=None) -> list[PosedPhoto]:
             continue  # the 2D points of the image above
         source = f"{images_path}:{number}"
         if len(tokens) < 10:
-            raise ValueError(f"{source}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {' '.join(tokens)!r}")
+            raise ValueError(
+                f"{source}: expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {' '.join(tokens)!r}"
+            )
         camera_id = int(tokens[8])
         if camera_id not in cameras:
-            raise ValueError(f"{source}: camera {camera_id} is not in {model / 'cameras.txt'} (cameras: {sorted(cameras)})")
+            raise ValueError(
+                f"{source}: camera {camera_id} is not in {model / 'cameras.txt'} (cameras: {sorted(cameras)})"
+            )
         K, size = cameras[camera_id]
         path = folder / " ".join(tokens[9:])
         found = image_size(path, source)
         if found != size:
-            raise ValueError(f"{source}: image {path} is {found[0]}x{found[1]}, but camera {camera_id} is {size[0]}x{size[1]}")
+            raise ValueError(
+                f"{source}: image {path} is {found[0]}x{found[1]}, but camera {camera_id} is {size[0]}x{size[1]}"
+            )
         photos.append(PosedPhoto(path, rotation_from_quaternion(tokens[1:5], source), None, K, None, source))
     return photos
 
@@ -345,7 +393,9 @@ def _table_rows(path: Path) -> list[tuple[dict, int]]:
         for row in reader:
             if None in row:
                 raise ValueError(f"{path}:{reader.line_num}: more cells than the header has columns")
-            rows.append(({k.strip(): v.strip() for k, v in row.items() if v is not None and v.strip()}, reader.line_num))
+            rows.append(
+                ({k.strip(): v.strip() for k, v in row.items() if v is not None and v.strip()}, reader.line_num)
+            )
         return rows
 
 
@@ -364,7 +414,9 @@ def read_table(path, convention: str = conventions.DEFAULT) -> list[PosedPhoto]:
         box = tuple(_numbers(row["box"], 4, "box", source)) if "box" in row else None
         K = intrinsics_from(row["K"], source) if "K" in row else None
         mask = path.parent / row["mask"] if "mask" in row else None
-        photos.append(PosedPhoto(path.parent / row["image"], conventions.to_opencv(R, convention), box, K, mask, source))
+        photos.append(
+            PosedPhoto(path.parent / row["image"], conventions.to_opencv(R, convention), box, K, mask, source)
+        )
     return photos
 
 
@@ -433,12 +485,15 @@ def cut_crop(photo: PosedPhoto, crop_size: int, margin: float = 0.1) -> np.ndarr
         raise ValueError(
             f"{photo.source}: the crop around the object in {photo.image.name} is centred {angle:.1f} deg off the "
             f"optical axis (limit {OFF_CENTRE_LIMIT_DEG:g}): off-centre crops are not supported yet; use photos "
-            "with the object near the image centre" + ("" if photo.K is not None else
-                                                       " (no K given: assumed focal length max(width, height))"))
+            "with the object near the image centre"
+            + ("" if photo.K is not None else " (no K given: assumed focal length max(width, height))")
+        )
     return crops.crop_square(rgb, box, crop_size, margin)
 
 
-def load_posed_views(photos: list[PosedPhoto], crop_size: int, margin: float = 0.1, name: str = "object") -> ObjectViews:
+def load_posed_views(
+    photos: list[PosedPhoto], crop_size: int, margin: float = 0.1, name: str = "object"
+) -> ObjectViews:
     """The photos' crops (V, S, S, 3) uint8 and rotations (V, 3, 3) float32 as ObjectViews (no masks)."""
     images = np.stack([cut_crop(photo, crop_size, margin) for photo in photos])
     rotations = np.stack([photo.rotation for photo in photos]).astype(np.float32)

@@ -1,0 +1,208 @@
+"""Onboard your own object: references from a mesh or from posed photos, written as one folder.
+
+    python -m effgrot_jax.onboard --mesh mug.obj --out mug [--refs 64] [--up-axis z] [--elevation -10 80]
+    python -m effgrot_jax.onboard --photos scene_or_model_or_table --out mug [--format bop|colmap|table]
+        [--obj-id N] [--images DIR] [--masks DIR] [--convention opencv] [--refs 64]
+
+A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
+``--refs`` viewpoints chosen by farthest-point sampling among 50 candidates per reference, drawn
+uniformly over the sphere's area between the ``--elevation`` limits about ``--up-axis``). Photos
+come in any format ``effgrot_jax.datasets.posed`` reads; their crops are cut around the box, the
+mask or the whole image (see there). With more photos than ``--refs``, FPS picks the references.
+
+The folder (``--out``) is the model's bundle (``effgrot_jax.predictor``: variables, the
+references' cached keys/values and rotations, the encoder fingerprint) plus ``object.json``
+(format, how the object was onboarded, the convention of the stored rotations: always
+``opencv``) and ``reference_crops/NNNN.png`` (what the references look like, for ``--show``).
+Read it back with :func:`load_object`; ``effgrot_jax.predict`` takes it as ``--object``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from effgrot_jax import conventions, predictor, rotations
+from effgrot_jax.datasets import posed
+from effgrot_jax.files import write_bytes_atomic, write_text_atomic
+
+OBJECT_FORMAT, OBJECT_FORMAT_VERSION = "effgrot-object", 1
+OBJECT_JSON, CROPS = "object.json", "reference_crops"
+CANDIDATES_PER_REFERENCE = 50
+DEFAULT_MODEL = Path(__file__).parent / "pretrained" / "cpu"
+
+
+class OnboardedObject(NamedTuple):
+    predictor: predictor.Predictor
+    onboarded: predictor.Onboarded
+    crops: np.ndarray  # (K, S, S, 3) uint8 reference crops
+    info: dict  # object.json
+
+
+def mesh_references(
+    mesh, crop_size: int, refs: int = 64, up_axis: str = "z", elevation=(-10.0, 80.0), seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rendered reference crops (refs, S, S, 3) uint8 on black and their rotations (refs, 3, 3)
+    float32 (object-to-OpenCV-camera, in the mesh file's axes) of a mesh file."""
+    from data_gen import api, cameras, meshes, render
+    from data_gen.job import Settings
+
+    if refs < 2:
+        raise ValueError(f"`--refs` must be at least 2, got {refs}")
+    settings = Settings(
+        size=crop_size, views=refs, elevation=tuple(elevation), up_axis=up_axis, meshes=str(Path(mesh).parent)
+    )
+    settings.validate()
+    geometry, _, _ = meshes.load_mesh(mesh)
+    rng = np.random.default_rng(seed)
+    R, t = cameras.sample_views(
+        rng, refs * CANDIDATES_PER_REFERENCE, settings.elevation, 0.0, settings.distance, 0.0, up_axis
+    )
+    chosen = rotations.farthest_point_sampling(R, refs)
+    render.choose_gl_platform()
+    crops = api.render_crops(geometry, R[chosen], t[chosen], crop_size, rng, settings)
+    return np.ascontiguousarray(crops[..., :3]), R[chosen].astype(np.float32)
+
+
+def photo_references(path, crop_size: int, refs: int | None = None, margin: float = 0.1, **read_options):
+    """Reference crops (K, S, S, 3) uint8 and rotations (K, 3, 3) float32 of posed photos
+    (``posed.read_posed_photos(path, **read_options)``); with more photos than ``refs``, FPS picks."""
+    photos = posed.read_posed_photos(path, **read_options)
+    if refs is not None and len(photos) > refs:
+        photos = [photos[i] for i in rotations.farthest_point_sampling(np.stack([p.rotation for p in photos]), refs)]
+    if len(photos) < 2:
+        raise ValueError(f"posed photos {path}: {len(photos)} photo(s); at least 2 references are needed")
+    views = posed.load_posed_views(photos, crop_size, margin)
+    return views.images, views.rotations
+
+
+def write_object(out, model: predictor.Predictor, crops: np.ndarray, ref_rotations: np.ndarray, source: dict) -> Path:
+    """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder."""
+    out = Path(out)
+    onboarded = model.onboard(crops, ref_rotations)
+    model.save(out, onboarded)
+    (out / CROPS).mkdir(exist_ok=True)
+    for i, crop in enumerate(crops):
+        write_bytes_atomic(out / CROPS / f"{i:04d}.png", cv2.imencode(".png", crop[..., ::-1])[1].tobytes())
+    info = {
+        "format": OBJECT_FORMAT,
+        "format_version": OBJECT_FORMAT_VERSION,
+        "convention": conventions.DEFAULT,
+        "num_references": len(crops),
+        "crop_size": model.crop_size,
+        "source": source,
+    }
+    write_text_atomic(out / OBJECT_JSON, json.dumps(info, indent=2))
+    return out
+
+
+def load_object(directory) -> OnboardedObject:
+    """The predictor, onboarded references, reference crops and object.json of a folder from :func:`write_object`."""
+    directory = Path(directory)
+    info_path = directory / OBJECT_JSON
+    if not info_path.is_file():
+        raise ValueError(
+            f"`--object` {directory} is not an onboarded object (no {OBJECT_JSON}); "
+            "make one with python -m effgrot_jax.onboard"
+        )
+    info = json.loads(info_path.read_text())
+    if info.get("format") != OBJECT_FORMAT or info.get("format_version") != OBJECT_FORMAT_VERSION:
+        raise ValueError(f"{info_path} is not {OBJECT_FORMAT} version {OBJECT_FORMAT_VERSION}")
+    model, onboarded = predictor.load_onboarded(directory)
+    if onboarded is None:
+        raise ValueError(f"`--object` {directory} holds a model but no references")
+    crops = np.stack(
+        [cv2.imread(str(directory / CROPS / f"{i:04d}.png"))[..., ::-1] for i in range(onboarded.num_references)]
+    )
+    return OnboardedObject(model, onboarded, crops, info)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m effgrot_jax.onboard", description=__doc__.split("\n")[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--mesh", help="mesh file (.obj, .glb, .ply, ...) to render the references from")
+    source.add_argument("--photos", help="BOP scene folder, COLMAP text model folder, or .json/.csv table of photos")
+    parser.add_argument("--out", required=True, help="folder to write the onboarded object to")
+    parser.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder (default: the shipped one)")
+    parser.add_argument("--refs", type=int, default=64, help="number of references (mesh: rendered; photos: at most)")
+    mesh = parser.add_argument_group("mesh")
+    mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
+    mesh.add_argument(
+        "--elevation",
+        nargs=2,
+        type=float,
+        default=(-10.0, 80.0),
+        metavar=("MIN", "MAX"),
+        help="viewpoint elevations (degrees above the horizontal) the references cover",
+    )
+    mesh.add_argument("--seed", type=int, default=0, help="seed of the candidate viewpoints and the lighting")
+    photos = parser.add_argument_group("photos")
+    photos.add_argument("--format", choices=posed.FORMATS, default=None, help="format of --photos (default: detected)")
+    photos.add_argument("--obj-id", type=int, default=None, help="BOP: the object id (default: the scene's only one)")
+    photos.add_argument("--images", default=None, help="COLMAP: the image folder (default: images/ near the model)")
+    photos.add_argument("--masks", default=None, help="folder of object masks named <image stem>.png")
+    photos.add_argument(
+        "--convention",
+        default=conventions.DEFAULT,
+        choices=conventions.CONVENTIONS,
+        help="convention of a table's rotations",
+    )
+    photos.add_argument("--margin", type=float, default=0.1, help="crop margin around the box, a fraction of its size")
+    return parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> Path:
+    if args.refs < 2:
+        raise ValueError(f"`--refs` must be at least 2, got {args.refs}")
+    model = predictor.load(args.model)
+    if args.mesh is not None:
+        if not Path(args.mesh).is_file():
+            raise ValueError(f"`--mesh` {args.mesh} does not exist")
+        crops, ref_rotations = mesh_references(
+            args.mesh, model.crop_size, args.refs, args.up_axis, args.elevation, args.seed
+        )
+        source = {
+            "mesh": str(Path(args.mesh).resolve()),
+            "refs": args.refs,
+            "up_axis": args.up_axis,
+            "elevation": list(args.elevation),
+            "seed": args.seed,
+        }
+    else:
+        crops, ref_rotations = photo_references(
+            args.photos,
+            model.crop_size,
+            args.refs,
+            args.margin,
+            format=args.format,
+            obj_id=args.obj_id,
+            images=args.images,
+            masks=args.masks,
+            convention=args.convention,
+        )
+        source = {
+            "photos": str(Path(args.photos).resolve()),
+            "format": args.format or posed.detect_format(args.photos),
+            "convention": args.convention,
+            "margin": args.margin,
+        }
+    out = write_object(args.out, model, crops, ref_rotations, source)
+    print(f"onboarded {len(crops)} references -> {out}", file=sys.stderr)
+    return out
+
+
+def main(argv=None) -> Path:
+    try:
+        return run(parse_args(argv))
+    except ValueError as error:
+        sys.exit(f"error: {error}")
+
+
+if __name__ == "__main__":
+    main()

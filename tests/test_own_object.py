@@ -1,0 +1,100 @@
+"""End to end, through the CLIs: onboard a mug from its mesh or from COLMAP-posed photos with the
+shipped model, predict held-back photos of it, check the JSON lines and the errors."""
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from effgrot_jax import conventions, onboard, predict, rotations
+
+pytest.importorskip("pyrender")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+own_object = importlib.import_module("own_object")
+
+
+@pytest.fixture(scope="module")
+def mug(tmp_path_factory):
+    return own_object.write_mug(tmp_path_factory.mktemp("mesh") / "mug.ply")
+
+
+def _predict_errors(object_dir, photos_dir, R_true, tmp_path, convention="opencv"):
+    out = tmp_path / f"poses_{convention}.jsonl"
+    predict.main(
+        [
+            "--object",
+            str(object_dir),
+            "--image",
+            str(photos_dir / "images"),
+            "--masks",
+            str(photos_dir / "masks"),
+            "--out",
+            str(out),
+            "--convention",
+            convention,
+            "--batch",
+            "4",
+        ]
+    )
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [line["image"].rsplit("/", 1)[1] for line in lines] == [f"{v:03d}.png" for v in range(len(R_true))]
+    for line in lines:
+        assert line["convention"] == convention and line["time_ms"] > 0
+        assert {"score", "value", "threshold", "trusted"} <= set(line["confidence"])
+        np.testing.assert_allclose(conventions.quaternion_to_matrix(line["quaternion"]), line["R"], atol=1e-4)
+    R = conventions.to_opencv(np.array([line["R"] for line in lines]), convention)
+    return np.degrees(np.diag(rotations.pairwise_angles_np(R, R_true)))
+
+
+def test_onboard_from_mesh_then_predict_held_back_views(mug, tmp_path):
+    object_dir = onboard.main(
+        ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "48", "--elevation", "0", "60"]
+    )
+    loaded = onboard.load_object(object_dir)
+    assert loaded.onboarded.num_references == 48 and loaded.crops.shape == (48, 64, 64, 3)
+    assert loaded.info["convention"] == "opencv" and loaded.info["source"]["mesh"].endswith("mug.ply")
+    R_true, _, _ = own_object.write_photos(mug, tmp_path / "held_back", 6, seed=123)
+    errors = _predict_errors(object_dir, tmp_path / "held_back", R_true, tmp_path)
+    assert np.median(errors) < 20.0, errors
+    # The same predictions written in another convention convert back to the same rotations.
+    np.testing.assert_allclose(
+        _predict_errors(object_dir, tmp_path / "held_back", R_true, tmp_path, "blender"), errors, atol=1e-2
+    )
+
+
+def test_onboard_from_colmap_model_then_predict(mug, tmp_path):
+    R, t, K = own_object.write_photos(mug, tmp_path / "project", 40, seed=7)
+    model = tmp_path / "project" / "sparse" / "0"
+    model.mkdir(parents=True)
+    (model / "cameras.txt").write_text(
+        f"# CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]\n1 PINHOLE {own_object.RENDER_SIZE} {own_object.RENDER_SIZE} "
+        f"{K[0, 0]} {K[1, 1]} {K[0, 2]} {K[1, 2]}\n"
+    )
+    lines = ["# IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"]
+    for v, q in enumerate(conventions.matrix_to_quaternion(R)):
+        lines += [f"{v + 1} {' '.join(map(str, q))} {' '.join(map(str, t[v]))} 1 {v:03d}.png", ""]
+    (model / "images.txt").write_text("\n".join(lines) + "\n")
+    object_dir = onboard.main(
+        [
+            "--photos",
+            str(model),
+            "--masks",
+            str(tmp_path / "project" / "masks"),
+            "--out",
+            str(tmp_path / "mug_colmap"),
+            "--refs",
+            "32",
+        ]
+    )
+    assert onboard.load_object(object_dir).info["source"]["format"] == "colmap"
+    R_true, _, _ = own_object.write_photos(mug, tmp_path / "held_back", 6, seed=321)
+    errors = _predict_errors(object_dir, tmp_path / "held_back", R_true, tmp_path)
+    assert np.median(errors) < 25.0, errors
+
+
+def test_predict_refuses_a_missing_image_before_any_work(tmp_path, capsys):
+    with pytest.raises(SystemExit, match="no such image"):
+        predict.main(["--object", str(tmp_path), "--image", str(tmp_path / "nope.png")])
