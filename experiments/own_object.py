@@ -17,7 +17,7 @@ import common
 import cv2
 import numpy as np
 
-from effgrot_jax import onboard, predict
+from effgrot_jax import confidence, onboard, predict
 
 RENDER_SIZE = 128
 FIGURE = Path(__file__).resolve().parent.parent / "docs" / "own_object_check.png"
@@ -105,7 +105,9 @@ def main(argv: list[str]) -> dict:
         ]
         for line in lines
     ]
-    table = common.markdown_table(["photo", "error (deg)", "angle to nearest reference (deg)", "trusted", "ms"], rows)
+    table = common.markdown_table(
+        ["photo", "error (deg)", f"confidence score ({confidence.FLAG_SCORE})", "trusted", "ms"], rows
+    )
     body = (
         f"A mug mesh onboarded with {args.refs} rendered references (shipped model), {args.photos} held-back "
         f"photos (elevation 0..60, ground truth in a JSON table). Median error {np.median(errors):.1f} deg; "

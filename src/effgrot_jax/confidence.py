@@ -22,8 +22,9 @@ import numpy as np
 from effgrot_jax import rotations
 
 # The flag of ``python -m effgrot_jax.predict``: "not trusted" when this score exceeds the threshold,
-# chosen on 10 procedural test objects by experiments/trust_scores.py (see experiments/RESULTS.md).
-FLAG_SCORE, FLAG_THRESHOLD = "nearest_ref_deg", 18.4
+# chosen on 10 procedural test objects (16/32/64 FPS references and a coverage hole) by
+# experiments/trust_scores.py, the best of the candidates there (experiments/RESULTS.md).
+FLAG_SCORE, FLAG_THRESHOLD = "attention_spread_deg", 44.5
 
 
 def nearest_reference_angle_deg(predicted, ref_rotations) -> np.ndarray:

@@ -44,7 +44,7 @@ import json
 import sys
 from pathlib import Path
 
-from effgrot_jax import crop_camera, datasets, predictor, protocol
+from effgrot_jax import crop_camera, datasets, predictor, protocol, validation
 from effgrot_jax.validation import parse_counts
 
 
@@ -125,10 +125,7 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def main(argv=None) -> dict:
-    try:
-        return run(parse_args(argv))
-    except ValueError as error:
-        sys.exit(f"error: {error}")
+    return validation.run_command(run, parse_args, argv)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
     python -m effgrot_jax.onboard --mesh mug.obj --out mug [--refs 64] [--up-axis z] [--elevation -10 80]
     python -m effgrot_jax.onboard --photos scene_or_model_or_table --out mug [--format bop|colmap|table]
-        [--obj-id N] [--images DIR] [--masks DIR] [--convention opencv] [--refs 64]
+        [--obj-id N] [--images DIR] [--masks DIR] [--table-convention opencv] [--refs 64]
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
 ``--refs`` viewpoints chosen by farthest-point sampling among 50 candidates per reference, drawn
@@ -28,7 +28,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from effgrot_jax import conventions, predictor, rotations
+from effgrot_jax import conventions, predictor, rotations, validation
 from effgrot_jax.datasets import posed
 from effgrot_jax.files import write_bytes_atomic, write_text_atomic
 
@@ -123,6 +123,32 @@ def load_object(directory) -> OnboardedObject:
     return OnboardedObject(model, onboarded, crops, info)
 
 
+def add_photo_arguments(group) -> None:
+    """The options of ``--photos`` (shared with ``effgrot_jax.predict``); see :func:`photo_read_options`."""
+    group.add_argument("--format", choices=posed.FORMATS, default=None, help="format of --photos (default: detected)")
+    group.add_argument("--obj-id", type=int, default=None, help="BOP: the object id (default: the scene's only one)")
+    group.add_argument("--images", default=None, help="COLMAP: the image folder (default: images/ near the model)")
+    group.add_argument("--masks", default=None, help="folder of object masks named <image stem>.png")
+    group.add_argument(
+        "--table-convention",
+        default=conventions.DEFAULT,
+        choices=conventions.CONVENTIONS,
+        help="convention of a .json/.csv table's rotations",
+    )
+    group.add_argument("--margin", type=float, default=0.1, help="crop margin around the box, a fraction of its size")
+
+
+def photo_read_options(args: argparse.Namespace) -> dict:
+    """Keyword options of ``posed.read_posed_photos`` from :func:`add_photo_arguments`' options."""
+    return {
+        "format": args.format,
+        "obj_id": args.obj_id,
+        "images": args.images,
+        "masks": args.masks,
+        "convention": args.table_convention,
+    }
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m effgrot_jax.onboard", description=__doc__.split("\n")[0])
     source = parser.add_mutually_exclusive_group(required=True)
@@ -142,18 +168,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="viewpoint elevations (degrees above the horizontal) the references cover",
     )
     mesh.add_argument("--seed", type=int, default=0, help="seed of the candidate viewpoints and the lighting")
-    photos = parser.add_argument_group("photos")
-    photos.add_argument("--format", choices=posed.FORMATS, default=None, help="format of --photos (default: detected)")
-    photos.add_argument("--obj-id", type=int, default=None, help="BOP: the object id (default: the scene's only one)")
-    photos.add_argument("--images", default=None, help="COLMAP: the image folder (default: images/ near the model)")
-    photos.add_argument("--masks", default=None, help="folder of object masks named <image stem>.png")
-    photos.add_argument(
-        "--convention",
-        default=conventions.DEFAULT,
-        choices=conventions.CONVENTIONS,
-        help="convention of a table's rotations",
-    )
-    photos.add_argument("--margin", type=float, default=0.1, help="crop margin around the box, a fraction of its size")
+    add_photo_arguments(parser.add_argument_group("photos"))
     return parser.parse_args(argv)
 
 
@@ -175,21 +190,12 @@ def run(args: argparse.Namespace) -> Path:
             "seed": args.seed,
         }
     else:
-        crops, ref_rotations = photo_references(
-            args.photos,
-            model.crop_size,
-            args.refs,
-            args.margin,
-            format=args.format,
-            obj_id=args.obj_id,
-            images=args.images,
-            masks=args.masks,
-            convention=args.convention,
-        )
+        options = photo_read_options(args)
+        crops, ref_rotations = photo_references(args.photos, model.crop_size, args.refs, args.margin, **options)
         source = {
             "photos": str(Path(args.photos).resolve()),
-            "format": args.format or posed.detect_format(args.photos),
-            "convention": args.convention,
+            **options,
+            "format": options["format"] or posed.detect_format(args.photos),
             "margin": args.margin,
         }
     out = write_object(args.out, model, crops, ref_rotations, source)
@@ -198,10 +204,7 @@ def run(args: argparse.Namespace) -> Path:
 
 
 def main(argv=None) -> Path:
-    try:
-        return run(parse_args(argv))
-    except ValueError as error:
-        sys.exit(f"error: {error}")
+    return validation.run_command(run, parse_args, argv)
 
 
 if __name__ == "__main__":

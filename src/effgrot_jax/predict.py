@@ -14,7 +14,8 @@ One JSON object a line (to ``--out``, else stdout)::
 
     {"image": path, "R": 3x3 rows, "quaternion": [w, x, y, z], "convention": "opencv",
      "confidence": {"score": name, "value": v, "threshold": t, "trusted": v <= t},
-     "scores": {every score of effgrot_jax.confidence}, "time_ms": per image (its batch's time / size),
+     "scores": {every score of effgrot_jax.confidence}, "time_ms": its batch's time / batch size (crop, encode, predict;
+     the first batch's includes compiling the model, seconds on a CPU),
      "error_deg": with --photos}
 
 ``R`` is written in ``--convention`` (default ``opencv``: the object-to-camera rotation in OpenCV
@@ -34,9 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from effgrot_jax import confidence, conventions, rotations
+from effgrot_jax import confidence, conventions, rotations, validation
 from effgrot_jax.datasets import posed
-from effgrot_jax.onboard import OnboardedObject, load_object
+from effgrot_jax.onboard import OnboardedObject, add_photo_arguments, load_object, photo_read_options
 
 SHOW_QUERIES, SHOW_REFERENCES = 4, 3
 
@@ -61,14 +62,7 @@ def find_images(patterns) -> list[Path]:
 def query_photos(args) -> list[posed.PosedPhoto]:
     """The photos to predict, checked (files exist, boxes inside their images), ground truth where known."""
     if args.photos is not None:
-        return posed.read_posed_photos(
-            args.photos,
-            args.format,
-            obj_id=args.obj_id,
-            images=args.images,
-            masks=args.masks,
-            convention=args.gt_convention,
-        )
+        return posed.read_posed_photos(args.photos, **photo_read_options(args))
     K = None if args.K is None else posed.intrinsics_from(args.K, "--K")
     box = None if args.box is None else tuple(args.box)
     masks = None if args.masks is None else Path(args.masks)
@@ -165,32 +159,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     queries.add_argument("--photos", help="posed photos (BOP scene, COLMAP model, .json/.csv table) with ground truth")
     parser.add_argument("--box", nargs=4, type=float, metavar=("X0", "Y0", "X1", "Y1"), help="object box (all --image)")
     parser.add_argument("--K", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"), help="intrinsics (all --image)")
-    parser.add_argument("--masks", default=None, help="folder of object masks named <image stem>.png")
-    parser.add_argument("--margin", type=float, default=0.1, help="crop margin around the box, a fraction of its size")
     parser.add_argument(
         "--convention", default=conventions.DEFAULT, help=f"output: {', '.join(conventions.CONVENTIONS)}"
     )
     parser.add_argument("--out", default=None, help="JSON lines file (default: stdout)")
     parser.add_argument("--show", default=None, help="PNG to draw the first predictions into")
     parser.add_argument("--batch", type=int, default=64, help="images per batch")
-    gt = parser.add_argument_group("--photos")
-    gt.add_argument("--format", choices=posed.FORMATS, default=None, help="format of --photos (default: detected)")
-    gt.add_argument("--obj-id", type=int, default=None, help="BOP: the object id")
-    gt.add_argument("--images", default=None, help="COLMAP: the image folder")
-    gt.add_argument(
-        "--gt-convention",
-        default=conventions.DEFAULT,
-        choices=conventions.CONVENTIONS,
-        help="convention of a table's rotations",
-    )
+    add_photo_arguments(parser.add_argument_group("crops, and --photos"))
     return parser.parse_args(argv)
 
 
 def main(argv=None) -> list[dict]:
-    try:
-        return run(parse_args(argv))
-    except ValueError as error:
-        sys.exit(f"error: {error}")
+    return validation.run_command(run, parse_args, argv)
 
 
 if __name__ == "__main__":

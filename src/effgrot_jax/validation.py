@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 
@@ -59,3 +61,12 @@ def parse_counts(text: str, name: str) -> list[int]:
     if not counts or min(counts) < 1:
         raise ValueError(f"`{name}` must hold positive integers, got {text!r}")
     return counts
+
+
+def run_command(run, parse_args, argv=None):
+    """``run(parse_args(argv))`` for a command line's ``main``: a ValueError (bad input) ends the
+    program with ``error: <message>`` instead of a traceback."""
+    try:
+        return run(parse_args(argv))
+    except ValueError as error:
+        sys.exit(f"error: {error}")
