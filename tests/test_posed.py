@@ -164,21 +164,19 @@ def test_json_entries_give_the_line_of_each_entry(tmp_path):
         posed.json_entries(path)
 
 
-def test_crops_centred_masked_and_off_centre_refused(tmp_path):
+def test_crops_centred_masked_and_off_centre_corrected(tmp_path):
     mask = np.zeros((H, W), np.uint8)
     mask[20:41, 30:51] = 255
     _write_image(tmp_path / "photos" / "0.png")
     cv2.imwrite(str(tmp_path / "m.png"), mask)
-    photo = posed.PosedPhoto(
-        tmp_path / "photos" / "0.png",
-        np.eye(3),
-        None,
-        np.array([[100.0, 0, 40], [0, 100, 30], [0, 0, 1]]),
-        tmp_path / "m.png",
-        "test:1",
-    )
-    crop = posed.cut_crop(photo, 32, margin=0.25)
+    K = np.array([[100.0, 0, 40], [0, 100, 30], [0, 0, 1]])
+    photo = posed.PosedPhoto(tmp_path / "photos" / "0.png", np.eye(3), None, K, tmp_path / "m.png", "test:1")
+    crop, R_ray = posed.cut_crop(photo, 32, margin=0.25)
     assert crop.shape == (32, 32, 3)
     assert crop[16, 16, 2] == 255 and crop[1, 1].max() == 0  # the object, on black
-    with pytest.raises(ValueError, match=r"test:1: .* deg off the optical axis"):
-        posed.cut_crop(photo._replace(box=(0, 0, 20, 20), mask=None), 32)
+    np.testing.assert_allclose(R_ray, np.eye(3), atol=0.01)  # centred: the crop camera is the camera
+    _, R_corner = posed.cut_crop(photo._replace(box=(0, 0, 20, 20), mask=None), 32)
+    ray = np.linalg.solve(K, [9.5, 9.5, 1.0])
+    np.testing.assert_allclose(R_corner[:, 2], ray / np.linalg.norm(ray), atol=5e-3)  # turned onto the box
+    views = posed.load_posed_views([photo._replace(box=(0, 0, 20, 20), mask=None)], 32)
+    np.testing.assert_allclose(views.rotations[0], R_corner.T, atol=1e-6)  # labels in the crop camera

@@ -77,10 +77,12 @@ def query_photos(args) -> list[posed.PosedPhoto]:
 
 def predict_batch(obj: OnboardedObject, photos, margin: float) -> dict:
     """Crops (B, S, S, 3), rotations (B, 3, 3), attention (B, K) and scores of a batch of photos."""
-    crops = np.stack([posed.cut_crop(photo, obj.predictor.crop_size, margin) for photo in photos])
-    R, attention = obj.predictor.predict(obj.onboarded, crops, return_attention=True)
-    scores = confidence.scores(R, attention, obj.onboarded.rotations)
-    return {"crops": crops, "R": R, "attention": attention, "scores": scores}
+    cut = [posed.cut_crop(photo, obj.predictor.crop_size, margin) for photo in photos]
+    crops, R_ray = np.stack([crop for crop, _ in cut]), np.stack([r for _, r in cut])
+    R_crop, attention = obj.predictor.predict(obj.onboarded, crops, return_attention=True)
+    R = (R_ray @ R_crop).astype(np.float32)  # back to each photo's own camera
+    scores = confidence.scores(R_crop, attention, obj.onboarded.rotations)
+    return {"crops": crops, "R": R, "R_crop": R_crop, "R_ray": R_ray, "attention": attention, "scores": scores}
 
 
 def records(photos, out: dict, convention: str, time_ms: float) -> list[dict]:
@@ -132,9 +134,9 @@ def run(args: argparse.Namespace) -> list[dict]:
             shown.extend(
                 {
                     "crop": out["crops"][i],
-                    "R": out["R"][i],
+                    "R": out["R_crop"][i],  # drawn on the crop: its own camera's rotations
                     "attention": out["attention"][i],
-                    "gt": photo.rotation,
+                    "gt": None if photo.rotation is None else out["R_ray"][i].T @ photo.rotation,
                     "name": photo.image.name,
                     "trusted": new[i]["confidence"]["trusted"],
                 }

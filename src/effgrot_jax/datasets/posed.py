@@ -37,7 +37,6 @@ from effgrot_jax.datasets.types import ObjectViews
 FORMATS = ("bop", "colmap", "table")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 ROTATION_TOLERANCE = 1e-3  # max |R^T R - I|: BOP and hand-written files round to a few decimals
-OFF_CENTRE_LIMIT_DEG = 5.0  # crops centred further off the optical axis are refused (no correction yet)
 QUATERNION_TOLERANCE = 1e-2  # max | |q| - 1 |: a larger one is more likely a wrong column than rounding
 # COLMAP camera models: how many leading parameters are (fx, fy, cx, cy) or (f, cx, cy).
 _COLMAP_FOCAL = {
@@ -461,40 +460,32 @@ def object_box(photo: PosedPhoto, width: int, height: int, mask: np.ndarray | No
     return [0.0, 0.0, float(width), float(height)]
 
 
-def off_axis_deg(K: np.ndarray, centre_uv) -> float:
-    """Angle (degrees) between the optical axis and the ray through pixel ``centre_uv``."""
-    ray = np.linalg.solve(K, [centre_uv[0], centre_uv[1], 1.0])
-    return float(np.degrees(np.arccos(ray[2] / np.linalg.norm(ray))))
-
-
-def cut_crop(photo: PosedPhoto, crop_size: int, margin: float = 0.1) -> np.ndarray:
+def cut_crop(photo: PosedPhoto, crop_size: int, margin: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """The square crop (crop_size, crop_size, 3) uint8 of the photo's object, on black where it has
-    a mask (the model was trained on black backgrounds). Only crops whose centre lies within
-    ``OFF_CENTRE_LIMIT_DEG`` of the optical axis are cut: an off-centre crop sees the object
-    rotated by the ray through its centre, which is not corrected yet."""
+    a mask (the model was trained on black backgrounds), and its ``R_ray`` (3, 3).
+
+    The crop is the *crop camera's* view (``crop_camera.cut_view``, perspective-warped): an
+    off-centre box is seen as a camera turned onto the ray through its centre would see it, so its
+    rotation is ``R_ray^T @ R`` and a prediction ``R_crop`` for it means ``R_ray @ R_crop`` in the
+    photo's camera. Without K, the principal point is the image centre and the focal length
+    ``max(width, height)`` (:func:`default_intrinsics`)."""
+    from effgrot_jax import crop_camera
+
     rgb = read_rgb(photo.image, photo.source)
     height, width = rgb.shape[:2]
     mask = None if photo.mask is None else read_mask(photo.mask, photo.source)
     if mask is not None:
         rgb = np.where(mask[..., None], rgb, 0).astype(np.uint8)
-    box = object_box(photo, width, height, mask)
-    x0, y0, side = crops.square_box(box, margin)
     K = default_intrinsics(width, height) if photo.K is None else photo.K
-    angle = off_axis_deg(K, (x0 + (side - 1) / 2.0, y0 + (side - 1) / 2.0))
-    if angle > OFF_CENTRE_LIMIT_DEG:
-        raise ValueError(
-            f"{photo.source}: the crop around the object in {photo.image.name} is centred {angle:.1f} deg off the "
-            f"optical axis (limit {OFF_CENTRE_LIMIT_DEG:g}): off-centre crops are not supported yet; use photos "
-            "with the object near the image centre"
-            + ("" if photo.K is not None else " (no K given: assumed focal length max(width, height))")
-        )
-    return crops.crop_square(rgb, box, crop_size, margin)
+    return crop_camera.cut_view(rgb, object_box(photo, width, height, mask), crop_size, margin, K)
 
 
 def load_posed_views(
     photos: list[PosedPhoto], crop_size: int, margin: float = 0.1, name: str = "object"
 ) -> ObjectViews:
-    """The photos' crops (V, S, S, 3) uint8 and rotations (V, 3, 3) float32 as ObjectViews (no masks)."""
-    images = np.stack([cut_crop(photo, crop_size, margin) for photo in photos])
-    rotations = np.stack([photo.rotation for photo in photos]).astype(np.float32)
+    """The photos' crops (V, S, S, 3) uint8 and their crop cameras' rotations ``R_ray^T R`` (V, 3, 3)
+    float32 as ObjectViews (no masks)."""
+    cut = [cut_crop(photo, crop_size, margin) for photo in photos]
+    images = np.stack([crop for crop, _ in cut])
+    rotations = np.stack([R_ray.T @ photo.rotation for (_, R_ray), photo in zip(cut, photos)]).astype(np.float32)
     return ObjectViews(name=name, images=images, rotations=rotations, masks=None)
