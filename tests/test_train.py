@@ -166,7 +166,9 @@ def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, 
     """Training validation and the evaluation protocol on the same latents agree exactly."""
     trained = predictor.load(reference_run)
     names = renders.open_renders(tiny_renders).object_names("val")
-    directory = latent_cache.cache_dir(tiny_renders, trained.encoder_fingerprint, trained.crop_size, "none", 1)
+    directory = latent_cache.cache_dir(
+        tiny_renders, trained.encoder_fingerprint, trained.crop_size, latent_cache.background_key("none", 1)
+    )
     data = latent_cache.load(directory, names)
     validation = train.validate(trained, data, (4, 8), max_objects=2)
     objects = [renders.open_renders(tiny_renders).load(n) for n in names[:2]]
