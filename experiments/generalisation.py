@@ -27,44 +27,10 @@ from effgrot_jax import augment, inplane, photos, protocol
 NAME = "generalisation"
 DEFAULT_ROOT = Path.home() / ".cache" / "effgrot_jax" / "data"
 # name -> the data_gen arguments that render it (data_gen version 1 objects: the shipped models' test objects)
+_TEST_SET_ARGS = "--procedural-version 1 --procedural 50 --views 150 --size 64 --split-fractions 0 0 1".split()
 TEST_SETS = {
-    "procedural_test": [
-        "--procedural-version",
-        "1",
-        "--procedural",
-        "50",
-        "--views",
-        "150",
-        "--size",
-        "64",
-        "--seed",
-        "1",
-        "--split-fractions",
-        "0",
-        "0",
-        "1",
-    ],
-    "procedural_sphere_test": [
-        "--procedural-version",
-        "1",
-        "--procedural",
-        "50",
-        "--views",
-        "150",
-        "--size",
-        "64",
-        "--seed",
-        "3",
-        "--elevation",
-        "-90",
-        "90",
-        "--roll",
-        "30",
-        "--split-fractions",
-        "0",
-        "0",
-        "1",
-    ],
+    "procedural_test": [*_TEST_SET_ARGS, "--seed", "1"],
+    "procedural_sphere_test": [*_TEST_SET_ARGS, "--seed", "3", "--elevation", "-90", "90", "--roll", "30"],
 }
 DEV_MESHES = "dev_meshes_tabletop"
 

@@ -109,6 +109,7 @@ def test_real_results_file_has_every_section():
         "fig_attention",
         "fig_separation",
         "fig_threshold",
+        "generalisation",
     ):
         assert (EXPERIMENTS / f"{name}.py").is_file()
         common.read_section(EXPERIMENTS / "RESULTS.md", name)
@@ -423,3 +424,33 @@ def test_dev_meshes_offline_without_a_cached_download_is_a_clear_error(tmp_path,
     assert dev_meshes.main(["--cache", str(tmp_path), "--no-render"]) == 2
     message = capsys.readouterr().err
     assert "no wheel or sdist is cached" in message and str(tmp_path / "dev_meshes/download") in message
+
+
+def test_generalisation_runs_every_condition_and_writes_its_table(workspace, trained, tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    for name in ("procedural_test", "procedural_sphere_test", "dev_meshes_tabletop"):
+        (root / name).symlink_to(workspace["test"])
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n")
+    results = script("generalisation").main(
+        [
+            "--checkpoint",
+            str(trained),
+            "--data-root",
+            str(root),
+            "--refs",
+            "4,8",
+            "--readme",
+            str(readme),
+            *outputs(workspace),
+        ]
+    )
+    assert list(results) == [c.label for c in script("generalisation").CONDITIONS]
+    black, photos = results["procedural, tabletop, black"], results["procedural, tabletop, photos, jittered queries"]
+    # the same views and references: the oracle only sees rotations, the model sees other pixels
+    assert black["refs"]["4"]["oracle"] == photos["refs"]["4"]["oracle"]
+    assert black["refs"]["4"]["model"] != photos["refs"]["4"]["model"]
+    (table,) = section_tables(workspace, "generalisation")
+    assert len(table) == 1 + len(results) and table[0][0] == "condition"
+    assert common.read_section(readme, "generalisation")
