@@ -14,6 +14,18 @@ import numpy as np
 from effgrot_jax import conventions, rotations
 
 
+def _save(fig, path, dpi: int) -> Path:
+    """Writes ``fig`` as a PNG at ``path`` (folders made as needed), closes it, returns the path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def viewpoints(rotations_) -> np.ndarray:
     """Unit camera directions (N, 3) in object coordinates of rotations (N, 3, 3)."""
     return -np.asarray(rotations_, np.float64)[:, 2, :]
@@ -72,12 +84,7 @@ def plot_viewing_sphere(ref_rotations, gt_rotations, pred_rotations, path, title
     ax2d.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 AXIS_COLOURS = ("tab:red", "tab:green", "tab:blue")  # object x, y, z
@@ -132,12 +139,7 @@ def plot_prediction_check(shown: list[dict], ref_crops: np.ndarray, path, top: i
         for ax in row:
             ax.set_axis_off()
     fig.suptitle("predicted axes (x red, y green, z blue; ground truth dashed) | most attended references", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=100)
 
 
 def plot_camera_convention(path) -> Path:
@@ -180,9 +182,4 @@ def plot_camera_convention(path) -> Path:
     fig.suptitle(
         "R is the object-to-camera rotation in OpenCV camera axes: x_cam = R @ x_obj + t (BOP cam_R_m2c)", fontsize=10
     )
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
