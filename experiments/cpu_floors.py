@@ -29,18 +29,15 @@ import numpy as np
 
 from effgrot_jax import benchmark, encoders, model, rotations, runtime
 
-LIBRARIES = {
-    "YNNPACK": {
-        "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,"
-        "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
-    },
-    "Eigen": {"xla_cpu_experimental_ynn_fusion_type": ""},
+LIBRARIES = {  # "Eigen" (YNNPACK off) is what effgrot_jax.runtime applies
+    "YNNPACK": runtime.JAX_DEFAULT_OPTIONS,
+    "Eigen": runtime.CPU_OPTIONS,
+    "YNNPACK dots only": runtime.YNNPACK_DOTS_OPTIONS,
     "oneDNN": {
         "xla_cpu_experimental_ynn_fusion_type": "",
         "xla_cpu_use_onednn": True,
         "xla_cpu_experimental_onednn_fusion_type": "LIBRARY_FUSION_TYPE_DOT",
     },
-    "effgrot_jax.runtime": runtime.CPU_OPTIONS,
 }
 VIT_S_WEIGHT_BYTES = 85_000_000
 
@@ -89,11 +86,11 @@ def cases(rng):
                 (variables, references, latents),
                 num_queries,
                 "queries/s",
-                ("YNNPACK", "Eigen", "effgrot_jax.runtime"),
+                ("YNNPACK", "Eigen", "YNNPACK dots only"),
             )
         )
     weights = jnp.asarray(rng.random(VIT_S_WEIGHT_BYTES // 4, np.float32))
-    out.append(("read 85 MB float32", jnp.sum, (weights,), VIT_S_WEIGHT_BYTES / 1e9, "GB/s", ("effgrot_jax.runtime",)))
+    out.append(("read 85 MB float32", jnp.sum, (weights,), VIT_S_WEIGHT_BYTES / 1e9, "GB/s", ("Eigen",)))
     return out
 
 

@@ -58,6 +58,21 @@ def test_latent_batches_pick_the_indexed_entries():
     np.testing.assert_array_equal(batch["query_rotations"][:, 0, 0, 0], 1 + idx.objects)
 
 
+def test_references_from_their_own_cache():
+    data, references = _cached(variants=2), _cached(variants=3)
+    references = references._replace(latents=[x + 0.5 for x in references.latents])  # marks the reference cache
+    batches = input_pipeline.LatentBatches(data, 3, 3, (5,), 4, reference_data=references)
+    for step in range(5):
+        batch, idx = batches(step), batches.indices(step)
+        expected = idx.objects[:, None] * 1000 + idx.views * 10 + idx.variants
+        np.testing.assert_array_equal(batch["ref_latents"][..., 0, 0, 0], expected[:, :5] + 0.5)
+        np.testing.assert_array_equal(batch["query_latents"][..., 0, 0, 0], expected[:, 5:])
+        assert idx.variants[:, 5:].max() < 2
+    assert {int(j) for step in range(20) for j in batches.indices(step).variants[:, :5].ravel()} == {0, 1, 2}
+    with pytest.raises(ValueError, match="same objects and views"):
+        input_pipeline.LatentBatches(data, 3, 3, (5,), 4, reference_data=_cached(views=21))
+
+
 @pytest.mark.parametrize(
     "views, batch_objects, num_refs, num_queries, message",
     [

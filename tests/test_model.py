@@ -232,3 +232,36 @@ def test_vit_s_parameter_count():
     assert model.parameter_count(shapes["blocks_0"]) == 1_775_232
     assert model.parameter_count(transformer) == 21_303_552
     assert model.parameter_count(shapes) == 22_391_430
+
+
+def test_stem_starts_as_the_identity_then_learns():
+    """A stem added to a trained net computes what the net computed, and gradients reach the stem."""
+    plain, stemmed = _net(), _net(stem_width=8)
+    trained = _variables(plain)
+    variables = {**trained, "params": model.merge_params(_variables(stemmed)["params"], trained["params"])}
+    ref_latents, ref_R, query_latents = _object(5)
+    chex.assert_trees_all_close(
+        model.forward_6d(stemmed, variables, ref_latents, ref_R, query_latents),
+        model.forward_6d(plain, trained, ref_latents, ref_R, query_latents),
+        atol=1e-6,
+    )
+    refs = model.onboard(stemmed, variables, ref_latents, ref_R)
+    chex.assert_trees_all_close(
+        model.predict(stemmed, variables, refs, query_latents),
+        rotations.rot6d_to_matrix(model.forward_6d(stemmed, variables, ref_latents, ref_R, query_latents)),
+        atol=1e-5,
+    )
+
+    def loss(params):
+        return jnp.sum(model.forward_6d(stemmed, {**variables, "params": params}, ref_latents, ref_R, query_latents))
+
+    grads = jax.grad(loss)(variables["params"])
+    assert float(jnp.max(jnp.abs(grads["stem"]["modulation"]["kernel"]))) > 0
+
+
+def test_merge_params_refuses_parameters_that_do_not_fit():
+    small, wide = _variables(_net())["params"], _variables(_net(embed_dim=64))["params"]
+    with pytest.raises(ValueError, match="does not fit"):
+        model.merge_params(wide, small)
+    with pytest.raises(ValueError, match="stem_width"):
+        model.EffGRot(stem_width=-1)

@@ -354,6 +354,14 @@ def test_two_datasets_with_corrupted_views_and_an_init_checkpoint(make_renders, 
     moved = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), state.params, start.params)
     assert 0 < max(jax.tree.leaves(moved)) < 0.1  # two small steps away from the start, not a fresh init
 
+    config.model.stem_width = 4  # grows a stem on the trained net; references from their own cache
+    config.data.update(separate_references=True, reference_variants=1)
+    config.data.reference_corruption.update(photometric=True)
+    batches, val_data = train._open_data(config, encoder, progress=False)[:2]
+    assert batches.reference_data.latents[0].shape[1] == 1 and set(val_data) == {"queries", "references"}
+    state = train.train_and_evaluate(config, tmp_path / "stem", progress=False, encoder=encoder)
+    assert float(jnp.max(jnp.abs(state.params["stem"]["modulation"]["kernel"]))) > 0
+
     config.model.embed_dim = 16
     with pytest.raises(ValueError, match="init.checkpoint"):
         train.train_and_evaluate(config, tmp_path / "other", progress=False, encoder=encoder)

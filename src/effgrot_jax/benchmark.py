@@ -20,7 +20,7 @@ and the minimum (the least disturbed by other processes). The XLA CPU options of
 :mod:`effgrot_jax.runtime` are in force, as for every user (``EFFGROT_XLA_DEFAULTS=0`` measures
 JAX's defaults). Memory: the process RSS high-water mark once everything ran (one number for all
 rows). ``--xla-variants`` adds our rows compiled with jaxlib's default XLA CPU options and with
-YNNPACK off (compiler options of those compilations, same process: the before/after of
+YNNPACK for dot fusions only (compiler options of those compilations, same process: the before/after of
 :mod:`effgrot_jax.runtime`); ``--bf16-variants`` our rows in bfloat16. Variant rows run the computation ``Predictor.predict``
 jits, jitted here. Encoder weights: real ones where found locally (never downloaded here), else
 random; latency does not depend on them (the shipped model's row needs its TAEF2 weights).
@@ -49,7 +49,10 @@ from effgrot_jax import encoders, model, predictor, rotations, runtime
 from effgrot_jax.validation import check_images
 
 CROP = 64
-XLA_VARIANTS = {"XLA: jaxlib defaults": runtime.JAX_DEFAULT_OPTIONS, "XLA: YNNPACK off": runtime.YNNPACK_OFF_OPTIONS}
+XLA_VARIANTS = {
+    "XLA: jaxlib defaults": runtime.JAX_DEFAULT_OPTIONS,
+    "XLA: YNNPACK dots only": runtime.YNNPACK_DOTS_OPTIONS,
+}
 BFLOAT16_VARIANTS = {"bf16 transformer": False, "bf16 encoder + transformer": True}  # label: encoder in bf16 too
 SHIPPED = predictor.DEFAULT_MODEL
 PEER = Path(__file__).resolve().parents[2] / "experiments" / "torch_peer.py"

@@ -64,13 +64,20 @@ def sample_indices(
     num_refs: Sequence[int],
     num_queries: int,
     num_variants: int = 1,
+    num_reference_variants: int | None = None,
 ) -> BatchIndices:
-    """The indices of batch ``step``: a pure function of its arguments."""
+    """The indices of batch ``step``: a pure function of its arguments.
+
+    ``num_reference_variants``: the references' variants count when they come from a cache of
+    their own (None: the same ``num_variants`` as the queries).
+    """
     rng = np.random.default_rng([seed, step])
     k = int(num_refs[rng.integers(len(num_refs))])
     objects = rng.choice(len(views_per_object), batch_objects, replace=False)
     views = np.stack([rng.permutation(views_per_object[o])[: k + num_queries] for o in objects])
     variants = rng.integers(num_variants, size=views.shape)
+    if num_reference_variants is not None:
+        variants[:, :k] = rng.integers(num_reference_variants, size=(batch_objects, k))
     return BatchIndices(objects, views, variants, k)
 
 
@@ -85,15 +92,30 @@ def split_refs_queries(latents: np.ndarray, rots: np.ndarray, num_refs: int) -> 
 
 
 class LatentBatches:
-    """Batches from cached latents in RAM: ``batches(step) -> dict`` (see the module docstring)."""
+    """Batches from cached latents in RAM: ``batches(step) -> dict`` (see the module docstring).
+
+    ``reference_data``: the same objects and views cached another way (say, with the ground-truth
+    box while ``data`` has jittered ones), to draw the references from; None: ``data`` serves both.
+    """
 
     def __init__(
-        self, data: latent_cache.CachedLatents, seed: int, batch_objects: int, num_refs: Sequence[int], num_queries: int
+        self,
+        data: latent_cache.CachedLatents,
+        seed: int,
+        batch_objects: int,
+        num_refs: Sequence[int],
+        num_queries: int,
+        reference_data: latent_cache.CachedLatents | None = None,
     ):
         self.data, self.seed = data, seed
         self.views_per_object = [len(r) for r in data.rotations]
         self.batch_objects, self.num_refs, self.num_queries = batch_objects, tuple(num_refs), num_queries
         check_sampling(self.views_per_object, data.names, batch_objects, self.num_refs, num_queries)
+        if reference_data is not None and (
+            reference_data.names != data.names or [len(r) for r in reference_data.rotations] != self.views_per_object
+        ):
+            raise ValueError("LatentBatches: `reference_data` must hold the same objects and views as `data`")
+        self.reference_data = reference_data
 
     def indices(self, step: int) -> BatchIndices:
         return sample_indices(
@@ -104,13 +126,22 @@ class LatentBatches:
             self.num_refs,
             self.num_queries,
             self.data.latents[0].shape[1],
+            None if self.reference_data is None else self.reference_data.latents[0].shape[1],
         )
 
     def __call__(self, step: int) -> dict[str, np.ndarray]:
         idx = self.indices(step)
-        latents = np.stack([self.data.latents[o][v, j] for o, v, j in zip(idx.objects, idx.views, idx.variants)])
+        k = idx.num_refs
+        ref_source = self.data if self.reference_data is None else self.reference_data
+        pick = lambda source, o, v, j: source.latents[o][v, j]  # noqa: E731
+        latents = np.stack(
+            [
+                np.concatenate([pick(ref_source, o, v[:k], j[:k]), pick(self.data, o, v[k:], j[k:])])
+                for o, v, j in zip(idx.objects, idx.views, idx.variants)
+            ]
+        )
         rots = np.stack([self.data.rotations[o][v] for o, v in zip(idx.objects, idx.views)])
-        return split_refs_queries(latents, rots, idx.num_refs)
+        return split_refs_queries(latents, rots, k)
 
 
 class OnTheFlyBatches:

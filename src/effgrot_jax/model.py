@@ -1,7 +1,10 @@
 """The Eff-GRot network: a set transformer over reference and query latents that regresses 6D rotations.
 
 Tokens: every latent ``(h, w, C)`` is standardised per channel with ``variables['latent_stats']``
-(fixed, measured on the training set), flattened and projected linearly to ``embed_dim``.
+(fixed, measured on the training set), optionally modulated by a small convolutional stem
+(``stem_width > 0``: per position a scale and shift computed from its 7x7 neighbourhood, so the
+token can weigh object positions apart from background ones), flattened and projected linearly
+to ``embed_dim``.
 References add ``MLP_rot(6D(R))``; queries add a learnable mask vector. There is no positional
 embedding (references are a set). A pre-LN transformer (ViT-S by default, LayerScale as in
 DINOv2), a final LayerNorm and a two-layer head map each query token to 6D, then Gram-Schmidt.
@@ -27,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
-from flax import struct
+from flax import struct, traverse_util
 
 from effgrot_jax import rotations, validation
 
@@ -97,6 +100,26 @@ class Block(nn.Module):
         return self.residual_updates(x, attended), weights
 
 
+class LatentStem(nn.Module):
+    """Standardised latents (N, h, w, C) -> the same latents, scaled and shifted per position.
+
+    ``x * (1 + scale) + shift``, with (scale, shift) from three 3x3 convolutions (the last one
+    zero-initialised: the stem starts as the identity).
+    """
+
+    width: int
+    dtype: jnp.dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        channels = x.shape[-1]
+        conv = functools.partial(nn.Conv, kernel_size=(3, 3), padding="SAME", dtype=self.dtype)
+        h = _gelu(conv(self.width, name="conv1")(x))
+        h = _gelu(conv(self.width, name="conv2")(h))
+        scale, shift = jnp.split(conv(2 * channels, kernel_init=nn.initializers.zeros, name="modulation")(h), 2, -1)
+        return x * (1 + scale) + shift
+
+
 @struct.dataclass
 class References:
     """Onboarded references of one object (add a leading axis to batch objects).
@@ -119,6 +142,9 @@ class EffGRot(nn.Module):
     (1.0 for training from scratch; DINOv2 uses 1e-5, and :func:`effgrot_jax.dinov2.load_dinov2`
     overwrites the gammas anyway). attention: ``'query_isolation'`` or ``'full'``.
     dtype: compute dtype name (``'float32'``, ``'bfloat16'``); parameters stay float32.
+    stem_width: channels of the convolutional stem (three 3x3 convolutions over the latent; the last
+    one outputs a scale and a shift per latent channel and starts at zero, so a net with a stem
+    starts out computing exactly what the same net without one computes); 0: no stem.
 
     Use the module functions of this file rather than ``apply`` directly: they standardise the
     latents with ``variables['latent_stats']``.
@@ -131,8 +157,11 @@ class EffGRot(nn.Module):
     layerscale_init: float = 1.0
     attention: str = "query_isolation"
     dtype: str = "float32"
+    stem_width: int = 0
 
     def __post_init__(self):
+        if self.stem_width < 0:
+            raise ValueError(f"EffGRot: stem_width must be >= 0, got {self.stem_width}")
         if self.embed_dim <= 0 or self.depth <= 0 or self.num_heads <= 0:
             raise ValueError(
                 f"EffGRot: embed_dim, depth, num_heads must be positive, got {self.embed_dim}, {self.depth}, {self.num_heads}"
@@ -146,6 +175,7 @@ class EffGRot(nn.Module):
 
     def setup(self):
         d, dt = self.embed_dim, jnp.dtype(self.dtype)
+        self.stem = LatentStem(self.stem_width, dt) if self.stem_width else None
         self.latent_proj = nn.Dense(d, dtype=dt)
         self.rot_fc1 = nn.Dense(d, dtype=dt)
         self.rot_fc2 = nn.Dense(d, dtype=dt)
@@ -161,11 +191,17 @@ class EffGRot(nn.Module):
     def embed_references(self, latents: jax.Array, ref_rotations: jax.Array) -> jax.Array:
         """Standardised latents (K, h, w, C), rotations (K, 3, 3) -> tokens (K, d)."""
         rot_embedding = self.rot_fc2(_gelu(self.rot_fc1(rotations.matrix_to_rot6d(ref_rotations))))
-        return self.latent_proj(latents.reshape(latents.shape[0], -1)) + rot_embedding
+        return self.latent_tokens(latents) + rot_embedding
 
     def embed_queries(self, latents: jax.Array) -> jax.Array:
         """Standardised latents (Q, h, w, C) -> tokens (Q, d)."""
-        return self.latent_proj(latents.reshape(latents.shape[0], -1)) + self.mask_token
+        return self.latent_tokens(latents) + self.mask_token
+
+    def latent_tokens(self, latents: jax.Array) -> jax.Array:
+        """Standardised latents (N, h, w, C) -> (N, d), before the rotation embedding or mask token."""
+        if self.stem is not None:
+            latents = self.stem(latents)
+        return self.latent_proj(latents.reshape(latents.shape[0], -1))
 
     def head(self, tokens: jax.Array) -> jax.Array:
         """Transformer outputs (Q, d) -> 6D (Q, 6) float32."""
@@ -346,6 +382,18 @@ def _predict(net, variables, references, query_latents, return_attention):
         return R
     over_refs = jnp.mean(weights[..., : references.tokens.shape[0]], axis=1)
     return R, over_refs / jnp.sum(over_refs, axis=-1, keepdims=True)
+
+
+def merge_params(fresh: dict, trained: dict) -> dict:
+    """``fresh`` parameters with every leaf of ``trained`` put in its place; leaves only ``fresh``
+    has (a stem added to a trained net) keep their initialisation. Raises ValueError where
+    ``trained`` has a leaf ``fresh`` lacks or one of another shape."""
+    flat_fresh, flat_trained = traverse_util.flatten_dict(fresh), traverse_util.flatten_dict(trained)
+    for path, leaf in flat_trained.items():
+        if path not in flat_fresh or flat_fresh[path].shape != leaf.shape:
+            found = "missing" if path not in flat_fresh else flat_fresh[path].shape
+            raise ValueError(f"trained parameter {'/'.join(path)} {leaf.shape} does not fit the net ({found})")
+    return traverse_util.unflatten_dict({**flat_fresh, **{k: jnp.asarray(v) for k, v in flat_trained.items()}})
 
 
 def parameter_count(params) -> int:

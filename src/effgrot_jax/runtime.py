@@ -2,9 +2,10 @@
 
 jaxlib 0.10.2 sends CPU convolutions and dots to YNNPACK by default
 (``--xla_cpu_experimental_ynn_fusion_type`` = individual convolutions and dots). On this project's
-CPUs, quiet, its convolutions are slower than XLA's own (Eigen) ones, while its fused dots are
-faster for a batch of queries, so :data:`CPU_OPTIONS` keeps YNNPACK for dot fusions only (README,
-"Latency", has the measurements and their limits).
+CPUs, quiet, both are slower than XLA's own (Eigen) kernels for this model: in two interleaved A/B
+runs of the benchmark, YNNPACK off was the fastest setting at one query and at 30 queries, ahead of
+YNNPACK for dot fusions only (this module's previous choice) and of jaxlib's defaults. So
+:data:`CPU_OPTIONS` turns YNNPACK off (README, "Latency", has the measurements and their limits).
 
 The options are appended to ``$XLA_FLAGS`` when ``effgrot_jax`` is imported, before JAX creates its
 CPU backend (XLA reads the variable then, once per process). An option already named in the
@@ -20,14 +21,14 @@ import warnings
 from collections.abc import Mapping, MutableMapping
 
 OPT_OUT_VARIABLE = "EFFGROT_XLA_DEFAULTS"
-CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
-# For A/B measurements (as compiler options of one compilation): jaxlib 0.10.2's own choice, and all
-# of YNNPACK off.
+CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+# For A/B measurements (as compiler options of one compilation): jaxlib 0.10.2's own choice, and
+# YNNPACK for dot fusions only.
 JAX_DEFAULT_OPTIONS = {
     "xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION,"
     "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"
 }
-YNNPACK_OFF_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+YNNPACK_DOTS_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
 
 
 def merged_xla_flags(user_flags: str, options: Mapping[str, str]) -> str:

@@ -166,9 +166,16 @@ def local_copy(tree):
 # ----------------------------------------------------------------------------- validation
 
 
-def validate(bundle: predictor.Predictor, data: latent_cache.CachedLatents, refs, max_objects: int) -> dict[str, float]:
+def validate(
+    bundle: predictor.Predictor,
+    data: latent_cache.CachedLatents,
+    refs,
+    max_objects: int,
+    reference_data: latent_cache.CachedLatents | None = None,
+) -> dict[str, float]:
     """Acc@15 of the model and of the nearest-reference oracle on held-out objects, by ``protocol``
-    (the evaluation CLI's protocol and metrics) on each view's first background variant.
+    (the evaluation CLI's protocol and metrics) on each view's first background variant;
+    references from ``reference_data`` where given (the same objects cached another way).
 
     Keys ``val/acc15@K``, ``val/oracle_acc15@K`` (averages over objects).
     """
@@ -177,7 +184,8 @@ def validate(bundle: predictor.Predictor, data: latent_cache.CachedLatents, refs
         ObjectViews(f"{i}/{name}", None, rots, None) for i, (name, rots) in enumerate(zip(data.names, data.rotations))
     ]
     objects = objects[:max_objects]
-    latents = [(x[:, 0], None) for x in data.latents[:max_objects]]
+    pools = data if reference_data is None else reference_data
+    latents = [(pool[:, 0], x[:, 0]) for pool, x in zip(pools.latents[:max_objects], data.latents[:max_objects])]
     results = protocol.evaluate_objects(bundle, objects, refs, latents=latents)["refs"]
     return {
         f"val/{prefix}acc15@{k}": entry[method]["acc15"]
@@ -196,6 +204,8 @@ def _check_config(config) -> None:
         raise ValueError(f"`config.train.num_steps` must be >= 1, got {config.train.num_steps}")
     if config.data.crop_size % 8:
         raise ValueError(f"`config.data.crop_size` must be a multiple of 8, got {config.data.crop_size}")
+    if config.data.separate_references and config.data.on_the_fly_encoding:
+        raise ValueError("`config.data.separate_references` needs cached latents; unset `on_the_fly_encoding`")
     if config.train.batch_objects % jax.device_count():
         raise ValueError(
             f"`config.train.batch_objects`={config.train.batch_objects} must be divisible by the "
@@ -230,7 +240,10 @@ def _concat(parts: list[latent_cache.CachedLatents]) -> latent_cache.CachedLaten
 
 
 def _open_data(config, encoder, progress: bool):
-    """Validates the datasets; returns (training batches, validation latents or None, latent stats, (h, w, C))."""
+    """Validates the datasets; returns (training batches, validation latents or None, latent stats, (h, w, C)).
+
+    Validation latents: ``{"queries": CachedLatents}``, plus ``"references"`` with separate references.
+    """
     d, t = config.data, config.train
     datasets = []  # (path, dataset, train names, val names)
     for data_path in data_paths(config):
@@ -250,27 +263,33 @@ def _open_data(config, encoder, progress: bool):
             f"{sum(len(train) for _, _, train, _ in datasets)} objects"
         )
 
-    train_parts, val_parts = [], []
+    roles = {"queries": (d.corruption, d.background_variants)}  # role -> (corruption, variants)
+    if d.separate_references:
+        roles["references"] = (d.reference_corruption, d.reference_variants)
+    train_parts, val_parts = {role: [] for role in roles}, {role: [] for role in roles}
     for data_path, dataset, train_names, val_names in datasets:
-        build = functools.partial(
-            latent_cache.build,
-            dataset,
-            data_path,
-            encoder,
-            crop_size=d.crop_size,
-            backgrounds=d.backgrounds,
-            variants=d.background_variants,
-            batch_size=d.encode_batch_size,
-            progress=progress,
-            corruption=augment.Corruption(**d.corruption.to_dict()),
-            mix=augment.BackgroundMix(**d.background_mix.to_dict()),
-        )
-        val_names = val_names[: config.eval.max_objects - sum(len(v.names) for v in val_parts)]
-        if val_names:
-            val_parts.append(latent_cache.load(build(val_names), val_names))
-        # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
-        train_parts.append(latent_cache.load(build(train_names), train_names))
-    train_data, val_data = _concat(train_parts), (_concat(val_parts) if val_parts else None)
+        val_names = val_names[: config.eval.max_objects - sum(len(v.names) for v in val_parts["queries"])]
+        for role, (corruption, variants) in roles.items():
+            build = functools.partial(
+                latent_cache.build,
+                dataset,
+                data_path,
+                encoder,
+                crop_size=d.crop_size,
+                backgrounds=d.backgrounds,
+                variants=variants,
+                batch_size=d.encode_batch_size,
+                progress=progress,
+                corruption=augment.Corruption(**corruption.to_dict()),
+                mix=augment.BackgroundMix(**d.background_mix.to_dict()),
+            )
+            if val_names:
+                val_parts[role].append(latent_cache.load(build(val_names), val_names))
+            # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
+            train_parts[role].append(latent_cache.load(build(train_names), train_names))
+    train_data = _concat(train_parts["queries"])
+    val_data = {role: _concat(parts) for role, parts in val_parts.items()} if val_parts["queries"] else None
+    reference_data = _concat(train_parts["references"]) if d.separate_references else None
     if d.on_the_fly_encoding:
         objects = [dataset.load(n) for _, dataset, train_names, _ in datasets for n in train_names]
         encode = encoders.make_batched_encode(encoder, d.encode_batch_size)
@@ -278,20 +297,24 @@ def _open_data(config, encoder, progress: bool):
             objects, encode, config.seed, t.batch_objects, t.num_refs, t.num_queries, d.crop_size, d.backgrounds
         )
     else:
-        batches = input_pipeline.LatentBatches(train_data, config.seed, t.batch_objects, t.num_refs, t.num_queries)
+        batches = input_pipeline.LatentBatches(
+            train_data, config.seed, t.batch_objects, t.num_refs, t.num_queries, reference_data
+        )
     return batches, val_data, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
 
 
 def _load_init_checkpoint(config, encoder) -> predictor.Predictor:
-    """The trained model ``config.init.checkpoint`` names, checked against this run's encoder and network."""
+    """The trained model ``config.init.checkpoint`` names, checked against this run's encoder and
+    network (which may add a stem the trained one lacks: it starts as the identity)."""
     try:
         trained = predictor.load(config.init.checkpoint, encoder)
     except ValueError as error:
         raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint}: {error}") from None
-    if trained.net != model.net_from_config(config.model):
+    net = model.net_from_config(config.model)
+    adds_stem = trained.net.stem_width == 0 and trained.net.clone(stem_width=net.stem_width) == net
+    if trained.net != net and not adds_stem:
         raise ValueError(
-            f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, "
-            f"but `config.model` gives {model.net_from_config(config.model)}"
+            f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, but `config.model` gives {net}"
         )
     return trained
 
@@ -366,7 +389,7 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
             state._replace(params=variables["params"], opt_state=optimizer.init(variables["params"])), mesh
         )
     if start_from is not None:
-        params = jax.tree.map(jnp.asarray, start_from.variables["params"])
+        params = model.merge_params(local_copy(state.params), start_from.variables["params"])
         state = replicate(state._replace(params=params, opt_state=optimizer.init(params)), mesh)
     mgr = checkpoint.manager(workdir, keep=config.checkpoint.keep)
     if mgr.latest_step() is not None:
@@ -412,7 +435,9 @@ def train_loop(
         if val_data is not None and (done % config.eval.every_steps == 0 or done == num_steps):
             variables = local_copy({"params": state.params, "latent_stats": state.latent_stats})
             bundle = predictor.Predictor(net, variables, encoder, config.data.crop_size)
-            results = validate(bundle, val_data, config.eval.refs, config.eval.max_objects)
+            results = validate(
+                bundle, val_data["queries"], config.eval.refs, config.eval.max_objects, val_data.get("references")
+            )
             log.write(done, results)
             bar.write(f"step {done}: " + ", ".join(f"{k} {v:.1f}" for k, v in results.items()))
         if done % config.checkpoint.every_steps == 0 or done == num_steps:

@@ -71,6 +71,15 @@ def get_config() -> ml_collections.ConfigDict:
             corruption=ml_collections.ConfigDict(
                 dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
             ),
+            # References as a user onboards them: with separate_references, every training
+            # object's references come from a cache of their own (`reference_variants` variants per
+            # view, made with `reference_corruption`, e.g. backgrounds but the ground-truth box), the
+            # queries from the cache above.
+            separate_references=False,
+            reference_variants=1,
+            reference_corruption=ml_collections.ConfigDict(
+                dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
+            ),
             on_the_fly_encoding=False,  # encode every batch with fresh backgrounds instead of the cache
             encode_batch_size=64,
         )
