@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import model, rotations
+from effgrot_jax import inplane, model, rotations
 from effgrot_jax.predictor import Predictor, load_onboarded
 
 CROP = 16
@@ -69,6 +69,17 @@ def test_predict_matches_model_on_resized_latents(onboarded):
     # Latents in, the same rotations out.
     chex.assert_trees_all_close(predictor.predict_latents(obj, predictor.encode(queries)), R, atol=1e-5)
     assert predictor.latent_shape == (CROP // 8, CROP // 8, CHANNELS) and predictor.embed_dim == 32
+
+
+def test_inplane_augmented_references_are_the_rolled_views(onboarded):
+    predictor, _, ref_R = onboarded
+    images = _images(6, size=CROP)
+    augmented = predictor.onboard(images, ref_R, inplane_aug=True)
+    rolled_images, rolled_R = inplane.augment_inplane(images.astype(np.float32) / 255.0, ref_R)
+    expected = predictor.onboard(rolled_images, rolled_R)
+    assert augmented.rotations.shape == (6 * len(inplane.INPLANE_ANGLES_DEG), 3, 3)
+    chex.assert_trees_all_close(augmented.rotations, rolled_R, atol=1e-6)
+    chex.assert_trees_all_close(augmented.references.tokens, expected.references.tokens, atol=1e-5)
 
 
 def test_attention_output(onboarded):

@@ -44,7 +44,7 @@ import numpy as np
 from flax import traverse_util
 from safetensors.numpy import load_file, save
 
-from effgrot_jax import checkpoint, crop_camera, encoders, model, rotations, validation
+from effgrot_jax import checkpoint, crop_camera, encoders, inplane, model, rotations, validation
 from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.files import write_bytes_atomic
 
@@ -144,11 +144,18 @@ class Predictor:
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
         return Onboarded(model.onboard(self.net, self.variables, latents, ref_rotations), ref_rotations)
 
-    def onboard(self, images, ref_rotations) -> Onboarded:
-        """References from images (K, H, W, 3) and their rotations (K, 3, 3)."""
+    def onboard(self, images, ref_rotations, inplane_aug: bool = False) -> Onboarded:
+        """References from images (K, H, W, 3) and their rotations (K, 3, 3).
+
+        ``inplane_aug``: also every reference rolled in-plane by each of
+        ``inplane.INPLANE_ANGLES_DEG`` (image and rotation together, paper 4.1): 5x the references,
+        for queries seen with camera roll the references lack (each query then costs more).
+        """
         images = self._prepare(images, "images")
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
-        rotations.check_rotations(ref_rotations, "rotations")
+        ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
+        if inplane_aug:
+            images, ref_rotations = inplane.augment_inplane(images, ref_rotations)
         return self.onboard_latents(self._encode(images), ref_rotations)
 
     def _check_onboarded(self, onboarded) -> None:
