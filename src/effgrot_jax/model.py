@@ -2,8 +2,8 @@
 
 Tokens: every latent ``(h, w, C)`` is standardised per channel with ``variables['latent_stats']``
 (fixed, measured on the training set), optionally modulated by a small convolutional stem
-(``stem_width > 0``: per position a scale and shift computed from its 7x7 neighbourhood, so the
-token can weigh object positions apart from background ones), flattened and projected linearly
+(``stem_width > 0``: per position a scale and shift computed from that position and the whole
+crop's mean, so the token can weigh object positions apart from background ones), flattened and projected linearly
 to ``embed_dim``.
 References add ``MLP_rot(6D(R))``; queries add a learnable mask vector. There is no positional
 embedding (references are a set). A pre-LN transformer (ViT-S by default, LayerScale as in
@@ -103,8 +103,10 @@ class Block(nn.Module):
 class LatentStem(nn.Module):
     """Standardised latents (N, h, w, C) -> the same latents, scaled and shifted per position.
 
-    ``x * (1 + scale) + shift``, with (scale, shift) from three 3x3 convolutions (the last one
-    zero-initialised: the stem starts as the identity).
+    ``x * (1 + scale) + shift``, with (scale, shift) from a per-position MLP that also sees the
+    mean of its first layer over all positions (the crop's context); the last layer starts at
+    zero, so the stem starts as the identity. Per-position layers rather than 3x3 convolutions:
+    on XLA's CPU backend those made a training step about twice as slow (train_benchmark).
     """
 
     width: int
@@ -113,10 +115,11 @@ class LatentStem(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         channels = x.shape[-1]
-        conv = functools.partial(nn.Conv, kernel_size=(3, 3), padding="SAME", dtype=self.dtype)
-        h = _gelu(conv(self.width, name="conv1")(x))
-        h = _gelu(conv(self.width, name="conv2")(h))
-        scale, shift = jnp.split(conv(2 * channels, kernel_init=nn.initializers.zeros, name="modulation")(h), 2, -1)
+        dense = functools.partial(nn.Dense, dtype=self.dtype)
+        h = _gelu(dense(self.width, name="fc1")(x))
+        context = jnp.mean(h, axis=(1, 2), keepdims=True)
+        h = _gelu(dense(self.width, name="fc2")(h) + dense(self.width, use_bias=False, name="context")(context))
+        scale, shift = jnp.split(dense(2 * channels, kernel_init=nn.initializers.zeros, name="modulation")(h), 2, -1)
         return x * (1 + scale) + shift
 
 
@@ -142,9 +145,9 @@ class EffGRot(nn.Module):
     (1.0 for training from scratch; DINOv2 uses 1e-5, and :func:`effgrot_jax.dinov2.load_dinov2`
     overwrites the gammas anyway). attention: ``'query_isolation'`` or ``'full'``.
     dtype: compute dtype name (``'float32'``, ``'bfloat16'``); parameters stay float32.
-    stem_width: channels of the convolutional stem (three 3x3 convolutions over the latent; the last
-    one outputs a scale and a shift per latent channel and starts at zero, so a net with a stem
-    starts out computing exactly what the same net without one computes); 0: no stem.
+    stem_width: hidden width of the latent stem (:class:`LatentStem`; its last layer outputs a scale
+    and a shift per latent channel and starts at zero, so a net with a stem starts out computing
+    exactly what the same net without one computes); 0: no stem.
 
     Use the module functions of this file rather than ``apply`` directly: they standardise the
     latents with ``variables['latent_stats']``.

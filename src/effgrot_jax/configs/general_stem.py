@@ -1,9 +1,10 @@
-"""general.py's model grown a convolutional stem, trained on references as a user onboards them.
+"""general.py's model grown a latent stem, trained on references as a user onboards them.
 
 Two changes to general.py, measured together (experiments/RESULTS.md, "Generalisation"):
-- ``model.stem_width=64``: a three-layer convolutional stem scales and shifts every latent position
-  before the linear token (model.LatentStem), so the token can tell object positions from background
-  ones; it starts as the identity, so training starts exactly where general.py's model is.
+- ``model.stem_width=32``: a small per-position MLP, with the crop's mean as context, scales and
+  shifts every latent position before the linear token (model.LatentStem), so the token can tell
+  object positions from background ones; it starts as the identity, so training starts exactly
+  where general.py's model is.
 - ``data.separate_references``: references come from their own cache, on the same background mix but
   with the ground-truth box and no occluder (as when a user onboards an object); queries keep
   general.py's jittered, occluded variants.
@@ -28,8 +29,8 @@ GENERAL_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "gen
 def get_config() -> ml_collections.ConfigDict:
     config = general.get_config()
     config.init.checkpoint = GENERAL_MODEL
-    config.model.stem_width = 64
-    config.train.num_steps = 10000
+    config.model.stem_width = 32
+    config.train.num_steps = 8000
     config.optimizer.update(lr=1e-4, warmup_steps=300, end_lr=1e-5)
     config.data.update(separate_references=True, reference_variants=1)
     config.data.reference_corruption.update(shift=0.0, scale=0.0, photometric=True, occluder_prob=0.0, clean_prob=0.1)
