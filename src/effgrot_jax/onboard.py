@@ -35,7 +35,7 @@ from effgrot_jax.files import write_bytes_atomic, write_text_atomic
 OBJECT_FORMAT, OBJECT_FORMAT_VERSION = "effgrot-object", 1
 OBJECT_JSON, CROPS = "object.json", "reference_crops"
 CANDIDATES_PER_REFERENCE = 50
-DEFAULT_MODEL = Path(__file__).parent / "pretrained" / "cpu"
+DEFAULT_MODEL = predictor.BLACK_BACKGROUND_MODEL
 
 
 class OnboardedObject(NamedTuple):

@@ -240,6 +240,7 @@ class Predictor:
 # viewpoint, configs/general.py) and ``cpu`` (black backgrounds only, configs/cpu.py; the start of general's training).
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 DEFAULT_MODEL = PRETRAINED_DIR / "general"
+BLACK_BACKGROUND_MODEL = PRETRAINED_DIR / "cpu"  # trained on black backgrounds only (onboard's default)
 
 
 def _write_safetensors(path: Path, arrays: dict) -> None:

@@ -1,4 +1,5 @@
-"""general.py's model grown a latent stem, trained on references as a user onboards them.
+"""The shipped model (pretrained/general): general.py's model (pretrained/general_v1) grown a latent
+stem, trained on references as a user onboards them.
 
 Two changes to general.py, measured together (experiments/RESULTS.md, "Generalisation"):
 - ``model.stem_width=32``: a small per-position MLP, with the crop's mean as context, scales and
@@ -14,7 +15,8 @@ Two changes to general.py, measured together (experiments/RESULTS.md, "Generalis
         --workdir ~/.cache/effgrot_jax/runs/general_stem
 
 (the datasets and general.py's query caches as in general.py; the reference caches are built on
-first use, one encoder pass per view: about 660 objects x 100 views.)
+first use, one encoder pass per view: 660 objects x 100 views, 17 minutes on 2 quiet cores, 1.7 s
+per object. The 8,000 steps then ran at 3.6-3.9 steps/s, about 37 minutes.)
 """
 
 from pathlib import Path
@@ -23,12 +25,12 @@ import ml_collections
 
 from effgrot_jax.configs import general
 
-GENERAL_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
+GENERAL_V1_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v1")
 
 
 def get_config() -> ml_collections.ConfigDict:
     config = general.get_config()
-    config.init.checkpoint = GENERAL_MODEL
+    config.init.checkpoint = GENERAL_V1_MODEL
     config.model.stem_width = 32
     config.train.num_steps = 8000
     config.optimizer.update(lr=1e-4, warmup_steps=300, end_lr=1e-5)
