@@ -1,10 +1,10 @@
 """The Eff-GRot network: a set transformer over reference and query latents that regresses 6D rotations.
 
 Tokens: every latent ``(h, w, C)`` is standardised per channel with ``variables['latent_stats']``
-(fixed, measured on the training set), optionally modulated by a small convolutional stem
+(fixed, measured on the training set), optionally modulated by a small latent stem
 (``stem_width > 0``: per position a scale and shift computed from that position and the whole
-crop's mean, so the token can weigh object positions apart from background ones), flattened and projected linearly
-to ``embed_dim``.
+crop's mean, so the token can weigh object positions apart from background ones), flattened and
+projected linearly to ``embed_dim``.
 References add ``MLP_rot(6D(R))``; queries add a learnable mask vector. There is no positional
 embedding (references are a set). A pre-LN transformer (ViT-S by default, LayerScale as in
 DINOv2), a final LayerNorm and a two-layer head map each query token to 6D, then Gram-Schmidt.

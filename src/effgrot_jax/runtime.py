@@ -2,10 +2,11 @@
 
 jaxlib 0.10.2 sends CPU convolutions and dots to YNNPACK by default
 (``--xla_cpu_experimental_ynn_fusion_type`` = individual convolutions and dots). On this project's
-CPUs, quiet, both are slower than XLA's own (Eigen) kernels for this model: in two interleaved A/B
-runs of the benchmark, YNNPACK off was the fastest setting at one query and at 30 queries, ahead of
-YNNPACK for dot fusions only (this module's previous choice) and of jaxlib's defaults. So
-:data:`CPU_OPTIONS` turns YNNPACK off (README, "Latency", has the measurements and their limits).
+CPUs, quiet, both are slower than XLA's own (Eigen) kernels for this model: in three of four
+interleaved A/B runs of the benchmark, YNNPACK off was the fastest setting at one query and at 30
+queries, ahead of YNNPACK for dot fusions only (this module's previous choice) and of jaxlib's
+defaults; about 5% over the four runs, a small gain. So :data:`CPU_OPTIONS` turns YNNPACK off
+(README, "Latency", has the measurements and their limits).
 
 The options are appended to ``$XLA_FLAGS`` when ``effgrot_jax`` is imported, before JAX creates its
 CPU backend (XLA reads the variable then, once per process). An option already named in the

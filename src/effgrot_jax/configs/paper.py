@@ -23,7 +23,7 @@ def get_config() -> ml_collections.ConfigDict:
             layerscale_init=1.0,
             attention="query_isolation",
             dtype="float32",
-            stem_width=0,  # channels of the convolutional latent stem (model.LatentStem); 0: none
+            stem_width=0,  # hidden width of the latent stem (model.LatentStem); 0: none
         )
     )
     # Optional DINOv2 checkpoint loaded into the freshly initialised transformer.
