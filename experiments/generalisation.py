@@ -66,11 +66,11 @@ def ensure_test_set(root: Path, name: str) -> Path:
     return folder
 
 
-def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int) -> list:
+def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int, photo_split: str = "test") -> list:
     """The objects as the condition shows them (see :func:`augment.detector_views`)."""
     if not with_photos:
         return list(objects)
-    backgrounds = str(photos.skimage_photo_dir("test"))
+    backgrounds = str(photos.skimage_photo_dir(photo_split))
     return augment.detector_views(objects, backgrounds, query_jitter, seed)
 
 
@@ -118,6 +118,12 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--query-jitter", type=float, default=0.1, help="crop-box shift and scale of the queries")
     parser.add_argument("--seed", type=int, default=0, help="backgrounds and jitter follow it")
     parser.add_argument(
+        "--photo-split",
+        choices=sorted(photos.SPLITS),
+        default="test",
+        help="photos behind the photo rows; 'train' (seen in training) measures the cost of unseen photos",
+    )
+    parser.add_argument(
         "--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one"
     )
     parser.add_argument(
@@ -139,14 +145,18 @@ def main(argv: list[str]) -> dict:
     for condition in conditions:
         print(f"== {condition.label}", file=sys.stderr)
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
-        objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed)
+        objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
         results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
 
+    photo_words = {
+        "test": "test split of `effgrot_jax.photos` (never used in training),",
+        "train": "training split of `effgrot_jax.photos` (the photos training saw),",
+    }[args.photo_split]
     body = (
         f"Checkpoint `{args.checkpoint}`; Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
-        f"every other view a query, averaged over objects. Photos: the test split of `effgrot_jax.photos` "
-        f"(never used in training), behind references and queries; queries cropped with a box shifted and "
+        f"every other view a query, averaged over objects. Photos: the {photo_words} "
+        f"behind references and queries; queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
     )
     command = common.command_line(NAME, argv)

@@ -1,3 +1,7 @@
+import hashlib
+import json
+
+import chex
 import numpy as np
 import pytest
 
@@ -77,3 +81,46 @@ def test_clean_prob_keeps_that_share_of_views_as_rendered():
     out = augment.corrupt_views(images, masks, np.random.default_rng(0), corruption, None)
     unchanged = np.all(out == images, axis=(1, 2, 3)).mean()
     assert 0.18 < unchanged < 0.32
+
+
+def test_clutter_pastes_other_objects_over_the_base_background(make_renders):
+    pool = make_renders(splits={"train": 2}, num_views=4)
+    draw = augment.BackgroundMix(black=1, plain=0, builtin=0, photo=0, clutter=1, clutter_views=str(pool)).source()
+    out = draw(np.random.default_rng(0), 100, 32)
+    chex.assert_shape(out, (100, 32, 32, 3))
+    drawn = out.reshape(100, -1).max(axis=1) > 0
+    assert 20 < drawn.sum() < 80  # black alone stays black; clutter shows an object
+    np.testing.assert_array_equal(out, draw(np.random.default_rng(0), 100, 32))
+
+
+def test_paste_clutter_adds_nothing_where_the_pasted_mask_is_empty():
+    images, masks = _disc_views(n=2, size=32, radius=6)
+    base = np.full((32, 32, 3), 17, np.uint8)
+    out = augment.paste_clutter(base, images, masks, np.random.default_rng(0), count=2)
+    changed = np.any(out != base, axis=-1)
+    assert 0 < changed.mean() < 0.5
+    assert np.all(out[~changed] == 17)
+
+
+def test_remix_colours_permutes_channels_and_keeps_the_pixels():
+    image = np.random.default_rng(0).integers(0, 256, (8, 8, 3), np.uint8)
+    outs = [augment.remix_colours(image, np.random.default_rng(s)) for s in range(40)]
+    grey = [o for o in outs if np.all(o[..., 0] == o[..., 1])]
+    coloured = [o for o in outs if not np.all(o[..., 0] == o[..., 1])]
+    assert grey and coloured
+    for o in coloured:
+        assert sorted(tuple(o[0, 0])) == sorted(tuple(image[0, 0]))
+
+
+def test_clutter_needs_its_views_and_new_fields_keep_old_cache_keys():
+    with pytest.raises(ValueError, match="clutter_views"):
+        augment.BackgroundMix(clutter=1.0).source()
+    with pytest.raises(ValueError, match="photo_colour_prob"):
+        augment.BackgroundMix(photo_colour_prob=2.0).source()
+    from effgrot_jax import latent_cache
+
+    plain = latent_cache.background_key("mix", 2, mix=augment.BackgroundMix(photo=0))
+    first_fields = {"black": 0.15, "plain": 0.1, "builtin": 0.2, "photo": 0, "photos": None}  # the key before clutter
+    digest = hashlib.sha1(json.dumps(first_fields, sort_keys=True).encode()).hexdigest()[:10]
+    assert plain == f"mix{digest}2"
+    assert plain != latent_cache.background_key("mix", 2, mix=augment.BackgroundMix(photo=0, photo_colour_prob=0.5))

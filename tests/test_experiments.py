@@ -454,3 +454,15 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     (table,) = section_tables(workspace, "generalisation")
     assert len(table) == 1 + len(results) and table[0][0] == "condition"
     assert common.read_section(readme, "generalisation")
+
+
+def test_generalisation_photo_split_picks_the_photos_behind_the_views(workspace):
+    objects = common.load_test_objects(str(workspace["test"]), "test", 32, 2)
+    views = {
+        split: script("generalisation").condition_objects(objects, True, 0.1, 0, photo_split=split)
+        for split in ("train", "test")
+    }
+    assert not np.array_equal(views["train"][0].images, views["test"][0].images)
+    np.testing.assert_array_equal(
+        views["test"][0].images, script("generalisation").condition_objects(objects, True, 0.1, 0)[0].images
+    )

@@ -157,12 +157,45 @@ def corrupt_views(
     return out
 
 
+def paste_clutter(
+    background: np.ndarray, images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, count: int
+) -> np.ndarray:
+    """``count`` views drawn from ``images`` (N, S, S, 3) uint8 / ``masks`` (N, S, S) bool, each scaled
+    by 0.6-1.3 and moved by up to 60% of the side, pasted over ``background`` (S, S, 3): the other
+    objects a detector's box also holds."""
+    size = background.shape[0]
+    centre = (size - 1) / 2.0
+    out = background
+    for _ in range(count):
+        j = int(rng.integers(len(images)))
+        factor = rng.uniform(0.6, 1.3)
+        dx, dy = rng.uniform(-0.6, 0.6, 2) * size
+        # forward map: input pixel p lands at centre + factor * (p - centre) + (dx, dy)
+        affine = np.array([[factor, 0.0, centre * (1 - factor) + dx], [0.0, factor, centre * (1 - factor) + dy]])
+        image = cv2.warpAffine(images[j], affine, (size, size), flags=cv2.INTER_LINEAR, borderValue=0)
+        mask = cv2.warpAffine(masks[j].astype(np.float32), affine, (size, size), flags=cv2.INTER_LINEAR)
+        out = bg.composite(image[None], mask[None].clip(0, 1), out[None])[0]
+    return out
+
+
+def remix_colours(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A photo crop (S, S, 3) uint8 with its colour channels permuted, sometimes turned grey: new
+    colourings of the few training photos."""
+    out = image[..., rng.permutation(3)]
+    if rng.random() < 0.25:
+        out = np.repeat(out.mean(axis=-1, keepdims=True), 3, axis=-1).round().astype(np.uint8)
+    return np.ascontiguousarray(out)
+
+
 @dataclasses.dataclass(frozen=True)
 class BackgroundMix:
-    """Each background drawn at random: black, one plain colour, built-in procedural, or a photo crop.
+    """Each background drawn at random: black, one plain colour, built-in procedural, a photo crop,
+    or clutter (one of the first four with 1-3 other objects' views pasted over it).
 
     Probabilities are relative weights; ``photos`` is a folder of images, by default the training
-    split of the photos scikit-image ships (:mod:`effgrot_jax.photos`).
+    split of the photos scikit-image ships (:mod:`effgrot_jax.photos`). ``clutter_views``: a data_gen
+    folder whose views (all objects, all views) are the clutter; needed when ``clutter > 0``.
+    ``photo_colour_prob``: chance that a photo crop's colours are remixed (:func:`remix_colours`).
     """
 
     black: float = 0.15
@@ -170,30 +203,61 @@ class BackgroundMix:
     builtin: float = 0.2
     photo: float = 0.55
     photos: str | None = None
+    clutter: float = 0.0
+    clutter_views: str | None = None
+    photo_colour_prob: float = 0.0
 
     def photo_folder(self) -> Path:
         return Path(self.photos) if self.photos is not None else photos.skimage_photo_dir("train")
 
+    def _clutter_pool(self) -> tuple[np.ndarray, np.ndarray]:
+        from effgrot_jax.datasets import renders  # noqa: PLC0415  (datasets imports would cycle at module level)
+
+        if self.clutter_views is None:
+            raise ValueError(
+                "BackgroundMix: `clutter` > 0 needs `clutter_views`, a data_gen folder of objects to paste"
+            )
+        dataset = renders.open_renders(Path(self.clutter_views).expanduser())
+        views = [dataset.load(name) for name in dataset.object_names()]
+        return np.concatenate([v.images for v in views]), np.concatenate([v.masks for v in views])
+
     def source(self) -> BackgroundSource:
-        weights = np.array([self.black, self.plain, self.builtin, self.photo], np.float64)
-        if np.any(weights < 0) or weights.sum() <= 0:
-            raise ValueError(f"BackgroundMix weights must be >= 0 with a positive sum, got {weights}")
+        weights = np.array([self.black, self.plain, self.builtin, self.photo, self.clutter], np.float64)
+        if np.any(weights < 0) or weights.sum() <= 0 or not 0 <= self.photo_colour_prob <= 1:
+            raise ValueError(
+                f"BackgroundMix weights must be >= 0 with a positive sum and 0 <= photo_colour_prob <= 1, got {self}"
+            )
         if self.photos is not None and not Path(self.photos).is_dir():
             raise ValueError(f"BackgroundMix: `photos` must be a folder of images, got {self.photos!r}")
         pool = bg.load_backgrounds(self.photo_folder()) if self.photo > 0 else []
+        clutter_images, clutter_masks = self._clutter_pool() if self.clutter > 0 else (None, None)
         probabilities = weights / weights.sum()
+        base_weights = weights[:4] if weights[:4].sum() > 0 else np.array([1.0, 0, 0, 0])
+        base_probabilities = base_weights / base_weights.sum()
+
+        def draw_one(rng: np.random.Generator, kind: int, size: int) -> np.ndarray:
+            if kind == 0:
+                return np.zeros((size, size, 3), np.uint8)
+            if kind == 1:
+                return np.broadcast_to(rng.integers(0, 256, 3, dtype=np.uint8), (size, size, 3)).copy()
+            if kind == 2:
+                return bg.builtin_backgrounds(rng, 1, size)[0]
+            if kind == 3:
+                crop = bg.random_crops(rng, pool, 1, size)[0]
+                remix = (
+                    self.photo_colour_prob > 0 and rng.random() < self.photo_colour_prob
+                )  # no draw at 0: older caches reproduce
+                return remix_colours(crop, rng) if remix else crop
+            base = draw_one(rng, int(rng.choice(4, p=base_probabilities)), size)
+            return paste_clutter(base, clutter_images, clutter_masks, rng, int(rng.integers(1, 4)))
 
         def draw(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
-            kinds = rng.choice(4, size=n, p=probabilities)
-            out = np.zeros((n, size, size, 3), np.uint8)
-            for i, kind in enumerate(kinds):
-                if kind == 1:
-                    out[i] = rng.integers(0, 256, 3, dtype=np.uint8)
-                elif kind == 2:
-                    out[i] = bg.builtin_backgrounds(rng, 1, size)[0]
-                elif kind == 3:
-                    out[i] = bg.random_crops(rng, pool, 1, size)[0]
-            return out
+            kinds = rng.choice(5, size=n, p=probabilities)
+            return (
+                np.stack([draw_one(rng, int(kind), size) for kind in kinds])
+                if n
+                else np.zeros((0, size, size, 3), np.uint8)
+            )
 
         return draw
 

@@ -70,6 +70,14 @@ def _folder_hash(folder) -> str:
     return hashlib.sha1(json.dumps(listing).encode()).hexdigest()[:10]
 
 
+def _manifest_hash(folder) -> str:
+    manifest = Path(folder).expanduser() / "manifest.json"
+    return hashlib.sha1(manifest.read_bytes()).hexdigest()[:10] if manifest.is_file() else "missing"
+
+
+_FIRST_MIX_FIELDS = ("black", "plain", "builtin", "photo", "photos")
+
+
 def background_key(
     backgrounds: str,
     variants: int,
@@ -86,7 +94,15 @@ def background_key(
         key = f"builtin{variants}"
     elif backgrounds == "mix":
         mix = mix or augment.BackgroundMix()
-        fields = {**dataclasses.asdict(mix), "photos": _folder_hash(mix.photo_folder()) if mix.photo > 0 else None}
+        # Fields added after the first caches enter the key only when set, so those caches keep their names.
+        fields = {
+            f.name: getattr(mix, f.name)
+            for f in dataclasses.fields(mix)
+            if f.name in _FIRST_MIX_FIELDS or getattr(mix, f.name) != f.default
+        }
+        fields["photos"] = _folder_hash(mix.photo_folder()) if mix.photo > 0 else None
+        if mix.clutter > 0:
+            fields["clutter_views"] = _manifest_hash(mix.clutter_views)
         key = f"mix{hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]}{variants}"
     else:
         key = f"dir{_folder_hash(backgrounds)}{variants}"

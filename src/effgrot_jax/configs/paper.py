@@ -57,7 +57,9 @@ def get_config() -> ml_collections.ConfigDict:
             backgrounds="builtin",  # 'none' | 'builtin' | 'mix' (background_mix) | a folder of background images
             background_variants=4,  # cached latents per view, each on a different background
             # With backgrounds='mix': relative weights of black, one plain colour, built-in procedural
-            # and photo backgrounds (random crops of the images in `photos`).
+            # and photo backgrounds (random crops of the images in `photos`, colours remixed with
+            # `photo_colour_prob`), and clutter (other objects' views from the data_gen folder
+            # `clutter_views` pasted over one of the others). See augment.BackgroundMix.
             background_mix=ml_collections.ConfigDict(
                 dict(
                     black=0.15,
@@ -65,6 +67,9 @@ def get_config() -> ml_collections.ConfigDict:
                     builtin=0.2,
                     photo=0.55,
                     photos=ml_collections.FieldReference(None, field_type=str),
+                    clutter=0.0,
+                    clutter_views=ml_collections.FieldReference(None, field_type=str),
+                    photo_colour_prob=0.0,
                 )
             ),
             # Detector-like crops (augment.Corruption): box shift/scale as a fraction of the crop,
