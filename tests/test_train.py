@@ -1,5 +1,6 @@
 """Training: the step, a tiny end-to-end run, kill/resume, several devices, bad input."""
 
+import importlib
 import json
 import os
 import signal
@@ -365,3 +366,14 @@ def test_two_datasets_with_corrupted_views_and_an_init_checkpoint(make_renders, 
     config.model.embed_dim = 16
     with pytest.raises(ValueError, match="init.checkpoint"):
         train.train_and_evaluate(config, tmp_path / "other", progress=False, encoder=encoder)
+
+
+SHIPPED_CONFIGS = sorted(p.stem for p in Path(configs.__file__).parent.glob("*.py") if p.stem != "__init__")
+
+
+@pytest.mark.parametrize("name", SHIPPED_CONFIGS)
+def test_every_config_loads_and_names_a_start_model_that_exists(name):
+    config = importlib.import_module(f"effgrot_jax.configs.{name}").get_config()
+    assert config.train.num_steps > 0
+    if config.init.checkpoint:  # the recipe chain stays rebuildable after models move
+        assert (Path(config.init.checkpoint) / "predictor.json").is_file(), config.init.checkpoint
