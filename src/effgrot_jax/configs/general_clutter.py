@@ -27,7 +27,7 @@ import ml_collections
 from effgrot_jax import photos
 from effgrot_jax.configs import general_stem
 
-STAGE_2_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
+STAGE_2_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v2")
 CLUTTER_VIEWS = str(photos.default_root().parent / "data" / "clutter_pool")
 
 
