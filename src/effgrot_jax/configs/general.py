@@ -1,5 +1,5 @@
 """Stage 1 of the shipped model (pretrained/general_v1): cpu.py fine-tuned for real use (backgrounds,
-detector boxes, any viewpoint); stage 2 is general_stem.py.
+detector boxes, any viewpoint); stage 2 is general_stem.py, stage 3 general_clutter.py.
 
 Starts from the black-background cpu.py model (``config.init.checkpoint``) and trains on
 procedural objects (data_gen version 2 shapes and materials, part of them seen from the whole

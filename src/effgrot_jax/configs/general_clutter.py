@@ -1,8 +1,9 @@
-"""Stage 3 of the shipped model: general_stem.py's model (stage 2) fine-tuned on more varied backgrounds.
+"""The shipped model (pretrained/general), stage 3: general_stem.py's model (stage 2, now
+pretrained/general_v2) fine-tuned on more varied backgrounds.
 
-Stage 2 on the procedural test set (`/tmp` diagnostics in experiments/RESULTS.md, "Session 4"):
-Acc@15 at 64 references is 96.6 on black, 66.5 on the training photos with jittered queries, 54.0
-on unseen test photos: every background costs, and unseen ones cost more. One change to the
+Stage 2 on the procedural test set (experiments/RESULTS.md, "Session 4"): Acc@15 at 64 references
+is 96.6 on black, 66.5 on the training photos with jittered queries, 54.0 on unseen test photos:
+every background costs, and unseen ones cost more. One change to the
 backgrounds of both caches (queries and references), the rest as general_stem.py:
 - ``clutter``: 30% of backgrounds are one of the others with 1-3 views of other procedural
   objects pasted over it (``clutter_views``: a small data_gen set of its own, never a test object),
@@ -17,7 +18,9 @@ backgrounds of both caches (queries and references), the rest as general_stem.py
         --workdir ~/.cache/effgrot_jax/runs/general_clutter
 
 (the datasets as in general.py; both caches are new, one encoder pass per view and variant: 660
-objects x 100 views x 3 variants.)
+objects x 100 views x 3 variants. Measured on 2 cores: the query cache (2 variants) 45 minutes,
+4.0-4.4 s per object; the reference cache (1 variant) 22 minutes, 2.0-2.3 s per object; the
+clutter pool renders in 20 s. The 6,000 steps then took 39 minutes, 2.6 steps/s on average.)
 """
 
 from pathlib import Path

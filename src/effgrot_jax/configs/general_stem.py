@@ -1,5 +1,6 @@
-"""The shipped model (pretrained/general): general.py's model (pretrained/general_v1) grown a latent
-stem, trained on references as a user onboards them.
+"""Stage 2 of the shipped model (pretrained/general_v2; the default of session 3): general.py's model
+(pretrained/general_v1) grown a latent stem, trained on references as a user onboards them. Stage 3
+(general_clutter.py, the default now) starts from it.
 
 Two changes to general.py, measured together (experiments/RESULTS.md, "Generalisation"):
 - ``model.stem_width=32``: a small per-position MLP, with the crop's mean as context, scales and
