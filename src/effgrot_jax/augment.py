@@ -21,6 +21,7 @@ import numpy as np
 
 from effgrot_jax import backgrounds as bg
 from effgrot_jax import photos
+from effgrot_jax.datasets import renders
 
 BackgroundSource = Callable[[np.random.Generator, int, int], np.ndarray]  # (rng, n, size) -> (n, size, size, 3) uint8
 
@@ -211,8 +212,6 @@ class BackgroundMix:
         return Path(self.photos) if self.photos is not None else photos.skimage_photo_dir("train")
 
     def _clutter_pool(self) -> tuple[np.ndarray, np.ndarray]:
-        from effgrot_jax.datasets import renders  # noqa: PLC0415  (datasets imports would cycle at module level)
-
         if self.clutter_views is None:
             raise ValueError(
                 "BackgroundMix: `clutter` > 0 needs `clutter_views`, a data_gen folder of objects to paste"
@@ -244,20 +243,18 @@ class BackgroundMix:
                 return bg.builtin_backgrounds(rng, 1, size)[0]
             if kind == 3:
                 crop = bg.random_crops(rng, pool, 1, size)[0]
-                remix = (
-                    self.photo_colour_prob > 0 and rng.random() < self.photo_colour_prob
-                )  # no draw at 0: older caches reproduce
+                # no draw at probability 0, so caches made before this option reproduce
+                remix = self.photo_colour_prob > 0 and rng.random() < self.photo_colour_prob
                 return remix_colours(crop, rng) if remix else crop
             base = draw_one(rng, int(rng.choice(4, p=base_probabilities)), size)
             return paste_clutter(base, clutter_images, clutter_masks, rng, int(rng.integers(1, 4)))
 
         def draw(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
             kinds = rng.choice(5, size=n, p=probabilities)
-            return (
-                np.stack([draw_one(rng, int(kind), size) for kind in kinds])
-                if n
-                else np.zeros((0, size, size, 3), np.uint8)
-            )
+            out = np.zeros((n, size, size, 3), np.uint8)
+            for i, kind in enumerate(kinds):
+                out[i] = draw_one(rng, int(kind), size)
+            return out
 
         return draw
 
