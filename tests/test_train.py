@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import chex
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -171,7 +172,7 @@ def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, 
         tiny_renders, trained.encoder_fingerprint, trained.crop_size, latent_cache.background_key("none", 1)
     )
     data = latent_cache.load(directory, names)
-    validation = train.validate(trained, data, (4, 8), max_objects=2)
+    validation = train.validate(trained, train.cached_val_set(data, max_objects=2), (4, 8))
     objects = [renders.open_renders(tiny_renders).load(n) for n in names[:2]]
     evaluated = protocol.evaluate_objects(trained, objects, (4, 8), latents=[(x[:, 0], None) for x in data.latents[:2]])
     assert set(validation) == {"val/acc15@4", "val/oracle_acc15@4", "val/acc15@8", "val/oracle_acc15@8"}
@@ -358,8 +359,9 @@ def test_two_datasets_with_corrupted_views_and_an_init_checkpoint(make_renders, 
     config.model.stem_width = 4  # grows a stem on the trained net; references from their own cache
     config.data.update(separate_references=True, reference_variants=1)
     config.data.reference_corruption.update(photometric=True)
-    batches, val_data = train._open_data(config, encoder, progress=False)[:2]
-    assert batches.reference_data.latents[0].shape[1] == 1 and set(val_data) == {"queries", "references"}
+    batches, val_set = train._open_data(config, encoder, progress=False)[:2]
+    assert batches.reference_data.latents[0].shape[1] == 1
+    assert [o.name for o in val_set.objects] == ["0/" + renders.open_renders(first).object_names("val")[0]]
     state = train.train_and_evaluate(config, tmp_path / "stem", progress=False, encoder=encoder)
     assert float(jnp.max(jnp.abs(state.params["stem"]["modulation"]["kernel"]))) > 0
 
@@ -377,3 +379,28 @@ def test_every_config_loads_and_names_a_start_model_that_exists(name):
     assert config.train.num_steps > 0
     if config.init.checkpoint:  # the recipe chain stays rebuildable after models move
         assert (Path(config.init.checkpoint) / "predictor.json").is_file(), config.init.checkpoint
+
+
+def test_detector_view_validation_is_deterministic_and_unlike_the_cache(make_renders, stub_encoder, tmp_path):
+    """``config.eval.detector_views``: held-out objects on photos with jittered query boxes, encoded
+    once, the same for the same seed; the training loop validates on them."""
+    photo = np.random.default_rng(0).integers(0, 256, (96, 128, 3), np.uint8)
+    (tmp_path / "photos").mkdir()
+    cv2.imwrite(str(tmp_path / "photos" / "p.png"), photo)
+    encoder = stub_encoder(channels=8)
+    config = tiny.get_config()
+    config.data.path = str(make_renders(splits={"train": 4, "val": 2}, num_views=24))
+    config.train.update(num_steps=2, num_refs=(4,), batch_objects=4)
+    config.eval.update(every_steps=2, refs=(4, 8), max_objects=2, photos=str(tmp_path / "photos"))
+    cached = train._open_data(config, encoder, progress=False)[1]
+    config.eval.detector_views = True
+    shown, again = (train._open_data(config, encoder, progress=False)[1] for _ in range(2))
+    assert [o.name for o in shown.objects] == [o.name for o in cached.objects]
+    chex.assert_trees_all_equal(shown.latents, again.latents)
+    for (pool, queries), (cached_pool, _) in zip(shown.latents, cached.latents):
+        chex.assert_equal_shape([pool, queries, cached_pool])
+        assert np.abs(pool - cached_pool).max() > 0.1  # a photo behind the views
+        assert np.abs(queries - pool).max() > 0.1  # the queries' jittered boxes
+    train.train_and_evaluate(config, tmp_path / "run", progress=False, encoder=encoder)
+    validated = [m for m in _metrics(tmp_path / "run") if "val/acc15@8" in m]
+    assert [m["step"] for m in validated] == [2]

@@ -21,7 +21,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -145,8 +144,7 @@ def prepare_views(
         backgrounds = source(rng, num_views * variants, size).reshape(num_views, variants, size, size, 3)
         composites = np.stack([bg.composite(images, masks, backgrounds[:, j]) for j in range(variants)], axis=1)
     if size != crop_size:
-        flat = composites.reshape((-1, size, size, 3))
-        flat = np.stack([cv2.resize(im, (crop_size, crop_size), interpolation=cv2.INTER_AREA) for im in flat])
+        flat = encoders.resize_square(composites.reshape((-1, size, size, 3)), crop_size)
         composites = flat.reshape(composites.shape[:2] + (crop_size, crop_size, 3))
     return composites.astype(np.float32) / 255.0
 

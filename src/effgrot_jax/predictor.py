@@ -36,7 +36,6 @@ import json
 from pathlib import Path
 from typing import NamedTuple
 
-import cv2
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -126,11 +125,7 @@ class Predictor:
 
     def _prepare(self, images, name: str) -> np.ndarray:
         """Validated float32 (B, crop, crop, 3) in [0, 1]."""
-        images = validation.check_images(images, name)
-        size = (self.crop_size, self.crop_size)
-        if images.shape[1:3] == size:
-            return images
-        return np.stack([cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in images])
+        return encoders.resize_square(validation.check_images(images, name), self.crop_size)
 
     def encode(self, images) -> np.ndarray:
         """Latents (N, h, w, C) float32 of images (N, H, W, 3), uint8 or float in [0, 1]."""

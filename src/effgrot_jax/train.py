@@ -35,6 +35,7 @@ from effgrot_jax import (
     input_pipeline,
     latent_cache,
     model,
+    photos,
     predictor,
     protocol,
     rotations,
@@ -166,32 +167,57 @@ def local_copy(tree):
 # ----------------------------------------------------------------------------- validation
 
 
-def validate(
-    bundle: predictor.Predictor,
-    data: latent_cache.CachedLatents,
-    refs,
-    max_objects: int,
-    reference_data: latent_cache.CachedLatents | None = None,
-) -> dict[str, float]:
-    """Acc@15 of the model and of the nearest-reference oracle on held-out objects, by ``protocol``
-    (the evaluation CLI's protocol and metrics) on each view's first background variant;
-    references from ``reference_data`` where given (the same objects cached another way).
+class ValSet(NamedTuple):
+    """Held-out objects and their latents, encoded once: what training validates on.
 
-    Keys ``val/acc15@K``, ``val/oracle_acc15@K`` (averages over objects).
+    objects: ObjectViews (names numbered: objects of several datasets may share a name; images may
+    be None). latents: per object (pool latents (V, h, w, C), query latents (V, h, w, C) or None).
     """
-    # Numbered names: objects of several datasets may share a name.
-    objects = [
-        ObjectViews(f"{i}/{name}", None, rots, None) for i, (name, rots) in enumerate(zip(data.names, data.rotations))
-    ]
-    objects = objects[:max_objects]
-    pools = data if reference_data is None else reference_data
-    latents = [(pool[:, 0], x[:, 0]) for pool, x in zip(pools.latents[:max_objects], data.latents[:max_objects])]
-    results = protocol.evaluate_objects(bundle, objects, refs, latents=latents)["refs"]
+
+    objects: list
+    latents: list
+
+
+def validate(bundle: predictor.Predictor, val_set: ValSet, refs) -> dict[str, float]:
+    """Acc@15 of the model and of the nearest-reference oracle on ``val_set`` by ``protocol`` (the
+    evaluation CLI's protocol and metrics). Keys ``val/acc15@K``, ``val/oracle_acc15@K`` (averages over objects).
+    """
+    results = protocol.evaluate_objects(bundle, val_set.objects, refs, latents=val_set.latents)["refs"]
     return {
         f"val/{prefix}acc15@{k}": entry[method]["acc15"]
         for k, entry in results.items()
         for prefix, method in (("", "model"), ("oracle_", "oracle"))
     }
+
+
+def cached_val_set(
+    data: latent_cache.CachedLatents, max_objects: int, reference_data: latent_cache.CachedLatents | None = None
+) -> ValSet:
+    """The first ``max_objects`` held-out objects of the training caches, on each view's first
+    background variant; references from ``reference_data`` where given (the same objects cached another way)."""
+    objects = [
+        ObjectViews(f"{i}/{name}", None, rots, None) for i, (name, rots) in enumerate(zip(data.names, data.rotations))
+    ]
+    pools = data if reference_data is None else reference_data
+    latents = [(pool[:, 0], x[:, 0]) for pool, x in zip(pools.latents, data.latents)]
+    return ValSet(objects[:max_objects], latents[:max_objects])
+
+
+def detector_val_set(objects, encoder, crop_size: int, eval_config, seed: int) -> ValSet:
+    """Held-out ObjectViews (with masks) as issue 8's photo rows show them (``augment.detector_views``):
+    every view on a crop of a photo from ``eval_config.photos`` (a folder; "" takes the training
+    split of ``effgrot_jax.photos``, so no test photo steers training), the queries also cropped
+    with a box shifted and scaled by up to ``eval_config.query_jitter``; references keep the
+    ground-truth box. Deterministic in ``seed``."""
+    backgrounds = eval_config.photos or str(photos.skimage_photo_dir("train"))
+    shown = augment.detector_views(objects, backgrounds, eval_config.query_jitter, seed)
+
+    def encode(images):
+        return encoders.encode(encoder, encoders.resize_square(images, crop_size))
+
+    latents = [(encode(obj.images), encode(obj.query_images)) for obj in shown]
+    numbered = [obj._replace(name=f"{i}/{obj.name}", images=None, query_images=None) for i, obj in enumerate(shown)]
+    return ValSet(numbered, latents)
 
 
 # ----------------------------------------------------------------------------- the run
@@ -240,9 +266,10 @@ def _concat(parts: list[latent_cache.CachedLatents]) -> latent_cache.CachedLaten
 
 
 def _open_data(config, encoder, progress: bool):
-    """Validates the datasets; returns (training batches, validation latents or None, latent stats, (h, w, C)).
+    """Validates the datasets; returns (training batches, ValSet or None, latent stats, (h, w, C)).
 
-    Validation latents: ``{"queries": CachedLatents}``, plus ``"references"`` with separate references.
+    The ValSet: the first ``config.eval.max_objects`` objects of the datasets' 'val' splits, from
+    the training caches, or with ``config.eval.detector_views`` as :func:`detector_val_set` shows them.
     """
     d, t = config.data, config.train
     datasets = []  # (path, dataset, train names, val names)
@@ -288,7 +315,14 @@ def _open_data(config, encoder, progress: bool):
             # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
             train_parts[role].append(latent_cache.load(build(train_names), train_names))
     train_data = _concat(train_parts["queries"])
-    val_data = {role: _concat(parts) for role, parts in val_parts.items()} if val_parts["queries"] else None
+    val_set = None
+    if config.eval.detector_views and val_parts["queries"]:
+        val_objects = [dataset.load(n) for _, dataset, _, val_names in datasets for n in val_names]
+        val_objects = val_objects[: config.eval.max_objects]
+        val_set = detector_val_set(val_objects, encoder, d.crop_size, config.eval, config.seed)
+    elif val_parts["queries"]:
+        references = _concat(val_parts["references"]) if d.separate_references else None
+        val_set = cached_val_set(_concat(val_parts["queries"]), config.eval.max_objects, references)
     reference_data = _concat(train_parts["references"]) if d.separate_references else None
     if d.on_the_fly_encoding:
         objects = [dataset.load(n) for _, dataset, train_names, _ in datasets for n in train_names]
@@ -300,7 +334,7 @@ def _open_data(config, encoder, progress: bool):
         batches = input_pipeline.LatentBatches(
             train_data, config.seed, t.batch_objects, t.num_refs, t.num_queries, reference_data
         )
-    return batches, val_data, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
+    return batches, val_set, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
 
 
 def _load_init_checkpoint(config, encoder) -> predictor.Predictor:
@@ -370,7 +404,7 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     _check_workdir(workdir, encoder)
     is_main = jax.process_index() == 0
     start_from = _load_init_checkpoint(config, encoder) if config.init.checkpoint else None
-    batches, val_data, stats, latent_shape = _open_data(config, encoder, progress and is_main)
+    batches, val_set, stats, latent_shape = _open_data(config, encoder, progress and is_main)
     if start_from is not None:
         stats = start_from.variables["latent_stats"]
     workdir.mkdir(parents=True, exist_ok=True)
@@ -402,14 +436,14 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     }
     step_fn = make_train_step(net, optimizer, schedule, mesh, config.train.rotation_augmentation)
     state = train_loop(
-        config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir, progress and is_main
+        config, state, step_fn, batches, val_set, net, encoder, mesh, mgr, metadata, workdir, progress and is_main
     )
     mgr.wait_until_finished()
     return state
 
 
 def train_loop(
-    config, state, step_fn, batches, val_data, net, encoder, mesh, mgr, metadata, workdir, progress
+    config, state, step_fn, batches, val_set, net, encoder, mesh, mgr, metadata, workdir, progress
 ) -> TrainState:
     """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
     start, num_steps = int(local_copy(state.step)), config.train.num_steps
@@ -432,12 +466,10 @@ def train_loop(
             pending, last_time, last_step = [], now, done
             bar.set_postfix(loss=f"{averaged['loss']:.4f}", acc15=f"{averaged['train_acc15']:.1f}")
             log.write(done, averaged)
-        if val_data is not None and (done % config.eval.every_steps == 0 or done == num_steps):
+        if val_set is not None and (done % config.eval.every_steps == 0 or done == num_steps):
             variables = local_copy({"params": state.params, "latent_stats": state.latent_stats})
             bundle = predictor.Predictor(net, variables, encoder, config.data.crop_size)
-            results = validate(
-                bundle, val_data["queries"], config.eval.refs, config.eval.max_objects, val_data.get("references")
-            )
+            results = validate(bundle, val_set, config.eval.refs)
             log.write(done, results)
             bar.write(f"step {done}: " + ", ".join(f"{k} {v:.1f}" for k, v in results.items()))
         if done % config.checkpoint.every_steps == 0 or done == num_steps:

@@ -91,6 +91,10 @@ def get_config() -> ml_collections.ConfigDict:
         )
     )
     config.checkpoint = ml_collections.ConfigDict(dict(every_steps=500, keep=3))
-    config.eval = ml_collections.ConfigDict(dict(every_steps=500, refs=(16, 32, 64), max_objects=20))
+    # detector_views: validate on held-out objects shown like issue 8's photo rows (photos behind
+    # every view, jittered query boxes; train.detector_val_set) instead of on the training caches.
+    config.eval = ml_collections.ConfigDict(
+        dict(every_steps=500, refs=(16, 32, 64), max_objects=20, detector_views=False, photos="", query_jitter=0.1)
+    )
     config.log = ml_collections.ConfigDict(dict(every_steps=10))
     return config

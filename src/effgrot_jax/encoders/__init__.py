@@ -12,6 +12,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import cv2
 import jax
 import numpy as np
 
@@ -87,6 +88,13 @@ def from_config(encoder_config, stale_path_ok: bool = False) -> Encoder:
 @functools.partial(jax.jit, static_argnums=0)
 def _apply(apply: Callable, params, images):
     return apply(params, images)
+
+
+def resize_square(images: np.ndarray, size: int) -> np.ndarray:
+    """Images (N, H, W, 3) -> (N, size, size, 3), area interpolation; returned as given if already that size."""
+    if images.shape[1:3] == (size, size):
+        return images
+    return np.stack([cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA) for image in images])
 
 
 def make_batched_encode(encoder: Encoder, batch_size: int = 64) -> Callable[[np.ndarray], np.ndarray]:
