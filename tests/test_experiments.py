@@ -12,6 +12,7 @@ from pathlib import Path
 
 import chex
 import cv2
+import jax
 import numpy as np
 import pytest
 import trimesh
@@ -19,7 +20,7 @@ from conftest import write_renders
 
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint
+from effgrot_jax import checkpoint, rotations
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -466,3 +467,29 @@ def test_generalisation_photo_split_picks_the_photos_behind_the_views(workspace)
     np.testing.assert_array_equal(
         views["test"][0].images, script("generalisation").condition_objects(objects, True, 0.1, 0)[0].images
     )
+
+
+def test_test_time_options_average_crops_snap_to_references_and_write_their_table(workspace, trained, tmp_path):
+    options = script("test_time_options")
+    R = np.asarray(rotations.random_rotations(jax.random.key(0), (5,)))
+    np.testing.assert_allclose(options.chordal_mean(np.stack([R, R, R])), R, atol=1e-5)
+    images = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), np.uint8)
+    np.testing.assert_array_equal(options.recrop(images, 1.0, 0, 0), images)
+    assert not np.array_equal(options.recrop(images, 1.1, 0, 0), images)
+    # a prediction 10 deg from reference 1 snaps to it when reference 1 is the nearest latent
+    refs = np.stack([np.eye(3, dtype=np.float32), R[0]])
+    tilt = np.asarray(rotations.inplane_rotation(np.deg2rad(10.0)), np.float32)
+    latents = np.arange(2 * 4, dtype=np.float32).reshape(2, 1, 1, 4)
+    stats = {"mean": np.zeros(4, np.float32), "std": np.ones(4, np.float32)}
+    snapped = options.snap((R[0] @ tilt)[None], latents, refs, latents[1:], stats)
+    np.testing.assert_allclose(snapped[0], R[0], atol=1e-6)
+
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "procedural_test").symlink_to(workspace["test"])
+    only = "procedural, tabletop, black"
+    args = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4,8", "--only", only]
+    rows = options.main([*args, *outputs(workspace)])["rows"]
+    assert [row[2] for row in rows] == list(options.METHODS)
+    (table,) = section_tables(workspace, "test_time_options")
+    assert len(table) == 1 + len(options.METHODS)
