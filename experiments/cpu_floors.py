@@ -12,7 +12,8 @@ fusion for dots; jaxlib 0.10.2 has no oneDNN path for convolutions):
 - the ViT-S pass of 1 and of 30 query latents against 64 cached references (queries/s; its
   dots are YNNPACK's or Eigen's);
 - one query's pass is memory-bound (each weight matrix is used for one token): a sum over 85 MB of
-  float32 (the ViT-S weights) gives the read bandwidth (GB/s).
+  float32 (the ViT-S weights) gives the read bandwidth (GB/s); one token through the ViT-S weight
+  matrices, float32 and bfloat16 weights, says whether halving the bytes read pays (GB/s of weights).
 The encoder's FLOPs (XLA cost analysis) over the best convolution rate is its floor per image.
 """
 
@@ -52,6 +53,18 @@ def _dot(a, b):
     return jnp.dot(a, b, preferred_element_type=jnp.float32)
 
 
+def _vit_s_matrices(rng, dtype) -> list:
+    """The 48 weight matrices of ViT-S's 12 blocks (qkv, proj, fc1, fc2), random, in ``dtype``."""
+    d = 384
+    shapes = [(d, 3 * d), (d, d), (d, 4 * d), (4 * d, d)] * 12
+    return [jnp.asarray(rng.standard_normal(shape, np.float32) / 20, dtype) for shape in shapes]
+
+
+def _token_through(matrices):
+    """A single query's matrix-vector products (the memory-bound part of its pass), float32 accumulation."""
+    return sum(jnp.sum(_dot(jnp.ones((1, m.shape[0]), m.dtype), m)) for m in matrices)
+
+
 def cases(rng):
     """(name, op, args, work per call, unit, libraries) per measured op; work in GFLOP, GB or queries."""
     out = []
@@ -87,6 +100,19 @@ def cases(rng):
                 num_queries,
                 "queries/s",
                 ("YNNPACK", "Eigen", "YNNPACK dots only"),
+            )
+        )
+    for dtype in (jnp.float32, jnp.bfloat16):
+        matrices = _vit_s_matrices(rng, dtype)
+        size = sum(m.size * m.dtype.itemsize for m in matrices) / 1e9
+        out.append(
+            (
+                f"one token through the ViT-S weight matrices, {jnp.dtype(dtype).name} weights",
+                _token_through,
+                (matrices,),
+                size,
+                "GB/s",
+                ("YNNPACK", "Eigen"),
             )
         )
     weights = jnp.asarray(rng.random(VIT_S_WEIGHT_BYTES // 4, np.float32))
