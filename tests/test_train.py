@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import configs, latent_cache, predictor, protocol, rotations, train
+from effgrot_jax import configs, latent_cache, model, predictor, protocol, rotations, train
 from effgrot_jax.configs import tiny
 from effgrot_jax.datasets import renders
 
@@ -364,6 +364,30 @@ def test_two_datasets_with_corrupted_views_and_an_init_checkpoint(make_renders, 
     assert [o.name for o in val_set.objects] == ["0/" + renders.open_renders(first).object_names("val")[0]]
     state = train.train_and_evaluate(config, tmp_path / "stem", progress=False, encoder=encoder)
     assert float(jnp.max(jnp.abs(state.params["stem"]["modulation"]["kernel"]))) > 0
+
+    config.init.checkpoint = str(tmp_path / "stem")
+    config.model.depth += 1  # appended blocks must start near the identity
+    with pytest.raises(ValueError, match="layerscale_init"):
+        train.train_and_evaluate(config, tmp_path / "deeper", progress=False, encoder=encoder)
+    config.model.layerscale_init = 1e-6
+    trained = predictor.load(tmp_path / "stem", encoder)
+    fresh = model.init_variables(model.net_from_config(config.model), jax.random.key(1), (4, 4, 8))
+    grown = model.merge_params(fresh["params"], trained.variables["params"])
+    assert float(jnp.max(jnp.abs(grown[f"blocks_{config.model.depth - 1}"]["ls1"]))) <= 1e-6
+    for name, block in trained.variables["params"].items():  # trained blocks keep their own gammas
+        chex.assert_trees_all_equal(grown[name], block)
+    latents = jax.random.normal(jax.random.key(2), (12, 4, 4, 8))
+    ref_rotations = rotations.random_rotations(jax.random.key(3), (8,))
+
+    def predicted(net, variables):
+        return model.predict(net, variables, model.onboard(net, variables, latents[:8], ref_rotations), latents[8:])
+
+    grown_net, grown_variables = model.net_from_config(config.model), {**trained.variables, "params": grown}
+    chex.assert_trees_all_close(
+        predicted(grown_net, grown_variables), predicted(trained.net, trained.variables), atol=1e-4
+    )
+    state = train.train_and_evaluate(config, tmp_path / "deeper", progress=False, encoder=encoder)
+    assert f"blocks_{config.model.depth - 1}" in state.params
 
     config.model.embed_dim = 16
     with pytest.raises(ValueError, match="init.checkpoint"):

@@ -337,18 +337,30 @@ def _open_data(config, encoder, progress: bool):
     return batches, val_set, latent_cache.latent_stats(train_data.latents), train_data.latents[0].shape[2:]
 
 
+# Blocks appended to a trained net start with LayerScale gammas at most this, so as nearly the identity.
+GROWN_BLOCK_MAX_GAMMA = 1e-3
+
+
 def _load_init_checkpoint(config, encoder) -> predictor.Predictor:
     """The trained model ``config.init.checkpoint`` names, checked against this run's encoder and
-    network (which may add a stem the trained one lacks: it starts as the identity)."""
+    network. The network may grow the trained one, starting where it is: add a stem it lacks
+    (which starts as the identity) and append blocks (``config.model.depth`` larger, with
+    ``layerscale_init`` <= GROWN_BLOCK_MAX_GAMMA; the trained blocks keep their own gammas)."""
     try:
         trained = predictor.load(config.init.checkpoint, encoder)
     except ValueError as error:
         raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint}: {error}") from None
-    net = model.net_from_config(config.model)
-    adds_stem = trained.net.stem_width == 0 and trained.net.clone(stem_width=net.stem_width) == net
-    if trained.net != net and not adds_stem:
+    net, old = model.net_from_config(config.model), trained.net
+    same_rest = old.clone(stem_width=net.stem_width, depth=net.depth, layerscale_init=net.layerscale_init) == net
+    stem_ok = net.stem_width == old.stem_width or old.stem_width == 0
+    if not (same_rest and stem_ok and net.depth >= old.depth):
         raise ValueError(
-            f"`config.init.checkpoint` {config.init.checkpoint} has network {trained.net}, but `config.model` gives {net}"
+            f"`config.init.checkpoint` {config.init.checkpoint} has network {old}, but `config.model` gives {net}"
+        )
+    if net.depth > old.depth and net.layerscale_init > GROWN_BLOCK_MAX_GAMMA:
+        raise ValueError(
+            f"`config.model.depth` {net.depth} appends blocks to the {old.depth} of `config.init.checkpoint`: "
+            f"set `config.model.layerscale_init` <= {GROWN_BLOCK_MAX_GAMMA} so that they start as the identity"
         )
     return trained
 
