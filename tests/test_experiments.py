@@ -493,3 +493,14 @@ def test_test_time_options_average_crops_snap_to_references_and_write_their_tabl
     assert [row[2] for row in rows] == list(options.METHODS)
     (table,) = section_tables(workspace, "test_time_options")
     assert len(table) == 1 + len(options.METHODS)
+
+
+def test_validation_check_validates_every_model_on_one_set_of_detector_views(workspace, trained):
+    check = script("validation_check")
+    args = ["--config", "tiny", "--data", str(workspace["train"]), "--models", f"{trained},{trained}"]
+    results = check.main([*args, *outputs(workspace)])
+    assert list(results) == [str(trained)]  # one entry per distinct model
+    (table,) = section_tables(workspace, "validation_check")
+    assert len(table) == 3 and table[1][1] == table[2][1]  # the same model twice: the same numbers
+    with pytest.raises(ValueError, match="not a config"):
+        check.main(["--config", "nope", "--data", str(workspace["train"]), "--models", str(trained)])

@@ -1,0 +1,76 @@
+"""Does training's validation steer? Several trained models on the validation ``config.eval.detector_views``
+builds (held-out objects of the training datasets on training photos, query boxes jittered), to
+set beside their test rows in generalisation.py: a validation worth watching orders them the same way.
+
+    python experiments/validation_check.py --config general_deep \
+        --data ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \
+        --models src/effgrot_jax/pretrained/general_v1,src/effgrot_jax/pretrained/general_v2
+
+The validation set is built once (``train.detector_val_set``, the config's seed and ``eval``
+settings) with the first model's encoder; every model must use the same encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from pathlib import Path
+
+import common
+
+from effgrot_jax import configs, train
+from effgrot_jax.datasets import renders
+
+NAME = "validation_check"
+
+
+def val_objects(paths, max_objects: int, min_views: int) -> list:
+    """The first ``max_objects`` 'val' objects with more than ``min_views`` views, over the datasets in order."""
+    out = []
+    for path in paths:
+        dataset = renders.open_renders(path)
+        views = {o["name"]: int(o["num_views"]) for o in dataset.manifest["objects"]}
+        out += [dataset.load(n) for n in dataset.object_names("val") if views[n] > min_views]
+    if not out:
+        raise ValueError(f"no 'val' objects with more than {min_views} views in {', '.join(map(str, paths))}")
+    return out[:max_objects]
+
+
+def main(argv: list[str]) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", required=True, help="a config of effgrot_jax.configs (its seed and eval settings)")
+    parser.add_argument("--data", required=True, help="comma-separated training datasets (their 'val' splits)")
+    parser.add_argument("--models", required=True, help="comma-separated shipped model folders or workdirs")
+    parser.add_argument("--max-objects", type=int, default=20)
+    common.add_output_args(parser)
+    args = parser.parse_args(argv)
+    if not (Path(configs.__file__).parent / f"{args.config}.py").is_file():
+        raise ValueError(f"`--config` {args.config!r} is not a config of effgrot_jax.configs")
+    config = importlib.import_module(f"effgrot_jax.configs.{args.config}").get_config()
+    config.data.path = args.data
+    models = [m for m in args.models.split(",") if m]
+    loaded = [common.load_checkpoint(m) for m in models]
+    refs = tuple(config.eval.refs)
+    objects = val_objects(train.data_paths(config), args.max_objects, max(refs))
+    encoder = loaded[0].encoder
+    val_set = train.detector_val_set(objects, encoder, loaded[0].crop_size, config.eval, config.seed)
+    rows, results = [], {}
+    for name, model in zip(models, loaded):
+        if model.encoder_fingerprint != encoder.fingerprint:
+            raise ValueError(f"{name} uses encoder {model.encoder_fingerprint}, the first model {encoder.fingerprint}")
+        results[name] = train.validate(model, val_set, refs)
+        rows.append([f"`{name}`", " / ".join(f"{results[name][f'val/acc15@{k}']:.1f}" for k in refs)])
+    oracle = " / ".join(f"{results[models[0]][f'val/oracle_acc15@{k}']:.1f}" for k in refs)
+    body = (
+        f"{len(objects)} held-out objects of `{args.data}`, on training photos, query boxes jittered by up to "
+        f"{config.eval.query_jitter:.0%} (seed {config.seed}); oracle {oracle}.\n\n"
+        + common.markdown_table(["model", f"val Acc@15 (K={'/'.join(map(str, refs))})"], rows)
+    )
+    title = "Validation on detector views: does it order models as the test rows do?"
+    common.write_section(args.results, NAME, title, body, common.command_line(NAME, argv))
+    print(body)
+    return results
+
+
+if __name__ == "__main__":
+    common.run_main(main)
