@@ -2,7 +2,7 @@
 builds (held-out objects of the training datasets on training photos, query boxes jittered), to
 set beside their test rows in generalisation.py: a validation worth watching orders them the same way.
 
-    python experiments/validation_check.py --config general_deep \
+    python experiments/validation_check.py --config general_long \
         --data ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \
         --models src/effgrot_jax/pretrained/general_v1,src/effgrot_jax/pretrained/general_v2
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from effgrot_jax import inplane, model, rotations
-from effgrot_jax.predictor import Predictor, load_onboarded
+from effgrot_jax.predictor import Predictor, average, load_onboarded
 
 CROP = 16
 CHANNELS = 4
@@ -159,3 +159,26 @@ def test_full_frames_go_through_crop_cameras():
     assert not np.allclose(predicted, predictor.predict(from_crops, crops), atol=1e-2)  # far off axis at the corners
     with pytest.raises(ValueError, match="boxes_xywh"):
         predictor.predict_frames(from_frames, frames, boxes[:3], K)
+
+
+def test_average_interpolates_parameters_and_refuses_other_models():
+    first, net = _predictor(), model.EffGRot(embed_dim=32, depth=2, num_heads=4)
+    other = model.init_variables(net, jax.random.key(5), (CROP // 8, CROP // 8, CHANNELS))
+    second = Predictor(net, {**other, "latent_stats": first.variables["latent_stats"]}, _encoder(), CROP)
+    for weight, expected in ((0.0, first), (1.0, second)):
+        chex.assert_trees_all_close(average(first, second, weight).variables, expected.variables, atol=1e-7)
+    halfway = average(first, second, 0.5).variables["params"]
+    chex.assert_trees_all_close(
+        halfway,
+        jax.tree.map(lambda a, b: (a + b) / 2, first.variables["params"], second.variables["params"]),
+        atol=1e-7,
+    )
+    with pytest.raises(ValueError, match="weight"):
+        average(first, second, 1.5)
+    deeper = model.EffGRot(embed_dim=32, depth=3, num_heads=4)
+    deeper_variables = model.init_variables(deeper, jax.random.key(6), (CROP // 8, CROP // 8, CHANNELS))
+    with pytest.raises(ValueError, match="cannot average nets"):
+        average(first, Predictor(deeper, deeper_variables, _encoder(), CROP), 0.5)
+    shifted = {**second.variables, "latent_stats": {"mean": jnp.ones(CHANNELS), "std": jnp.ones(CHANNELS)}}
+    with pytest.raises(ValueError, match="latent statistics"):
+        average(first, Predictor(net, shifted, _encoder(), CROP), 0.5)

@@ -305,15 +305,50 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     return predictor, Onboarded(references, np.asarray(arrays["rotations"]))
 
 
+def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
+    """``(1 - weight) * first + weight * second``, parameter by parameter (a weight-space average of
+    two fine-tunes of one model); both must share net, encoder and latent statistics. Keeps
+    ``second``'s config and step."""
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"`weight` must be in [0, 1], got {weight}")
+    if first.net != second.net or first.crop_size != second.crop_size:
+        raise ValueError(
+            f"cannot average nets {first.net} and {second.net} (crop sizes {first.crop_size}, {second.crop_size})"
+        )
+    if first.encoder_fingerprint != second.encoder_fingerprint:
+        raise ValueError(
+            f"cannot average models of encoders {first.encoder_fingerprint} and {second.encoder_fingerprint}"
+        )
+    stats = [first.variables["latent_stats"], second.variables["latent_stats"]]
+    if not all(np.array_equal(np.asarray(stats[0][k]), np.asarray(stats[1][k])) for k in stats[0]):
+        raise ValueError("cannot average models trained with different latent statistics")
+    params = jax.tree.map(
+        lambda a, b: (1.0 - weight) * np.asarray(a) + weight * np.asarray(b),
+        first.variables["params"],
+        second.variables["params"],
+    )
+    variables = {**first.variables, "params": params}
+    return Predictor(first.net, variables, first.encoder, first.crop_size, second.config, second.step)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(prog="python -m effgrot_jax.predictor", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     export = sub.add_parser("export", help="write a training run's latest checkpoint as a shippable predictor folder")
     export.add_argument("run", help="training workdir or checkpoint folder")
     export.add_argument("out", help="output folder")
+    mix = sub.add_parser("average", help="write the weight-space average (1 - w) * FIRST + w * SECOND")
+    mix.add_argument("first", help="predictor folder, workdir or checkpoint")
+    mix.add_argument("second", help="predictor folder, workdir or checkpoint (same net and encoder)")
+    mix.add_argument("out", help="output folder")
+    mix.add_argument("--weight", type=float, default=0.5, help="weight of SECOND (default 0.5)")
     args = parser.parse_args(argv)
-    predictor = load(args.run)
-    print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
+    if args.command == "export":
+        predictor = load(args.run)
+        print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
+    else:
+        averaged = average(load(args.first), load(args.second), args.weight)
+        print(f"wrote {args.weight} x {args.second} + {1 - args.weight} x {args.first} -> {averaged.save(args.out)}")
 
 
 if __name__ == "__main__":
