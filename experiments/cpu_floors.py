@@ -13,7 +13,7 @@ fusion for dots; jaxlib 0.10.2 has no oneDNN path for convolutions):
   dots are YNNPACK's or Eigen's);
 - one query's pass is memory-bound (each weight matrix is used for one token): a sum over 85 MB of
   float32 (the ViT-S weights) gives the read bandwidth (GB/s); one token through the ViT-S weight
-  matrices, float32 and bfloat16 weights, says whether halving the bytes read pays (GB/s of weights).
+  matrices, float32, bfloat16 and int8 weights, says whether fewer bytes read pay (GB/s of weights).
 The encoder's FLOPs (XLA cost analysis) over the best convolution rate is its floor per image.
 """
 
@@ -57,12 +57,21 @@ def _vit_s_matrices(rng, dtype) -> list:
     """The 48 weight matrices of ViT-S's 12 blocks (qkv, proj, fc1, fc2), random, in ``dtype``."""
     d = 384
     shapes = [(d, 3 * d), (d, d), (d, 4 * d), (4 * d, d)] * 12
+    if dtype == jnp.int8:
+        return [jnp.asarray(rng.integers(-127, 128, shape), jnp.int8) for shape in shapes]
     return [jnp.asarray(rng.standard_normal(shape, np.float32) / 20, dtype) for shape in shapes]
 
 
 def _token_through(matrices):
-    """A single query's matrix-vector products (the memory-bound part of its pass), float32 accumulation."""
-    return sum(jnp.sum(_dot(jnp.ones((1, m.shape[0]), m.dtype), m)) for m in matrices)
+    """A single query's matrix-vector products (the memory-bound part of its pass), float32
+    accumulation; int8 weights are converted to float32 in the product (weight-only quantisation)."""
+
+    def product(m):
+        if m.dtype == jnp.int8:
+            return _dot(jnp.ones((1, m.shape[0]), jnp.float32), m.astype(jnp.float32))
+        return _dot(jnp.ones((1, m.shape[0]), m.dtype), m)
+
+    return sum(jnp.sum(product(m)) for m in matrices)
 
 
 def cases(rng):
@@ -102,7 +111,7 @@ def cases(rng):
                 ("YNNPACK", "Eigen", "YNNPACK dots only"),
             )
         )
-    for dtype in (jnp.float32, jnp.bfloat16):
+    for dtype in (jnp.float32, jnp.bfloat16, jnp.int8):
         matrices = _vit_s_matrices(rng, dtype)
         size = sum(m.size * m.dtype.itemsize for m in matrices) / 1e9
         out.append(
