@@ -310,16 +310,17 @@ def _open_data(config, encoder, progress: bool):
                 corruption=augment.Corruption(**corruption.to_dict()),
                 mix=augment.BackgroundMix(**d.background_mix.to_dict()),
             )
-            if val_names:
+            if val_names and not config.eval.detector_views:
                 val_parts[role].append(latent_cache.load(build(val_names), val_names))
             # The latent statistics come from the cache even when encoding on the fly (one fixed background draw).
             train_parts[role].append(latent_cache.load(build(train_names), train_names))
     train_data = _concat(train_parts["queries"])
     val_set = None
-    if config.eval.detector_views and val_parts["queries"]:
-        val_objects = [dataset.load(n) for _, dataset, _, val_names in datasets for n in val_names]
-        val_objects = val_objects[: config.eval.max_objects]
-        val_set = detector_val_set(val_objects, encoder, d.crop_size, config.eval, config.seed)
+    if config.eval.detector_views:
+        held_out = [(dataset, n) for _, dataset, _, val_names in datasets for n in val_names][: config.eval.max_objects]
+        if held_out:
+            val_objects = [dataset.load(name) for dataset, name in held_out]
+            val_set = detector_val_set(val_objects, encoder, d.crop_size, config.eval, config.seed)
     elif val_parts["queries"]:
         references = _concat(val_parts["references"]) if d.separate_references else None
         val_set = cached_val_set(_concat(val_parts["queries"]), config.eval.max_objects, references)
