@@ -109,12 +109,22 @@ def table(results: dict, refs: list[int]) -> str:
     return common.markdown_table(header, rows)
 
 
-def main(argv: list[str]) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_test_set_args(parser: argparse.ArgumentParser) -> None:
+    """The arguments of every script that evaluates one checkpoint on these conditions."""
     parser.add_argument("--checkpoint", required=True, help="shipped model folder, training workdir or checkpoint")
     parser.add_argument("--data-root", default=str(DEFAULT_ROOT), help="folder holding the test sets")
     parser.add_argument("--refs", default="16,32,64", help="reference counts")
     parser.add_argument("--max-objects", type=int, default=None, help="first N objects of every test set")
+
+
+def select_conditions(only: str | None) -> list[Condition]:
+    """The conditions whose label contains one of the semicolon-separated substrings of ``only`` (all if None)."""
+    return [c for c in CONDITIONS if only is None or any(s.strip() in c.label for s in only.split(";"))]
+
+
+def main(argv: list[str]) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_test_set_args(parser)
     parser.add_argument("--query-jitter", type=float, default=0.1, help="crop-box shift and scale of the queries")
     parser.add_argument("--seed", type=int, default=0, help="backgrounds and jitter follow it")
     parser.add_argument(
@@ -138,7 +148,7 @@ def main(argv: list[str]) -> dict:
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
     predictor = common.load_checkpoint(args.checkpoint)
-    conditions = [c for c in CONDITIONS if args.only is None or any(s.strip() in c.label for s in args.only.split(";"))]
+    conditions = select_conditions(args.only)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions}
 
     results = {}

@@ -87,18 +87,14 @@ def object_accuracies(trained, obj, refs) -> dict:
 
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", required=True, help="shipped model folder, training workdir or checkpoint")
-    parser.add_argument("--data-root", default=str(generalisation.DEFAULT_ROOT), help="folder holding the test sets")
-    parser.add_argument("--refs", default="16,32,64", help="reference counts")
-    parser.add_argument("--max-objects", type=int, default=None, help="first N objects of every test set")
+    generalisation.add_test_set_args(parser)
     parser.add_argument("--only", default=DEFAULT_ONLY, help="semicolon-separated substrings of condition labels")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
     trained = common.load_checkpoint(args.checkpoint)
-    wanted = [s.strip() for s in args.only.split(";")]
-    conditions = [c for c in generalisation.CONDITIONS if any(s in c.label for s in wanted)]
+    conditions = generalisation.select_conditions(args.only)
     if not conditions:
         raise ValueError(f"`--only` {args.only!r} matches no condition of generalisation.py")
 
