@@ -142,7 +142,7 @@ _texture_photo_pool: dict[str, list[np.ndarray]] = {}  # per process: loaded onc
 def _texture_photos(settings: Settings) -> list[np.ndarray]:
     from effgrot_jax import backgrounds, photos
 
-    folder = settings.texture_photos or str(photos.skimage_photo_dir("train"))
+    folder = settings.texture_photos or str(photos.photo_dir("train"))
     if folder not in _texture_photo_pool:
         _texture_photo_pool[folder] = backgrounds.load_backgrounds(folder, max_side=160)
     return _texture_photo_pool[folder]

@@ -70,7 +70,7 @@ def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int
     """The objects as the condition shows them (see :func:`augment.detector_views`)."""
     if not with_photos:
         return list(objects)
-    backgrounds = str(photos.skimage_photo_dir(photo_split))
+    backgrounds = str(photos.photo_dir(photo_split))
     return augment.detector_views(objects, backgrounds, query_jitter, seed)
 
 

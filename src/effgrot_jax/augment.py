@@ -193,8 +193,8 @@ class BackgroundMix:
     """Each background drawn at random: black, one plain colour, built-in procedural, a photo crop,
     or clutter (one of the first four with 1-3 other objects' views pasted over it).
 
-    Probabilities are relative weights; ``photos`` is a folder of images, by default the training
-    split of the photos scikit-image ships (:mod:`effgrot_jax.photos`). ``clutter_views``: a data_gen
+    Probabilities are relative weights; ``photos`` is a folder of images or the name of a split of
+    :mod:`effgrot_jax.photos`, by default ``train``. ``clutter_views``: a data_gen
     folder whose views (all objects, all views) are the clutter; needed when ``clutter > 0``.
     ``photo_colour_prob``: chance that a photo crop's colours are remixed (:func:`remix_colours`).
     """
@@ -209,7 +209,7 @@ class BackgroundMix:
     photo_colour_prob: float = 0.0
 
     def photo_folder(self) -> Path:
-        return Path(self.photos) if self.photos is not None else photos.skimage_photo_dir("train")
+        return photos.folder(self.photos if self.photos is not None else "train")
 
     def _clutter_pool(self) -> tuple[np.ndarray, np.ndarray]:
         if self.clutter_views is None:
@@ -226,8 +226,6 @@ class BackgroundMix:
             raise ValueError(
                 f"BackgroundMix weights must be >= 0 with a positive sum and 0 <= photo_colour_prob <= 1, got {self}"
             )
-        if self.photos is not None and not Path(self.photos).is_dir():
-            raise ValueError(f"BackgroundMix: `photos` must be a folder of images, got {self.photos!r}")
         pool = bg.load_backgrounds(self.photo_folder()) if self.photo > 0 else []
         clutter_images, clutter_masks = self._clutter_pool() if self.clutter > 0 else (None, None)
         probabilities = weights / weights.sum()

@@ -144,7 +144,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     """Step 4 of the module docstring: the table on photo backgrounds and the picture to check."""
-    on_photos = augment.detector_views(objects, photos.skimage_photo_dir("test"), QUERY_JITTER, seed=0)
+    on_photos = augment.detector_views(objects, photos.photo_dir("test"), QUERY_JITTER, seed=0)
     results = protocol.evaluate_objects(trained, on_photos, refs_list)
     print(f"\non photos never seen in training, query crops jittered by up to {QUERY_JITTER:.0%}:")
     print(protocol.format_table(results))

@@ -205,11 +205,11 @@ def cached_val_set(
 
 def detector_val_set(objects, encoder, crop_size: int, eval_config, seed: int) -> ValSet:
     """Held-out ObjectViews (with masks) as issue 8's photo rows show them (``augment.detector_views``):
-    every view on a crop of a photo from ``eval_config.photos`` (a folder; "" takes the training
-    split of ``effgrot_jax.photos``, so no test photo steers training), the queries also cropped
+    every view on a crop of a photo from ``eval_config.photos`` (a folder or a split of
+    ``effgrot_jax.photos``; "" takes ``train``, so no test photo steers training), the queries also cropped
     with a box shifted and scaled by up to ``eval_config.query_jitter``; references keep the
     ground-truth box. Deterministic in ``seed``."""
-    backgrounds = eval_config.photos or str(photos.skimage_photo_dir("train"))
+    backgrounds = str(photos.folder(eval_config.photos or "train"))
     shown = augment.detector_views(objects, backgrounds, eval_config.query_jitter, seed)
 
     def encode(images):
