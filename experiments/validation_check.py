@@ -1,5 +1,5 @@
 """Does training's validation steer? Several trained models on the validation ``config.eval.detector_views``
-builds (held-out objects of the training datasets on training photos, query boxes jittered), to
+builds (held-out objects of the training datasets on the config's ``eval.photos``, query boxes jittered), to
 set beside their test rows in generalisation.py: a validation worth watching orders them the same way.
 
     python experiments/validation_check.py --config general_long \
@@ -62,7 +62,8 @@ def main(argv: list[str]) -> dict:
         rows.append([f"`{name}`", " / ".join(f"{results[name][f'val/acc15@{k}']:.1f}" for k in refs)])
     oracle = " / ".join(f"{results[models[0]][f'val/oracle_acc15@{k}']:.1f}" for k in refs)
     body = (
-        f"{len(objects)} held-out objects of `{args.data}`, on training photos, query boxes jittered by up to "
+        f"{len(objects)} held-out objects of `{args.data}`, on the photos `{config.eval.photos or 'train'}`, "
+        f"query boxes jittered by up to "
         f"{config.eval.query_jitter:.0%} (seed {config.seed}); oracle {oracle}.\n\n"
         + common.markdown_table(["model", f"val Acc@15 (K={'/'.join(map(str, refs))})"], rows)
     )
