@@ -45,3 +45,9 @@ def test_bad_photo_names_fail_clearly(tmp_path):
         photos.photo_dir("holiday", root=tmp_path)
     with pytest.raises(ValueError, match="split name .* or a folder"):
         photos.folder(tmp_path / "missing")
+    (tmp_path / "wheels").mkdir()
+    with zipfile.ZipFile(tmp_path / "wheels" / "no_such_package-1.0-py3-none-any.whl", "w") as wheel:
+        wheel.writestr("no_such_package/other.png", b"")
+    missing = photos.Photo("gone", "no-such-package==1.0", "no_such_package/data/pic.png")
+    with pytest.raises(ValueError, match="has no no_such_package/data/pic.png"):
+        photos._wheel_bytes(missing, tmp_path / "wheels")

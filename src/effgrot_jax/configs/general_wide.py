@@ -12,8 +12,8 @@ varied backgrounds gain (+10 points on the test photos). So this stage changes o
   wheels (effgrot_jax.photos), still none of the test photos;
 - validation on detector views (held-out training objects, jittered query boxes) over the
   ``val`` photos, which neither training nor the test rows use.
-Both caches are new (one encoder pass per view and variant, as general_clutter.py: about 67
-minutes on 2 cores); the training mix and schedule are general_clutter.py's, 5,000 steps.
+Both caches are new (one encoder pass per view and variant, as general_clutter.py; measured on 2
+cores: 90 minutes); the training mix and schedule are general_clutter.py's, 5,000 steps (34 minutes).
 
     python -m effgrot_jax.train --config configs/general_wide.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
