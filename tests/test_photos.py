@@ -40,7 +40,7 @@ def test_photo_dir_reads_installed_files_and_wheels_without_the_network(tmp_path
     assert photos.folder(folder) == folder
 
 
-def test_bad_photo_names_fail_clearly(tmp_path):
+def test_bad_photo_names_fail_clearly(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="photo split must be one of"):
         photos.photo_dir("holiday", root=tmp_path)
     with pytest.raises(ValueError, match="split name .* or a folder"):
@@ -49,5 +49,6 @@ def test_bad_photo_names_fail_clearly(tmp_path):
     with zipfile.ZipFile(tmp_path / "wheels" / "no_such_package-1.0-py3-none-any.whl", "w") as wheel:
         wheel.writestr("no_such_package/other.png", b"")
     missing = photos.Photo("gone", "no-such-package==1.0", "no_such_package/data/pic.png")
+    monkeypatch.setitem(photos.SPLITS, "mini", (missing,))
     with pytest.raises(ValueError, match="has no no_such_package/data/pic.png"):
-        photos._wheel_bytes(missing, tmp_path / "wheels")
+        photos.photo_dir("mini", root=tmp_path)

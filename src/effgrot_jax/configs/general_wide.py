@@ -1,9 +1,9 @@
 """A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general)
 fine-tuned on a wider set of photographs, validated on photos it never trains on.
 
-Measured (experiments/RESULTS.md, "Session 6"): +1 to +2 points Acc@15 on the photo rows, but -1.5
-and -2.5 at K = 64 and 32 on the dev meshes on black; within the noise of 15 objects a row, so
-stage 3 stays the default.
+Measured (experiments/RESULTS.md, "Session 6"): +1.1 to +2.0 points Acc@15 on the procedural
+tabletop photo row, but -1.5 and -2.5 at K = 64 and 32 on the dev meshes on black; within the
+noise of 15 objects a row, so stage 3 stays the default.
 
 Session 5 measured that more steps on stage 3's 13 training photos memorise them
 (general_long.py lost 3-4 points on the unseen test photos), and stage 2 -> 3 measured that more
