@@ -135,11 +135,13 @@ def run_main(main) -> None:
 # ----------------------------------------------------------------------------- checkpoints and data
 
 
-def load_checkpoint(path) -> predictor.Predictor:
-    """The predictor of a shipped folder, a workdir or a checkpoint folder."""
+def load_checkpoint(path, estimate: str | None = None) -> predictor.Predictor:
+    """The predictor of a shipped folder, a workdir or a checkpoint folder; ``estimate`` (estimates.py)
+    overrides the one it was saved with."""
     if not Path(path).exists():
         raise ValueError(f"`--checkpoint` {path} does not exist")
-    return predictor.load(path)
+    loaded = predictor.load(path)
+    return loaded if estimate is None else loaded.with_estimate(estimate)
 
 
 @functools.lru_cache(maxsize=4)

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import common
 import numpy as np
 
-from effgrot_jax import augment, inplane, photos, protocol
+from effgrot_jax import augment, estimates, inplane, photos, protocol
 
 NAME = "generalisation"
 DEFAULT_ROOT = Path.home() / ".cache" / "effgrot_jax" / "data"
@@ -75,6 +75,8 @@ def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int
 
 
 def table(results: dict, refs: list[int]) -> str:
+    """Issue 8's table; a model with a retrieval head adds a column for its retrieval (protocol.RETRIEVAL)."""
+    retrieval = any(protocol.RETRIEVAL in r["refs"][str(refs[0])] for r in results.values())
     rows = []
     for condition in CONDITIONS:
         if condition.label not in results:
@@ -84,11 +86,13 @@ def table(results: dict, refs: list[int]) -> str:
         def cell(method, key="acc15", by_k=by_k):
             return " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)
 
+        extra = [cell(protocol.RETRIEVAL)] if retrieval else []
         rows.append(
             [
                 condition.label,
                 results[condition.label]["objects"],
                 cell("model"),
+                *extra,
                 cell("oracle"),
                 cell("latent_nn"),
                 cell("model", "acc5"),
@@ -100,6 +104,7 @@ def table(results: dict, refs: list[int]) -> str:
         "condition",
         "objects",
         f"model Acc@15 (K={'/'.join(map(str, refs))})",
+        *(["retrieval head"] if retrieval else []),
         "oracle",
         "latent NN",
         "model Acc@5",
@@ -115,6 +120,9 @@ def add_test_set_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-root", default=str(DEFAULT_ROOT), help="folder holding the test sets")
     parser.add_argument("--refs", default="16,32,64", help="reference counts")
     parser.add_argument("--max-objects", type=int, default=None, help="first N objects of every test set")
+    parser.add_argument(
+        "--estimate", default=None, choices=estimates.ESTIMATES, help="override the model's estimate (estimates.py)"
+    )
 
 
 def select_conditions(only: str | None) -> list[Condition]:
@@ -147,7 +155,7 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
-    predictor = common.load_checkpoint(args.checkpoint)
+    predictor = common.load_checkpoint(args.checkpoint, args.estimate)
     conditions = select_conditions(args.only)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions}
 
@@ -164,7 +172,7 @@ def main(argv: list[str]) -> dict:
         "train": "training split of `effgrot_jax.photos` (the photos training saw),",
     }[args.photo_split]
     body = (
-        f"Checkpoint `{args.checkpoint}`; Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
         f"behind references and queries; queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"

@@ -42,14 +42,21 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--data", required=True, help="comma-separated training datasets (their 'val' splits)")
     parser.add_argument("--models", required=True, help="comma-separated shipped model folders or workdirs")
     parser.add_argument("--max-objects", type=int, default=20)
+    parser.add_argument(
+        "--estimates",
+        default="",
+        help="comma-separated estimates (estimates.py) to try on every model; default: its own",
+    )
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     if not (Path(configs.__file__).parent / f"{args.config}.py").is_file():
         raise ValueError(f"`--config` {args.config!r} is not a config of effgrot_jax.configs")
     config = importlib.import_module(f"effgrot_jax.configs.{args.config}").get_config()
     config.data.path = args.data
-    models = [m for m in args.models.split(",") if m]
-    loaded = [common.load_checkpoint(m) for m in models]
+    paths = [m for m in args.models.split(",") if m]
+    chosen = [e for e in args.estimates.split(",") if e] or [None]
+    loaded = [b if e is None else b.with_estimate(e) for b in map(common.load_checkpoint, paths) for e in chosen]
+    models = [m if e is None else f"{m} ({e})" for m in paths for e in chosen]
     refs = tuple(config.eval.refs)
     objects = val_objects(train.data_paths(config), args.max_objects, max(refs))
     encoder = loaded[0].encoder
@@ -59,13 +66,21 @@ def main(argv: list[str]) -> dict:
         if model.encoder_fingerprint != encoder.fingerprint:
             raise ValueError(f"{name} uses encoder {model.encoder_fingerprint}, the first model {encoder.fingerprint}")
         results[name] = train.validate(model, val_set, refs)
-        rows.append([f"`{name}`", " / ".join(f"{results[name][f'val/acc15@{k}']:.1f}" for k in refs)])
+    retrieval = any(f"val/retrieval_acc15@{refs[0]}" in r for r in results.values())
+    for name in models:
+        cells = [" / ".join(f"{results[name][f'val/acc15@{k}']:.1f}" for k in refs)]
+        if retrieval:
+            found = f"val/retrieval_acc15@{refs[0]}" in results[name]
+            cells.append(" / ".join(f"{results[name][f'val/retrieval_acc15@{k}']:.1f}" for k in refs) if found else "-")
+        rows.append([f"`{name}`", *cells])
     oracle = " / ".join(f"{results[models[0]][f'val/oracle_acc15@{k}']:.1f}" for k in refs)
     body = (
         f"{len(objects)} held-out objects of `{args.data}`, on the photos `{config.eval.photos or 'train'}`, "
         f"query boxes jittered by up to "
         f"{config.eval.query_jitter:.0%} (seed {config.seed}); oracle {oracle}.\n\n"
-        + common.markdown_table(["model", f"val Acc@15 (K={'/'.join(map(str, refs))})"], rows)
+        + common.markdown_table(
+            ["model", f"val Acc@15 (K={'/'.join(map(str, refs))})", *(["retrieval head"] if retrieval else [])], rows
+        )
     )
     title = "Validation on detector views: does it order models as the test rows do?"
     common.write_section(args.results, NAME, title, body, common.command_line(NAME, argv))

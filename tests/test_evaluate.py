@@ -131,6 +131,26 @@ def test_per_query_errors_match_oracle_definition(tiny_setup):
     assert errors[4]["obj0"]["model"].shape == (16,)
 
 
+def test_a_net_with_a_retrieval_head_adds_the_retrieval_method(tiny_setup):
+    trained, encoder, objects = tiny_setup
+    net = trained.net.clone(retrieval_dim=8)
+    variables = model.init_variables(net, jax.random.key(0), (4, 4, encoder.latent_channels))
+    with_head = predictor.Predictor(net, variables, encoder, trained.crop_size)
+    assert protocol.methods_of(with_head) == (*protocol.METHODS, protocol.RETRIEVAL)
+    obj = objects[0]
+    errors = protocol.per_query_errors(with_head, [obj], [4])[4]["obj0"]
+    ref_idx, query_idx = protocol.split_references(obj.rotations, 4)
+    onboarded = with_head.onboard(obj.images[ref_idx], obj.rotations[ref_idx])
+    _, scores = with_head.predict(onboarded, obj.images[query_idx], return_scores=True)
+    picked = obj.rotations[ref_idx][scores.argmax(-1)]
+    expected = np.rad2deg(rotations.pairwise_angles_np(obj.rotations[query_idx], picked).diagonal())
+    np.testing.assert_allclose(errors["retrieval"], expected, atol=0.05)
+    assert np.all(errors["retrieval"] >= errors["oracle"] - 0.05)
+    results = protocol.evaluate_objects(with_head, objects, [4])
+    assert set(results["refs"]["4"]) == {*protocol.METHODS, protocol.RETRIEVAL, "symmetry_aware", "per_object"}
+    assert "retrieval" in protocol.format_table(results)
+
+
 def test_symmetric_objects_get_the_symmetry_aware_error_too(tiny_setup):
     from effgrot_jax import symmetry
 

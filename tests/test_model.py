@@ -112,6 +112,41 @@ def test_attention_output(setup, attention):
     chex.assert_trees_all_close(R, model.predict(net, variables, refs, query_latents), atol=1e-6)
 
 
+def test_retrieval_head_scores_agree_between_training_and_cached_paths():
+    net = _net(retrieval_dim=8)
+    variables = _variables(net)
+    ref_latents, ref_R, query_latents = _object(7)
+    pred6d, scores = model.forward(net, variables, ref_latents, ref_R, query_latents)
+    chex.assert_shape([pred6d, scores], [(Q, 6), (Q, K)])
+    refs = model.onboard(net, variables, ref_latents, ref_R)
+    chex.assert_shape(refs.retrieval, (K, 8))
+    chex.assert_trees_all_close(jnp.linalg.norm(refs.retrieval, axis=-1), jnp.ones(K), atol=1e-5)
+    R, cached_scores = model.predict(net, variables, refs, query_latents, return_scores=True)
+    chex.assert_trees_all_close(cached_scores, scores, atol=1e-4)
+    chex.assert_trees_all_close(R, rotations.rot6d_to_matrix(pred6d), atol=1e-5)
+    assert float(jnp.abs(scores).max()) <= 10.0 + 1e-4  # cosines times the initial scale 10
+    assert float(scores.std()) > 1e-3
+    perm = jnp.array([3, 0, 5, 1, 4, 2])
+    _, permuted = model.forward(net, variables, ref_latents[perm], ref_R[perm], query_latents)
+    chex.assert_trees_all_close(permuted, scores[:, perm], atol=1e-4)
+    # The regression path is the net's without the head: the head adds parameters, changes nothing else.
+    plain = _net()
+    trained = {**variables, "params": {k: v for k, v in variables["params"].items() if not k.startswith("retrieval")}}
+    chex.assert_trees_all_close(model.forward_6d(plain, trained, ref_latents, ref_R, query_latents), pred6d, atol=1e-6)
+    assert model.forward(plain, trained, ref_latents, ref_R, query_latents)[1] is None
+
+
+def test_retrieval_head_needs_query_isolation_and_scores_need_the_head(setup):
+    with pytest.raises(ValueError, match="retrieval head.*query_isolation"):
+        _net(retrieval_dim=8, attention="full")
+    net, variables = setup
+    ref_latents, ref_R, query_latents = _object(8)
+    refs = model.onboard(net, variables, ref_latents, ref_R)
+    assert refs.retrieval is None
+    with pytest.raises(ValueError, match="return_scores.*retrieval head"):
+        model.predict(net, variables, refs, query_latents, return_scores=True)
+
+
 @pytest.mark.parametrize("attention", model.ATTENTION_MODES)
 def test_jit_vmap_over_objects(setup, attention):
     net, variables = _net(attention=attention), setup[1]

@@ -112,6 +112,39 @@ def test_save_load_round_trip(tmp_path, attention):
         Predictor.load(tmp_path / "missing", _encoder())
 
 
+def test_retrieval_scores_survive_save_and_load_and_pick_references(tmp_path):
+    net = model.EffGRot(embed_dim=32, depth=2, num_heads=4, retrieval_dim=8)
+    variables = model.init_variables(net, jax.random.key(0), (CROP // 8, CROP // 8, CHANNELS))
+    predictor = Predictor(net, variables, _encoder(), crop_size=CROP)
+    ref_R = np.asarray(rotations.random_rotations(jax.random.key(3), (5,)))
+    obj = predictor.onboard(_images(5), ref_R)
+    queries = _images(4, seed=4)
+    R, scores = predictor.predict(obj, queries, return_scores=True)
+    assert scores.shape == (4, 5)
+    np.testing.assert_array_equal(R, predictor.predict(obj, queries))
+    np.testing.assert_array_equal(predictor.retrieve(obj, scores), ref_R.astype(np.float32)[scores.argmax(-1)])
+    with pytest.raises(ValueError, match=r"`scores` must be \(Q, 5\)"):
+        predictor.retrieve(obj, scores[:, :3])
+    predictor.save(tmp_path / "p", obj)
+    loaded, loaded_obj = load_onboarded(tmp_path / "p", _encoder())
+    assert loaded.net.retrieval_dim == 8 and loaded.estimate == "regression"
+    np.testing.assert_array_equal(loaded.predict(loaded_obj, queries, return_scores=True)[1], scores)
+    # The estimate is saved with the model, and predict answers by it.
+    retrieving = predictor.with_estimate("retrieval")
+    np.testing.assert_array_equal(retrieving.predict(obj, queries), predictor.retrieve(obj, scores))
+    np.testing.assert_array_equal(
+        retrieving.predict_latents(obj, predictor.encode(queries)), predictor.retrieve(obj, scores)
+    )
+    retrieving.save(tmp_path / "r", obj)
+    reloaded, reloaded_obj = load_onboarded(tmp_path / "r", _encoder())
+    assert reloaded.estimate == "retrieval"
+    np.testing.assert_array_equal(reloaded.predict(reloaded_obj, queries), predictor.retrieve(obj, scores))
+    with pytest.raises(ValueError, match="needs a model with a retrieval head"):
+        _predictor().with_estimate("retrieval")
+    with pytest.raises(ValueError, match="return_scores.*retrieval head"):
+        _predictor().predict(_predictor().onboard(_images(2), ref_R[:2]), queries, return_scores=True)
+
+
 def test_bad_inputs_raise(onboarded):
     predictor, _, ref_R = onboarded
     images = _images(6)

@@ -86,6 +86,40 @@ def test_augmentation_changes_labels_but_keeps_relative_rotations():
     assert float(rotations.geodesic_angle_deg(r_o[0, 0], r_o[1, 0])) > 1.0
 
 
+def test_retrieval_loss_rewards_scores_that_pick_the_nearest_reference():
+    refs = rotations.random_rotations(jax.random.key(3), (16,))
+    queries = rotations.random_rotations(jax.random.key(4), (10,))
+    angles = rotations.geodesic_angle_deg(queries[:, None], refs[None])
+    nearest, nearest_acc = train.retrieval_loss(-angles / 5.0, refs, queries, target_deg=5.0)
+    oracle_acc = float(jnp.mean(angles.min(-1) < 15.0) * 100.0)
+    assert float(nearest_acc) == pytest.approx(oracle_acc)
+    # Scores equal to the target's logits: the loss is the targets' entropy, its minimum.
+    targets = jax.nn.softmax(-angles / 5.0, axis=-1)
+    entropy = -jnp.mean(jnp.sum(targets * jnp.log(targets.clip(1e-30)), -1))
+    assert float(nearest) == pytest.approx(float(entropy), abs=1e-4)
+    farthest, _ = train.retrieval_loss(angles / 5.0, refs, queries, target_deg=5.0)
+    assert float(farthest) > float(nearest) + 5.0
+
+
+def test_object_loss_adds_the_weighted_retrieval_loss_and_trains_the_head():
+    net = model.EffGRot(embed_dim=32, depth=2, num_heads=4, retrieval_dim=8)
+    variables = model.init_variables(net, jax.random.key(0), (2, 2, 4))
+    keys = jax.random.split(jax.random.key(5), 4)
+    ref_latents, query_latents = jax.random.normal(keys[0], (6, 2, 2, 4)), jax.random.normal(keys[1], (3, 2, 2, 4))
+    ref_R, query_R = rotations.random_rotations(keys[2], (6,)), rotations.random_rotations(keys[3], (3,))
+    args = (ref_latents, ref_R, query_latents, query_R)
+    settings = tiny.get_config().train.retrieval
+    loss, metrics = train.object_loss(net, variables, *args, retrieval=settings)
+    assert set(metrics) == {"train_acc15", "retrieval_acc15", "retrieval_loss"}
+    plain, _ = train.object_loss(net, variables, *args, retrieval={**settings, "weight": 0.0})
+    assert float(loss) == pytest.approx(float(plain) + settings.weight * float(metrics["retrieval_loss"]), rel=1e-5)
+    grads = jax.grad(lambda p: train.object_loss(net, {**variables, "params": p}, *args, retrieval=settings)[0])(
+        variables["params"]
+    )
+    assert float(jnp.abs(grads["retrieval_proj"]["kernel"]).max()) > 0
+    assert float(jnp.abs(grads["retrieval_log_scale"])) > 0
+
+
 # ----------------------------------------------------------------------------- the tiny run
 
 

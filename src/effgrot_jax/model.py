@@ -14,6 +14,12 @@ the references and to itself. A query's prediction is then independent of the ot
 the references' per-layer keys/values are computed once per object (:func:`onboard`).
 ``'full'``: every token attends to every token (ablation).
 
+Retrieval head (``retrieval_dim > 0``, query isolation only): beside the 6D head, the final
+LayerNorm's outputs of references and queries are projected to unit vectors, and each query scores
+every reference by a scaled cosine (:func:`forward` returns the scores, ``(Q, K)``; training
+teaches them to pick the reference nearest in rotation). Onboarding stores the references'
+vectors, so :func:`predict` returns the scores at the cost of one (Q, K) product.
+
 Contract (docs/DESIGN.md): :func:`init_variables`, :func:`forward_6d` (training, one object),
 :func:`onboard` -> :class:`References`, :func:`predict`. All are pure and jittable; callers
 ``jax.vmap`` over objects. They validate their input when called with concrete arrays.
@@ -130,11 +136,13 @@ class References:
     tokens: (K, d) embedded reference tokens (the transformer's input).
     keys, values: (depth, K, H, d/H) per-layer keys/values under ``'query_isolation'``;
     ``None`` under ``'full'``, where predict reruns the full pass from ``tokens``.
+    retrieval: (K, r) the retrieval head's unit vectors; ``None`` without one.
     """
 
     tokens: jax.Array
     keys: jax.Array | None
     values: jax.Array | None
+    retrieval: jax.Array | None = None
 
 
 class EffGRot(nn.Module):
@@ -148,6 +156,7 @@ class EffGRot(nn.Module):
     stem_width: hidden width of the latent stem (:class:`LatentStem`; its last layer outputs a scale
     and a shift per latent channel and starts at zero, so a net with a stem starts out computing
     exactly what the same net without one computes); 0: no stem.
+    retrieval_dim: width of the retrieval head's unit vectors (see the module docstring); 0: none.
 
     Use the module functions of this file rather than ``apply`` directly: they standardise the
     latents with ``variables['latent_stats']``.
@@ -161,10 +170,15 @@ class EffGRot(nn.Module):
     attention: str = "query_isolation"
     dtype: str = "float32"
     stem_width: int = 0
+    retrieval_dim: int = 0
 
     def __post_init__(self):
-        if self.stem_width < 0:
-            raise ValueError(f"EffGRot: stem_width must be >= 0, got {self.stem_width}")
+        if self.stem_width < 0 or self.retrieval_dim < 0:
+            raise ValueError(
+                f"EffGRot: stem_width and retrieval_dim must be >= 0, got {self.stem_width}, {self.retrieval_dim}"
+            )
+        if self.retrieval_dim and self.attention != "query_isolation":
+            raise ValueError("EffGRot: the retrieval head (retrieval_dim > 0) needs attention='query_isolation'")
         if self.embed_dim <= 0 or self.depth <= 0 or self.num_heads <= 0:
             raise ValueError(
                 f"EffGRot: embed_dim, depth, num_heads must be positive, got {self.embed_dim}, {self.depth}, {self.num_heads}"
@@ -190,6 +204,9 @@ class EffGRot(nn.Module):
         self.norm = nn.LayerNorm(epsilon=_LN_EPS, dtype=dt)
         self.head_fc1 = nn.Dense(d, dtype=dt)
         self.head_fc2 = nn.Dense(6, dtype=jnp.float32)
+        if self.retrieval_dim:
+            self.retrieval_proj = nn.Dense(self.retrieval_dim, dtype=dt)
+            self.retrieval_log_scale = self.param("retrieval_log_scale", nn.initializers.constant(math.log(10.0)), ())
 
     def embed_references(self, latents: jax.Array, ref_rotations: jax.Array) -> jax.Array:
         """Standardised latents (K, h, w, C), rotations (K, 3, 3) -> tokens (K, d)."""
@@ -210,6 +227,15 @@ class EffGRot(nn.Module):
         """Transformer outputs (Q, d) -> 6D (Q, 6) float32."""
         return self.head_fc2(_gelu(self.head_fc1(self.norm(tokens)))).astype(jnp.float32)
 
+    def retrieval_vectors(self, tokens: jax.Array) -> jax.Array:
+        """Transformer outputs (N, d) -> unit vectors (N, retrieval_dim) float32."""
+        vectors = self.retrieval_proj(self.norm(tokens)).astype(jnp.float32)
+        return vectors / jnp.linalg.norm(vectors, axis=-1, keepdims=True).clip(1e-6)
+
+    def retrieval_scores(self, query_vectors: jax.Array, ref_vectors: jax.Array) -> jax.Array:
+        """Unit vectors (Q, r), (K, r) -> scaled cosines (Q, K); the scale is learnt, at most 100."""
+        return jnp.exp(jnp.minimum(self.retrieval_log_scale, math.log(100.0))) * query_vectors @ ref_vectors.T
+
     def transform(self, tokens: jax.Array, num_refs: int) -> tuple[jax.Array, jax.Array]:
         """One pass over tokens (K + Q, d), references first -> outputs (K + Q, d), last attention (K+Q, H, K+Q)."""
         n = tokens.shape[0]
@@ -224,13 +250,20 @@ class EffGRot(nn.Module):
         return tokens, attention
 
     def __call__(self, ref_latents, ref_rotations, query_latents):
-        """Training path on standardised latents: (K,h,w,C), (K,3,3), (Q,h,w,C) -> 6D (Q, 6)."""
+        """Training path on standardised latents: (K,h,w,C), (K,3,3), (Q,h,w,C) -> 6D (Q, 6) and
+        the retrieval scores (Q, K) (None without a retrieval head)."""
+        k = ref_latents.shape[0]
         refs = self.embed_references(ref_latents, ref_rotations)
-        tokens, _ = self.transform(jnp.concatenate([refs, self.embed_queries(query_latents)]), refs.shape[0])
-        return self.head(tokens[refs.shape[0] :])
+        tokens, _ = self.transform(jnp.concatenate([refs, self.embed_queries(query_latents)]), k)
+        scores = None
+        if self.retrieval_dim:
+            vectors = self.retrieval_vectors(tokens)
+            scores = self.retrieval_scores(vectors[k:], vectors[:k])
+        return self.head(tokens[k:]), scores
 
-    def reference_keys_values(self, ref_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Isolation only: reference tokens (K, d) -> per-layer keys, values (depth, K, H, d/H)."""
+    def reference_keys_values(self, ref_tokens: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array | None]:
+        """Isolation only: reference tokens (K, d) -> per-layer keys, values (depth, K, H, d/H) and
+        the retrieval vectors (K, r) (None without a retrieval head)."""
         keys, values = [], []
         mask = jnp.ones((ref_tokens.shape[0],) * 2, bool)
         x = ref_tokens
@@ -239,15 +272,17 @@ class EffGRot(nn.Module):
             keys.append(k)
             values.append(v)
             x, _ = block.attend(x, q, k, v, mask)
-        return jnp.stack(keys), jnp.stack(values)
+        return jnp.stack(keys), jnp.stack(values), self.retrieval_vectors(x) if self.retrieval_dim else None
 
-    def predict_isolated(self, query_latents, ref_keys, ref_values) -> tuple[jax.Array, jax.Array]:
-        """Standardised query latents (Q,h,w,C), cached keys/values -> 6D (Q, 6), last attention (Q, H, K+1)."""
+    def predict_isolated(self, query_latents, ref_keys, ref_values, ref_vectors=None):
+        """Standardised query latents (Q,h,w,C), cached keys/values (and retrieval vectors) -> 6D (Q, 6),
+        last attention (Q, H, K+1), retrieval scores (Q, K) or None."""
         x = self.embed_queries(query_latents)
         weights = None
         for i, block in enumerate(self.blocks):
             x, weights = block.isolated_query(x, ref_keys[i], ref_values[i])
-        return self.head(x), weights
+        scores = None if ref_vectors is None else self.retrieval_scores(self.retrieval_vectors(x), ref_vectors)
+        return self.head(x), weights, scores
 
     def predict_full(self, ref_tokens, query_latents) -> tuple[jax.Array, jax.Array]:
         """Full pass from stored reference tokens -> 6D (Q, 6), last attention of queries (Q, H, K+Q)."""
@@ -319,12 +354,18 @@ def _check_references(variables: dict, ref_latents, ref_rotations) -> None:
         validation.check_same_count(ref_latents, ref_rotations, "ref_latents", "ref_rotations")
 
 
-def forward_6d(net: EffGRot, variables: dict, ref_latents, ref_rotations, query_latents) -> jax.Array:
-    """Training path for one object: (K,h,w,C), (K,3,3), (Q,h,w,C) -> raw 6D predictions (Q, 6)."""
+def forward(net: EffGRot, variables: dict, ref_latents, ref_rotations, query_latents):
+    """Training path for one object: (K,h,w,C), (K,3,3), (Q,h,w,C) -> raw 6D predictions (Q, 6)
+    and retrieval scores (Q, K) (None without a retrieval head)."""
     _check_references(variables, ref_latents, ref_rotations)
     if _is_concrete(query_latents):
         _check_latents(variables, query_latents, "query_latents")
-    return _forward_6d(net, variables, ref_latents, ref_rotations, query_latents)
+    return _forward(net, variables, ref_latents, ref_rotations, query_latents)
+
+
+def forward_6d(net: EffGRot, variables: dict, ref_latents, ref_rotations, query_latents) -> jax.Array:
+    """:func:`forward`'s raw 6D predictions (Q, 6) alone."""
+    return forward(net, variables, ref_latents, ref_rotations, query_latents)[0]
 
 
 def onboard(net: EffGRot, variables: dict, ref_latents, ref_rotations) -> References:
@@ -333,20 +374,31 @@ def onboard(net: EffGRot, variables: dict, ref_latents, ref_rotations) -> Refere
     return _onboard(net, variables, ref_latents, ref_rotations)
 
 
-def predict(net: EffGRot, variables: dict, references: References, query_latents, return_attention: bool = False):
+def predict(
+    net: EffGRot,
+    variables: dict,
+    references: References,
+    query_latents,
+    return_attention: bool = False,
+    return_scores: bool = False,
+):
     """Rotations (Q, 3, 3) of query latents (Q, h, w, C) given onboarded references.
 
     With ``return_attention``, also the last layer's attention of each query over the K references,
-    averaged over heads and renormalised over the references (rows sum to 1): (Q, K).
+    averaged over heads and renormalised over the references (rows sum to 1): (Q, K). With
+    ``return_scores`` (a net with a retrieval head), also the retrieval scores (Q, K). Extras follow
+    the rotations in that order: ``R``, ``(R, attention)``, ``(R, scores)`` or ``(R, attention, scores)``.
     """
+    if return_scores and not net.retrieval_dim:
+        raise ValueError("predict: `return_scores` needs a net with a retrieval head (retrieval_dim > 0)")
     if _is_concrete(query_latents):
         _check_latents(variables, query_latents, "query_latents")
-    return _predict(net, variables, references, query_latents, return_attention)
+    return _predict(net, variables, references, query_latents, return_attention, return_scores)
 
 
 # The public functions validate concrete input, then call these jitted cores (inlined when traced).
 @functools.partial(jax.jit, static_argnums=0)
-def _forward_6d(net, variables, ref_latents, ref_rotations, query_latents):
+def _forward(net, variables, ref_latents, ref_rotations, query_latents):
     return net.apply(
         {"params": variables["params"]},
         _standardise(variables, ref_latents),
@@ -366,25 +418,28 @@ def _onboard(net, variables, ref_latents, ref_rotations):
     )
     if net.attention == "full":
         return References(tokens=tokens, keys=None, values=None)
-    keys, values = net.apply(params, tokens, method=EffGRot.reference_keys_values)
-    return References(tokens=tokens, keys=keys, values=values)
+    keys, values, retrieval = net.apply(params, tokens, method=EffGRot.reference_keys_values)
+    return References(tokens=tokens, keys=keys, values=values, retrieval=retrieval)
 
 
-@functools.partial(jax.jit, static_argnums=(0, 4))
-def _predict(net, variables, references, query_latents, return_attention):
+@functools.partial(jax.jit, static_argnums=(0, 4, 5))
+def _predict(net, variables, references, query_latents, return_attention, return_scores):
     params = {"params": variables["params"]}
     queries = _standardise(variables, query_latents)
     if net.attention == "full":
         pred6d, weights = net.apply(params, references.tokens, queries, method=EffGRot.predict_full)
+        scores = None
     else:
-        pred6d, weights = net.apply(
-            params, queries, references.keys, references.values, method=EffGRot.predict_isolated
+        pred6d, weights, scores = net.apply(
+            params, queries, references.keys, references.values, references.retrieval, method=EffGRot.predict_isolated
         )
-    R = rotations.rot6d_to_matrix(pred6d)
-    if not return_attention:
-        return R
-    over_refs = jnp.mean(weights[..., : references.tokens.shape[0]], axis=1)
-    return R, over_refs / jnp.sum(over_refs, axis=-1, keepdims=True)
+    out = (rotations.rot6d_to_matrix(pred6d),)
+    if return_attention:
+        over_refs = jnp.mean(weights[..., : references.tokens.shape[0]], axis=1)
+        out += (over_refs / jnp.sum(over_refs, axis=-1, keepdims=True),)
+    if return_scores:
+        out += (scores,)
+    return out if len(out) > 1 else out[0]
 
 
 def merge_params(fresh: dict, trained: dict) -> dict:

@@ -7,6 +7,9 @@ CLIs) goes through it.
     obj = predictor.onboard(ref_images, ref_rotations)  # (K, H, W, 3), (K, 3, 3) -> Onboarded
     R = predictor.predict(obj, query_images)            # (Q, 3, 3) numpy
     R, attention = predictor.predict(obj, query_images, return_attention=True)   # attention (Q, K)
+    R, scores = predictor.predict(obj, query_images, return_scores=True)   # a net with a retrieval head: (Q, K)
+    R_best = predictor.retrieve(obj, scores)            # the top-scored reference's rotation (Q, 3, 3)
+    predictor.estimate                                  # how predict combines regression and retrieval (estimates.py)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
@@ -22,8 +25,8 @@ On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped
 onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
 ``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values and
 reference rotations) and ``predictor.json`` (format, version, net fields, crop size, encoder name,
-fingerprint and ``random_init``, training config and step when known, number of references),
-each written atomically, ``predictor.json`` last.
+fingerprint and ``random_init``, training config and step when known, number of references,
+``estimate``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
 """
@@ -43,7 +46,7 @@ import numpy as np
 from flax import traverse_util
 from safetensors.numpy import load_file, save
 
-from effgrot_jax import checkpoint, crop_camera, encoders, inplane, model, rotations, validation
+from effgrot_jax import checkpoint, crop_camera, encoders, estimates, inplane, model, rotations, validation
 from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.files import write_bytes_atomic
 
@@ -64,14 +67,30 @@ class Onboarded(NamedTuple):
         return int(self.rotations.shape[0])
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 6))
-def _predict_images(net, encoder_apply, encoder_params, variables, references, images, return_attention):
-    latents = encoder_apply(encoder_params, images)
-    return model.predict(net, variables, references, latents, return_attention=return_attention)
+def _estimated(net, variables, onboarded, latents, return_attention, return_scores, estimate):
+    """model.predict with the rotations combined by ``estimate`` (estimates.combine)."""
+    with_scores = return_scores or estimate != "regression"
+    out = model.predict(net, variables, onboarded.references, latents, return_attention, with_scores)
+    if estimate == "regression":
+        return out
+    out = list(out) if isinstance(out, tuple) else [out]
+    out[0] = estimates.combine(estimate, out[0], out[-1], jnp.asarray(onboarded.rotations, jnp.float32))
+    out = out if return_scores else out[:-1]
+    return tuple(out) if len(out) > 1 else out[0]
+
+
+_predict_latents = jax.jit(_estimated, static_argnums=(0, 4, 5, 6))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1, 6, 7, 8))
+def _predict_images(net, encoder_apply, encoder_params, variables, onboarded, images, *flags):
+    return _estimated(net, variables, onboarded, encoder_apply(encoder_params, images), *flags)
 
 
 class Predictor:
-    """A trained net with its encoder. ``config`` and ``step``: the training run's, when known."""
+    """A trained net with its encoder. ``config`` and ``step``: the training run's, when known.
+    ``estimate``: how :meth:`predict` turns a retrieval head's scores and the regression into one
+    rotation (:mod:`effgrot_jax.estimates`; "regression" for a net without the head)."""
 
     def __init__(
         self,
@@ -81,7 +100,9 @@ class Predictor:
         crop_size: int = 64,
         config: ml_collections.ConfigDict | None = None,
         step: int | None = None,
+        estimate: str = "regression",
     ):
+        estimates.check_estimate(estimate, net.retrieval_dim)
         if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
             raise ValueError(f"`crop_size` must be a positive multiple of {encoders.DOWNSAMPLING}, got {crop_size}")
         channels, in_features = model.latent_channels(variables), model.latent_features(variables)
@@ -93,8 +114,12 @@ class Predictor:
                 f"{channels} channels and h*w*C = {in_features}: use the encoder and crop size it was trained with"
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
-        self.config, self.step = config, step
+        self.config, self.step, self.estimate = config, step, estimate
         self._encode = encoders.make_batched_encode(encoder, BATCH_SIZE)
+
+    def with_estimate(self, estimate: str) -> Predictor:
+        """The same model, combining its outputs by ``estimate`` (estimates.ESTIMATES)."""
+        return Predictor(self.net, self.variables, self.encoder, self.crop_size, self.config, self.step, estimate)
 
     # ------------------------------------------------------------------ what the model expects
 
@@ -164,26 +189,47 @@ class Predictor:
         # Under query isolation a query ignores the others, so padding a chunk changes nothing.
         return self.net.attention == "query_isolation"
 
-    def predict_latents(self, onboarded: Onboarded, latents, return_attention: bool = False):
-        """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)]."""
+    def _check_scores(self, return_scores: bool) -> None:
+        if return_scores and not self.net.retrieval_dim:
+            raise ValueError("Predictor: `return_scores` needs a model with a retrieval head (net.retrieval_dim > 0)")
+
+    def predict_latents(self, onboarded: Onboarded, latents, return_attention: bool = False, return_scores=False):
+        """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)] [, scores (Q, K)]."""
         self._check_onboarded(onboarded)
-        predict = functools.partial(model.predict, self.net, self.variables, onboarded.references)
+        self._check_scores(return_scores)
+        flags = (return_attention, return_scores, self.estimate)
         return map_in_chunks(
-            lambda chunk: predict(chunk, return_attention), latents, BATCH_SIZE, pad=self._pads_queries()
+            lambda chunk: _predict_latents(self.net, self.variables, onboarded, chunk, *flags),
+            latents,
+            BATCH_SIZE,
+            pad=self._pads_queries(),
         )
 
-    def predict(self, onboarded: Onboarded, images, return_attention: bool = False):
+    def predict(self, onboarded: Onboarded, images, return_attention: bool = False, return_scores: bool = False):
         """Rotations (Q, 3, 3) float32 numpy of query images (Q, H, W, 3); with ``return_attention``
-        also the last layer's attention over the references (Q, K), rows summing to 1. Encoding and
-        prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
+        also the last layer's attention over the references (Q, K), rows summing to 1; with
+        ``return_scores`` (a model with a retrieval head) also its scores of the references (Q, K).
+        Encoding and prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
         self._check_onboarded(onboarded)
+        self._check_scores(return_scores)
         images = self._prepare(images, "images")
         predict = functools.partial(
-            _predict_images, self.net, self.encoder.apply, self.encoder.params, self.variables, onboarded.references
+            _predict_images, self.net, self.encoder.apply, self.encoder.params, self.variables, onboarded
         )
         return map_in_chunks(
-            lambda chunk: predict(chunk, return_attention), images, BATCH_SIZE, pad=self._pads_queries()
+            lambda chunk: predict(chunk, return_attention, return_scores, self.estimate),
+            images,
+            BATCH_SIZE,
+            pad=self._pads_queries(),
         )
+
+    @staticmethod
+    def retrieve(onboarded: Onboarded, scores) -> np.ndarray:
+        """The rotation (Q, 3, 3) of each query's top-scored reference, from retrieval scores (Q, K)."""
+        scores = np.asarray(scores)
+        if scores.ndim != 2 or scores.shape[1] != onboarded.num_references:
+            raise ValueError(f"`scores` must be (Q, {onboarded.num_references}), got {scores.shape}")
+        return np.asarray(onboarded.rotations, np.float32)[np.argmax(scores, axis=-1)]
 
     def onboard_frames(self, frames, boxes_xywh, K, frame_rotations, margin: float = 0.1) -> Onboarded:
         """:meth:`onboard` from full frames (K, H, W, 3), object boxes (K, 4) ``[x, y, w, h]``,
@@ -206,7 +252,13 @@ class Predictor:
         _write_safetensors(directory / VARIABLES, traverse_util.flatten_dict(self.variables, sep="/"))
         if onboarded is not None:
             refs = onboarded.references
-            arrays = {"tokens": refs.tokens, "keys": refs.keys, "values": refs.values, "rotations": onboarded.rotations}
+            arrays = {
+                "tokens": refs.tokens,
+                "keys": refs.keys,
+                "values": refs.values,
+                "retrieval": refs.retrieval,
+                "rotations": onboarded.rotations,
+            }
             _write_safetensors(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
             "format": FORMAT,
@@ -221,6 +273,7 @@ class Predictor:
             "config": None if self.config is None else json.loads(self.config.to_json()),
             "step": self.step,
             "num_references": None if onboarded is None else onboarded.num_references,
+            "estimate": self.estimate,
         }
         write_bytes_atomic(directory / METADATA, json.dumps(meta, indent=2).encode())
         return directory
@@ -241,7 +294,8 @@ BLACK_BACKGROUND_MODEL = PRETRAINED_DIR / "cpu"  # trained on black backgrounds 
 
 
 def _write_safetensors(path: Path, arrays: dict) -> None:
-    write_bytes_atomic(path, save({k: np.ascontiguousarray(np.asarray(v)) for k, v in arrays.items()}))
+    # np.require keeps 0-d arrays (scalar parameters) 0-d; np.ascontiguousarray would make them (1,).
+    write_bytes_atomic(path, save({k: np.require(np.asarray(v), requirements="C") for k, v in arrays.items()}))
 
 
 def _read_metadata(directory: Path) -> dict:
@@ -297,11 +351,15 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     _check_fingerprint(encoder, meta["encoder"]["fingerprint"], path)
     as_jax = lambda arrays: {k: jnp.asarray(v) for k, v in arrays.items()}  # noqa: E731
     variables = traverse_util.unflatten_dict(as_jax(load_file(str(path / VARIABLES))), sep="/")
-    predictor = Predictor(model.EffGRot(**meta["net"]), variables, encoder, meta["crop_size"], config, meta["step"])
+    net = model.EffGRot(**meta["net"])
+    estimate = meta.get("estimate", "regression")  # written since the retrieval head; before it, regression
+    predictor = Predictor(net, variables, encoder, meta["crop_size"], config, meta["step"], estimate)
     if meta["num_references"] is None:
         return predictor, None
     arrays = as_jax(load_file(str(path / REFERENCES)))
-    references = model.References(tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"))
+    references = model.References(
+        tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"), retrieval=arrays.get("retrieval")
+    )
     return predictor, Onboarded(references, np.asarray(arrays["rotations"]))
 
 
@@ -328,7 +386,7 @@ def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
         second.variables["params"],
     )
     variables = {**first.variables, "params": params}
-    return Predictor(first.net, variables, first.encoder, first.crop_size, second.config, second.step)
+    return Predictor(first.net, variables, first.encoder, first.crop_size, second.config, second.step, second.estimate)
 
 
 def main(argv=None) -> None:
@@ -337,6 +395,9 @@ def main(argv=None) -> None:
     export = sub.add_parser("export", help="write a training run's latest checkpoint as a shippable predictor folder")
     export.add_argument("run", help="training workdir or checkpoint folder")
     export.add_argument("out", help="output folder")
+    export.add_argument(
+        "--estimate", default="regression", choices=estimates.ESTIMATES, help="how predict combines its outputs"
+    )
     averaging = sub.add_parser("average", help="write the weight-space average (1 - w) * FIRST + w * SECOND")
     averaging.add_argument("first", help="predictor folder, workdir or checkpoint")
     averaging.add_argument("second", help="predictor folder, workdir or checkpoint (same net and encoder)")
@@ -344,7 +405,7 @@ def main(argv=None) -> None:
     averaging.add_argument("--weight", type=float, default=0.5, help="weight of SECOND (default 0.5)")
     args = parser.parse_args(argv)
     if args.command == "export":
-        predictor = load(args.run)
+        predictor = load(args.run).with_estimate(args.estimate)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
     else:
         averaged = average(load(args.first), load(args.second), args.weight)

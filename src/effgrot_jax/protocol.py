@@ -12,7 +12,9 @@ reference its in-plane rolls by ``inplane.INPLANE_ANGLES_DEG``, so K references 
 
 Methods, all given the same references: ``model`` (the network), ``oracle`` (copies the rotation
 of the reference nearest in rotation to the ground truth: the upper bound of template matching),
-``latent_nn`` (copies the rotation of the reference whose standardised latent is nearest in L2).
+``latent_nn`` (copies the rotation of the reference whose standardised latent is nearest in L2),
+and for a network with a retrieval head ``retrieval`` (copies the rotation of the reference its
+head scores highest).
 
 Metrics (angular error = geodesic distance to the ground truth in degrees): ``acc5``, ``acc10``,
 ``acc15`` (percent of queries with error strictly below 5, 10, 15 degrees), ``mean_err``,
@@ -43,6 +45,12 @@ from effgrot_jax.datasets.types import EvalObject
 METHODS = ("model", "oracle", "latent_nn")
 METRICS = ("acc5", "acc10", "acc15", "mean_err", "median_err")
 SYMMETRY_AWARE = ("model", "oracle")  # methods also scored with the symmetry-aware error
+RETRIEVAL = "retrieval"  # the method a network with a retrieval head adds
+
+
+def methods_of(predictor) -> tuple[str, ...]:
+    """The methods evaluated for ``predictor``: METHODS, and RETRIEVAL for a net with a retrieval head."""
+    return METHODS + ((RETRIEVAL,) if predictor.net.retrieval_dim else ())
 
 
 def metrics(errors_deg) -> dict:
@@ -155,7 +163,7 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
     ``(pool latents, query latents or None)`` (:func:`encode_object` when None). Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3)}``
-    with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` with ``inplane_aug``.
+    (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` with ``inplane_aug``.
     """
     _, pool, queries = pool_and_queries(obj)
     pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
@@ -173,13 +181,18 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
     query_rotations = np.asarray(query_rotations, np.float32)
     stats = predictor.latent_stats
     onboarded = predictor.onboard_latents(ref_latents, ref_rotations)
-    return {
+    out = {
         "ref_rotations": ref_rotations,
         "query_rotations": query_rotations,
-        "model": predictor.predict_latents(onboarded, query_latents),
         "oracle": np.asarray(_oracle(ref_rotations, query_rotations)),
         "latent_nn": np.asarray(_latent_nn(ref_latents, ref_rotations, query_latents, stats["mean"], stats["std"])),
     }
+    if RETRIEVAL in methods_of(predictor):
+        out["model"], scores = predictor.predict_latents(onboarded, query_latents, return_scores=True)
+        out[RETRIEVAL] = predictor.retrieve(onboarded, scores)
+    else:
+        out["model"] = predictor.predict_latents(onboarded, query_latents)
+    return out
 
 
 def per_query_errors(
@@ -202,7 +215,8 @@ def per_query_errors(
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents)
             errors[k][name] = {
-                m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64) for m in METHODS
+                m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64)
+                for m in methods_of(predictor)
             }
             symmetries = object_symmetries(obj)
             if symmetries is not None:
@@ -217,16 +231,17 @@ def summarize(errors: dict) -> dict:
     refs = {}
     for k, by_object in errors.items():
         per_object = {}
+        methods = [m for m in (*METHODS, RETRIEVAL) if m in next(iter(by_object.values()))]
         for name, errs in by_object.items():
             aware = errs.get("symmetry_aware", {m: errs[m] for m in SYMMETRY_AWARE})
             per_object[name] = {
                 "queries": int(len(errs["model"])),
                 "symmetric": "symmetry_aware" in errs,
-                **{m: metrics(errs[m]) for m in METHODS},
+                **{m: metrics(errs[m]) for m in methods},
                 "symmetry_aware": {m: metrics(aware[m]) for m in SYMMETRY_AWARE},
             }
         refs[str(k)] = {
-            **{m: average_metrics([o[m] for o in per_object.values()]) for m in METHODS},
+            **{m: average_metrics([o[m] for o in per_object.values()]) for m in methods},
             "symmetry_aware": {
                 m: average_metrics([o["symmetry_aware"][m] for o in per_object.values()]) for m in SYMMETRY_AWARE
             },
@@ -258,7 +273,7 @@ def format_table(results: dict) -> str:
         {name for entry in results["refs"].values() for name, o in entry["per_object"].items() if o.get("symmetric")}
     )
     for k, entry in results["refs"].items():
-        rows = [(m, entry[m]) for m in METHODS]
+        rows = [(m, entry[m]) for m in (*METHODS, RETRIEVAL) if m in entry]
         if symmetric:
             rows += [(f"{m}~sym", entry["symmetry_aware"][m]) for m in SYMMETRY_AWARE]
         lines += [f"{k:>5} {label:<11}" + "".join(f"{row[m]:>11.2f}" for m in METRICS) for label, row in rows]

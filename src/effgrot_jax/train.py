@@ -89,20 +89,48 @@ def augment_rotations(key: jax.Array, ref_rotations: jax.Array, query_rotations:
     return ref_rotations @ r_o, query_rotations @ r_o
 
 
-def object_loss(net, variables, ref_latents, ref_rotations, query_latents, query_rotations):
-    """L2 on 6D for one object: sum over the 6 dims, mean over queries; also Acc@15 of its queries."""
-    pred = model.forward_6d(net, variables, ref_latents, ref_rotations, query_latents)
+def retrieval_loss(scores, ref_rotations, query_rotations, target_deg: float):
+    """Cross-entropy of retrieval scores (Q, K) against soft targets ``softmax(-angle / target_deg)``
+    over the references' angles to each query's rotation; also Acc@15 of the top-scored reference."""
+    angles = rotations.geodesic_angle_deg(query_rotations[:, None], ref_rotations[None])  # (Q, K)
+    targets = jax.nn.softmax(-angles / target_deg, axis=-1)
+    loss = -jnp.mean(jnp.sum(targets * jax.nn.log_softmax(scores, axis=-1), axis=-1))
+    chosen = jnp.take_along_axis(angles, jnp.argmax(scores, axis=-1)[:, None], axis=-1)[:, 0]
+    return loss, jnp.mean(chosen < 15.0) * 100.0
+
+
+def object_loss(net, variables, ref_latents, ref_rotations, query_latents, query_rotations, retrieval=None):
+    """L2 on 6D for one object (sum over the 6 dims, mean over queries), plus ``retrieval.weight``
+    times :func:`retrieval_loss` for a net with a retrieval head. Returns the loss and metrics:
+    ``train_acc15`` of its queries (and ``retrieval_loss``, ``retrieval_acc15``)."""
+    pred, scores = model.forward(net, variables, ref_latents, ref_rotations, query_latents)
     loss = jnp.mean(jnp.sum(jnp.square(pred - rotations.matrix_to_rot6d(query_rotations)), axis=-1))
     errors = rotations.geodesic_angle_deg(rotations.rot6d_to_matrix(pred), query_rotations)
-    return loss, jnp.mean(errors < 15.0) * 100.0
+    metrics = {"train_acc15": jnp.mean(errors < 15.0) * 100.0}
+    if scores is not None:
+        aux, metrics["retrieval_acc15"] = retrieval_loss(
+            scores, ref_rotations, query_rotations, retrieval["target_deg"]
+        )
+        metrics["retrieval_loss"] = aux
+        loss = loss + retrieval["weight"] * aux
+    return loss, metrics
 
 
 def train_step(
-    state: TrainState, batch: dict, object_keys: jax.Array, *, net, optimizer, schedule, rotation_augmentation: bool
+    state: TrainState,
+    batch: dict,
+    object_keys: jax.Array,
+    *,
+    net,
+    optimizer,
+    schedule,
+    rotation_augmentation: bool,
+    retrieval=None,
 ):
     """One optimisation step on this device's objects; call inside a mapping over axis ``'batch'``.
 
     batch: see input_pipeline (B_local objects); object_keys (B_local,) PRNG keys, one per object.
+    retrieval: ``config.train.retrieval`` (weight, target_deg), used by a net with a retrieval head.
     Returns the new state and metrics averaged over all devices (identical on every device).
     """
     ref_rot, query_rot = batch["ref_rotations"], batch["query_rotations"]
@@ -111,17 +139,17 @@ def train_step(
 
     def loss_fn(params):
         variables = {"params": params, "latent_stats": state.latent_stats}
-        per_object = functools.partial(object_loss, net, variables)
-        losses, accs = jax.vmap(per_object)(batch["ref_latents"], ref_rot, batch["query_latents"], query_rot)
-        return jax.lax.pmean(jnp.mean(losses), AXIS), jax.lax.pmean(jnp.mean(accs), AXIS)
+        per_object = functools.partial(object_loss, net, variables, retrieval=retrieval)
+        losses, metrics = jax.vmap(per_object)(batch["ref_latents"], ref_rot, batch["query_latents"], query_rot)
+        return jax.lax.pmean(jnp.mean(losses), AXIS), jax.lax.pmean(jax.tree.map(jnp.mean, metrics), AXIS)
 
     # The params are replicated (device-invariant) inside shard_map, so their gradient is reduced
     # over the axis by autodiff itself; differentiating the pmean'd loss makes that reduction the
     # average of the devices' gradients (a pmean of the gradients afterwards would be a no-op).
-    (loss, acc), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, "train_acc15": acc, "grad_norm": optax.tree.norm(grads), "lr": schedule(state.step)}
+    metrics = {"loss": loss, **metrics, "grad_norm": optax.tree.norm(grads), "lr": schedule(state.step)}
     return state._replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
 
@@ -130,14 +158,19 @@ def make_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), (AXIS,))
 
 
-def make_train_step(net, optimizer, schedule, mesh: Mesh, rotation_augmentation: bool = True):
+def make_train_step(net, optimizer, schedule, mesh: Mesh, rotation_augmentation: bool = True, retrieval=None):
     """``step(state, batch, rng) -> (state, metrics)``: jitted, objects sharded over ``mesh``.
 
     Per-object augmentation keys are split from ``rng`` for the global batch before sharding, so
     the result does not depend on the number of devices.
     """
     per_device = functools.partial(
-        train_step, net=net, optimizer=optimizer, schedule=schedule, rotation_augmentation=rotation_augmentation
+        train_step,
+        net=net,
+        optimizer=optimizer,
+        schedule=schedule,
+        rotation_augmentation=rotation_augmentation,
+        retrieval=retrieval,
     )
     sharded = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(AXIS), P(AXIS)), out_specs=(P(), P()))
 
@@ -180,13 +213,16 @@ class ValSet(NamedTuple):
 
 def validate(bundle: predictor.Predictor, val_set: ValSet, refs) -> dict[str, float]:
     """Acc@15 of the model and of the nearest-reference oracle on ``val_set`` by ``protocol`` (the
-    evaluation CLI's protocol and metrics). Keys ``val/acc15@K``, ``val/oracle_acc15@K`` (averages over objects).
+    evaluation CLI's protocol and metrics). Keys ``val/acc15@K``, ``val/oracle_acc15@K`` and for a net
+    with a retrieval head ``val/retrieval_acc15@K`` (averages over objects).
     """
     results = protocol.evaluate_objects(bundle, val_set.objects, refs, latents=val_set.latents)["refs"]
+    prefixes = {"model": "", "oracle": "oracle_", protocol.RETRIEVAL: "retrieval_"}
     return {
-        f"val/{prefix}acc15@{k}": entry[method]["acc15"]
+        f"val/{prefixes[method]}acc15@{k}": entry[method]["acc15"]
         for k, entry in results.items()
-        for prefix, method in (("", "model"), ("oracle_", "oracle"))
+        for method in protocol.methods_of(bundle)
+        if method in prefixes
     }
 
 
@@ -352,7 +388,8 @@ def _load_init_checkpoint(config, encoder) -> predictor.Predictor:
     except ValueError as error:
         raise ValueError(f"`config.init.checkpoint` {config.init.checkpoint}: {error}") from None
     net, old = model.net_from_config(config.model), trained.net
-    same_rest = old.clone(stem_width=net.stem_width, depth=net.depth, layerscale_init=net.layerscale_init) == net
+    grown = {"stem_width": net.stem_width, "depth": net.depth, "layerscale_init": net.layerscale_init}
+    same_rest = old.clone(**grown, retrieval_dim=net.retrieval_dim) == net
     stem_ok = net.stem_width == old.stem_width or old.stem_width == 0
     if not (same_rest and stem_ok and net.depth >= old.depth):
         raise ValueError(
@@ -447,7 +484,9 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
         "encoder_fingerprint": encoder.fingerprint,
         "latent_shape": list(latent_shape),
     }
-    step_fn = make_train_step(net, optimizer, schedule, mesh, config.train.rotation_augmentation)
+    step_fn = make_train_step(
+        net, optimizer, schedule, mesh, config.train.rotation_augmentation, config.train.retrieval
+    )
     state = train_loop(
         config, state, step_fn, batches, val_set, net, encoder, mesh, mgr, metadata, workdir, progress and is_main
     )

@@ -24,6 +24,7 @@ def get_config() -> ml_collections.ConfigDict:
             attention="query_isolation",
             dtype="float32",
             stem_width=0,  # hidden width of the latent stem (model.LatentStem); 0: none
+            retrieval_dim=0,  # width of the retrieval head (model docstring); 0: none
         )
     )
     # Optional DINOv2 checkpoint loaded into the freshly initialised transformer.
@@ -37,7 +38,16 @@ def get_config() -> ml_collections.ConfigDict:
     )
 
     config.train = ml_collections.ConfigDict(
-        dict(num_steps=2000, batch_objects=10, num_queries=30, num_refs=(64,), rotation_augmentation=True)
+        dict(
+            num_steps=2000,
+            batch_objects=10,
+            num_queries=30,
+            num_refs=(64,),
+            rotation_augmentation=True,
+            # A net with a retrieval head adds `weight` x the cross-entropy of its scores against
+            # softmax(-angle / target_deg) over the references (train.retrieval_loss).
+            retrieval=ml_collections.ConfigDict(dict(weight=0.1, target_deg=5.0)),
+        )
     )
     config.optimizer = ml_collections.ConfigDict(
         dict(lr=1e-5, warmup_steps=0, end_lr=1e-5, weight_decay=0.01, grad_clip=1.0)

@@ -1,0 +1,65 @@
+"""One rotation per query from a net with a retrieval head: its regression, its retrieval, or both.
+
+Such a net gives, per query, a regressed rotation ``R`` (Q, 3, 3) and scores of the K references
+(Q, K) (model.py). ``estimate`` picks how they become the answer:
+
+- ``"regression"``: ``R`` (what a net without the head gives);
+- ``"retrieval"``: the rotation of the top-scored reference;
+- ``"top3_by_regression"``: of the three top-scored references, the one nearest ``R``
+  (retrieval proposes, regression disambiguates);
+- ``"snapped"``: the top-scored reference among those within ``SNAP_DEG`` of ``R``; ``R`` where none is;
+- ``"dense_retrieval"``: retrieval where the references are dense, the regression elsewhere. A
+  retrieved rotation is at best as near as the nearest reference, so retrieval can only win where
+  references are close together: where the median angle from a reference to its nearest other
+  reference is at most ``DENSE_DEG`` (64 FPS references on the tabletop band give 16 deg, 32 give
+  25, and 64 over the whole sphere 29).
+
+All are pure and jittable.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from effgrot_jax import rotations
+
+ESTIMATES = ("regression", "retrieval", "top3_by_regression", "snapped", "dense_retrieval")
+SNAP_DEG = 30.0
+DENSE_DEG = 20.0
+
+
+def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
+    """Median over references (K, 3, 3) of the angle to the nearest other reference, degrees (); inf for K = 1."""
+    angles = rotations.geodesic_angle_deg(ref_rotations[:, None], ref_rotations[None])
+    angles = jnp.where(jnp.eye(ref_rotations.shape[0], dtype=bool), jnp.inf, angles)
+    return jnp.median(jnp.min(angles, axis=-1))
+
+
+def check_estimate(estimate: str, retrieval_dim: int) -> None:
+    """Raises ValueError for an unknown estimate, or one a net without a retrieval head cannot give."""
+    if estimate not in ESTIMATES:
+        raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
+    if estimate != "regression" and not retrieval_dim:
+        raise ValueError(f"`estimate` {estimate!r} needs a model with a retrieval head (net.retrieval_dim > 0)")
+
+
+def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotations: jax.Array) -> jax.Array:
+    """Regressed rotations (Q, 3, 3), retrieval scores (Q, K), reference rotations (K, 3, 3) -> (Q, 3, 3)."""
+    if estimate == "regression":
+        return regressed
+    if estimate == "retrieval":
+        return ref_rotations[jnp.argmax(scores, axis=-1)]
+    if estimate == "top3_by_regression":
+        _, top = jax.lax.top_k(scores, min(3, scores.shape[-1]))  # (Q, 3)
+        candidates = ref_rotations[top]  # (Q, 3, 3, 3)
+        angles = rotations.geodesic_angle_deg(candidates, regressed[:, None])
+        return jnp.take_along_axis(candidates, jnp.argmin(angles, axis=-1)[:, None, None, None], axis=1)[:, 0]
+    if estimate == "snapped":
+        near = rotations.geodesic_angle_deg(regressed[:, None], ref_rotations[None]) < SNAP_DEG  # (Q, K)
+        chosen = ref_rotations[jnp.argmax(jnp.where(near, scores, -jnp.inf), axis=-1)]
+        return jnp.where(jnp.any(near, axis=-1)[:, None, None], chosen, regressed)
+    if estimate == "dense_retrieval":
+        dense = reference_spacing_deg(ref_rotations) <= DENSE_DEG
+        return jnp.where(dense, combine("retrieval", regressed, scores, ref_rotations), regressed)
+    raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")

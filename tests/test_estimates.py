@@ -1,0 +1,54 @@
+"""estimates: how a retrieval head's scores and the regression become one rotation."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from effgrot_jax import estimates, rotations
+
+
+def _rotation_about_z(deg):
+    c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
+
+
+REFS = jnp.asarray(np.stack([_rotation_about_z(a) for a in (0, 40, 80, 120, 160)]))
+
+
+def test_each_estimate_on_a_constructed_case():
+    # One query regressed at 75 deg; the head ranks the references 160 > 0 > 80 > 40 > 120.
+    regressed = jnp.asarray(_rotation_about_z(75))[None]
+    scores = jnp.asarray([[4.0, 1.0, 3.0, 0.0, 5.0]])
+    combine = lambda name: np.asarray(estimates.combine(name, regressed, scores, REFS))[0]  # noqa: E731
+    np.testing.assert_array_equal(combine("regression"), regressed[0])
+    np.testing.assert_array_equal(combine("retrieval"), REFS[4])
+    np.testing.assert_array_equal(combine("top3_by_regression"), REFS[2])  # of 160, 0, 80 the nearest to 75
+    np.testing.assert_array_equal(combine("snapped"), REFS[2])  # within 30 deg of 75: only 80
+    # REFS are 40 deg apart: not dense, so the regression; at 15 deg apart, the retrieval.
+    np.testing.assert_array_equal(combine("dense_retrieval"), regressed[0])
+    dense = jnp.asarray(np.stack([_rotation_about_z(a) for a in range(0, 135, 15)]))
+    assert float(estimates.reference_spacing_deg(dense)) == pytest.approx(15.0, abs=1e-3)
+    dense_scores = jnp.zeros((1, 9)).at[0, 7].set(1.0)
+    out = estimates.combine("dense_retrieval", regressed, dense_scores, dense)
+    np.testing.assert_array_equal(np.asarray(out)[0], dense[7])
+    far = jnp.asarray(_rotation_about_z(-100))[None]  # no reference within 30 deg: the regression stays
+    np.testing.assert_array_equal(np.asarray(estimates.combine("snapped", far, scores, REFS))[0], far[0])
+
+
+@pytest.mark.parametrize("estimate", estimates.ESTIMATES)
+def test_estimates_jit_and_give_rotations(estimate):
+    regressed = rotations.random_rotations(jax.random.key(0), (7,))
+    scores = jax.random.normal(jax.random.key(1), (7, 5))
+    out = jax.jit(estimates.combine, static_argnums=0)(estimate, regressed, scores, REFS)
+    chex.assert_shape(out, (7, 3, 3))
+    rotations.check_rotations(np.asarray(out), "out")
+
+
+def test_bad_estimates_are_refused():
+    with pytest.raises(ValueError, match="must be one of"):
+        estimates.check_estimate("best", 8)
+    with pytest.raises(ValueError, match="'retrieval' needs a model with a retrieval head"):
+        estimates.check_estimate("retrieval", 0)
+    estimates.check_estimate("regression", 0)
