@@ -52,3 +52,14 @@ def test_bad_estimates_are_refused():
     with pytest.raises(ValueError, match="'retrieval' needs a model with a retrieval head"):
         estimates.check_estimate("retrieval", 0)
     estimates.check_estimate("regression", 0)
+
+
+def test_command_line_prints_the_spacing_of_fps_references(make_renders, capsys):
+    data = make_renders(splits={"test": 2}, num_views=24)
+    estimates.main([str(data), "--refs", "4,16"])
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in lines] == ["K=4", "K=16"]
+    medians = [float(line.split("median ")[2].split(",")[0]) for line in lines]
+    assert medians[0] > medians[1] > 0  # more references, closer together
+    with pytest.raises(SystemExit, match="no objects in its 'val' split"):
+        estimates.main([str(data), "--split", "val"])

@@ -457,6 +457,18 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     assert common.read_section(readme, "generalisation")
 
 
+def test_generalisation_table_adds_a_column_for_a_retrieval_head():
+    generalisation = script("generalisation")
+    entry = lambda acc: {"acc15": acc, "acc5": 1.0, "median_err": 9.0}  # noqa: E731
+    plain = {"model": entry(50.0), "oracle": entry(60.0), "latent_nn": entry(40.0)}
+    label = generalisation.CONDITIONS[0].label
+    without = generalisation.table({label: {"objects": 3, "refs": {"4": plain}}}, [4])
+    with_head = generalisation.table({label: {"objects": 3, "refs": {"4": {**plain, "retrieval": entry(55.5)}}}}, [4])
+    assert "retrieval head" not in without and "55.5" not in without
+    header, _, row = with_head.splitlines()
+    assert header.split(" | ")[3] == "retrieval head" and row.split(" | ")[3] == "55.5"
+
+
 def test_generalisation_photo_split_picks_the_photos_behind_the_views(workspace):
     objects = common.load_test_objects(str(workspace["test"]), "test", 32, 2)
     views = {

@@ -11,10 +11,11 @@ Such a net gives, per query, a regressed rotation ``R`` (Q, 3, 3) and scores of 
 - ``"dense_retrieval"``: retrieval where the references are dense, the regression elsewhere. A
   retrieved rotation is at best as near as the nearest reference, so retrieval can only win where
   references are close together: where the median angle from a reference to its nearest other
-  reference is at most ``DENSE_DEG`` (64 FPS references on the tabletop band give 16 deg, 32 give
-  25, and 64 over the whole sphere 29).
+  reference is at most ``DENSE_DEG`` (64 FPS references on the tabletop band give 15-18 deg, 32
+  give 25-30, and 64 over the whole sphere 28-30; experiments/RESULTS.md, "Session 7").
 
-All are pure and jittable.
+All are pure and jittable. Are your references dense? ``python -m effgrot_jax.estimates DATA``
+prints their spacing over a data_gen folder's objects.
 """
 
 from __future__ import annotations
@@ -63,3 +64,39 @@ def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotation
         dense = reference_spacing_deg(ref_rotations) <= DENSE_DEG
         return jnp.where(dense, combine("retrieval", regressed, scores, ref_rotations), regressed)
     raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
+
+
+def main(argv=None) -> None:
+    """Prints the reference spacing of FPS references over a data_gen folder's objects: are they dense?"""
+    import argparse  # the command line's imports stay here: the estimates above need only jax
+
+    import numpy as np
+
+    from effgrot_jax import protocol
+    from effgrot_jax.datasets import renders
+    from effgrot_jax.validation import parse_counts
+
+    parser = argparse.ArgumentParser(prog="python -m effgrot_jax.estimates", description=main.__doc__)
+    parser.add_argument("data", help="a data_gen render folder")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--refs", default="16,32,64", help="reference counts")
+    parser.add_argument("--max-objects", type=int, default=None, help="the first N objects of the split")
+    args = parser.parse_args(argv)
+    dataset = renders.open_renders(args.data)
+    names = list(dataset.object_names(args.split))[: args.max_objects]
+    if not names:
+        raise SystemExit(f"error: {args.data} has no objects in its {args.split!r} split")
+    view_rotations = [dataset.load(name).rotations for name in names]
+    for k in parse_counts(args.refs, "--refs"):
+        spacing = [
+            float(reference_spacing_deg(jnp.asarray(r[protocol.split_references(r, k)[0]], jnp.float32)))
+            for r in view_rotations
+        ]
+        print(
+            f"K={k}: median reference spacing over {len(names)} objects: min {min(spacing):.1f}, "
+            f"median {np.median(spacing):.1f}, max {max(spacing):.1f} deg (dense_retrieval retrieves at <= {DENSE_DEG:g})"
+        )
+
+
+if __name__ == "__main__":
+    main()
