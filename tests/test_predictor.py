@@ -168,6 +168,8 @@ def test_bad_inputs_raise(onboarded):
         predictor.predict(onboarded[1], images[0])
     with pytest.raises(ValueError, match="call `onboard"):
         _predictor().predict(None, images)
+    with pytest.raises(ValueError, match="`query_latents` has latent shape"):
+        predictor.predict_latents(onboarded[1], np.zeros((2, 3, 3, CHANNELS), np.float32))
     with pytest.raises(ValueError, match="crop_size"):
         Predictor(predictor.net, predictor.variables, predictor.encoder, crop_size=20)
     with pytest.raises(ValueError, match="built for 4 channels"):

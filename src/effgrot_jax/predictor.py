@@ -67,19 +67,19 @@ class Onboarded(NamedTuple):
         return int(self.rotations.shape[0])
 
 
+_combine = jax.jit(estimates.combine, static_argnums=0)
+
+
 def _estimated(net, variables, onboarded, latents, return_attention, return_scores, estimate):
-    """model.predict with the rotations combined by ``estimate`` (estimates.combine)."""
+    """model.predict (which checks concrete latents) with the rotations combined by ``estimate``."""
     with_scores = return_scores or estimate != "regression"
     out = model.predict(net, variables, onboarded.references, latents, return_attention, with_scores)
     if estimate == "regression":
         return out
     out = list(out) if isinstance(out, tuple) else [out]
-    out[0] = estimates.combine(estimate, out[0], out[-1], jnp.asarray(onboarded.rotations, jnp.float32))
+    out[0] = _combine(estimate, out[0], out[-1], jnp.asarray(onboarded.rotations, jnp.float32))
     out = out if return_scores else out[:-1]
     return tuple(out) if len(out) > 1 else out[0]
-
-
-_predict_latents = jax.jit(_estimated, static_argnums=(0, 4, 5, 6))
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 6, 7, 8))
@@ -193,13 +193,15 @@ class Predictor:
         if return_scores and not self.net.retrieval_dim:
             raise ValueError("Predictor: `return_scores` needs a model with a retrieval head (net.retrieval_dim > 0)")
 
-    def predict_latents(self, onboarded: Onboarded, latents, return_attention: bool = False, return_scores=False):
+    def predict_latents(
+        self, onboarded: Onboarded, latents, return_attention: bool = False, return_scores: bool = False
+    ):
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)] [, scores (Q, K)]."""
         self._check_onboarded(onboarded)
         self._check_scores(return_scores)
         flags = (return_attention, return_scores, self.estimate)
         return map_in_chunks(
-            lambda chunk: _predict_latents(self.net, self.variables, onboarded, chunk, *flags),
+            lambda chunk: _estimated(self.net, self.variables, onboarded, chunk, *flags),
             latents,
             BATCH_SIZE,
             pad=self._pads_queries(),
