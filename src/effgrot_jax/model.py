@@ -293,7 +293,8 @@ class EffGRot(nn.Module):
 
 def net_from_config(config_model: ml_collections.ConfigDict) -> EffGRot:
     """Builds the net from ``config.model``: keys ``embed_dim, depth, num_heads, mlp_ratio,
-    layerscale_init, attention, dtype`` (missing keys take the EffGRot defaults; unknown keys raise)."""
+    layerscale_init, attention, dtype, stem_width, retrieval_dim`` (missing keys take the EffGRot
+    defaults; unknown keys raise)."""
     names = {f.name for f in dataclasses.fields(EffGRot) if f.name not in ("parent", "name")}
     given = dict(config_model)
     unknown = sorted(set(given) - names)
