@@ -66,13 +66,15 @@ def main(argv: list[str]) -> dict:
         if model.encoder_fingerprint != encoder.fingerprint:
             raise ValueError(f"{name} uses encoder {model.encoder_fingerprint}, the first model {encoder.fingerprint}")
         results[name] = train.validate(model, val_set, refs)
-    retrieval = any(f"val/retrieval_acc15@{refs[0]}" in r for r in results.values())
+
+    def cell(name, prefix=""):
+        if f"val/{prefix}acc15@{refs[0]}" not in results[name]:
+            return "-"
+        return " / ".join(f"{results[name][f'val/{prefix}acc15@{k}']:.1f}" for k in refs)
+
+    retrieval = any(cell(name, "retrieval_") != "-" for name in models)
     for name in models:
-        cells = [" / ".join(f"{results[name][f'val/acc15@{k}']:.1f}" for k in refs)]
-        if retrieval:
-            found = f"val/retrieval_acc15@{refs[0]}" in results[name]
-            cells.append(" / ".join(f"{results[name][f'val/retrieval_acc15@{k}']:.1f}" for k in refs) if found else "-")
-        rows.append([f"`{name}`", *cells])
+        rows.append([f"`{name}`", cell(name), *([cell(name, "retrieval_")] if retrieval else [])])
     oracle = " / ".join(f"{results[models[0]][f'val/oracle_acc15@{k}']:.1f}" for k in refs)
     body = (
         f"{len(objects)} held-out objects of `{args.data}`, on the photos `{config.eval.photos or 'train'}`, "

@@ -76,10 +76,10 @@ def _estimated(net, variables, onboarded, latents, return_attention, return_scor
     out = model.predict(net, variables, onboarded.references, latents, return_attention, with_scores)
     if estimate == "regression":
         return out
-    out = list(out) if isinstance(out, tuple) else [out]
-    out[0] = _combine(estimate, out[0], out[-1], jnp.asarray(onboarded.rotations, jnp.float32))
-    out = out if return_scores else out[:-1]
-    return tuple(out) if len(out) > 1 else out[0]
+    regressed, *extras = out  # extras: [attention,] scores
+    combined = _combine(estimate, regressed, extras[-1], jnp.asarray(onboarded.rotations, jnp.float32))
+    extras = extras if return_scores else extras[:-1]
+    return (combined, *extras) if extras else combined
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 6, 7, 8))
@@ -189,16 +189,11 @@ class Predictor:
         # Under query isolation a query ignores the others, so padding a chunk changes nothing.
         return self.net.attention == "query_isolation"
 
-    def _check_scores(self, return_scores: bool) -> None:
-        if return_scores and not self.net.retrieval_dim:
-            raise ValueError("Predictor: `return_scores` needs a model with a retrieval head (net.retrieval_dim > 0)")
-
     def predict_latents(
         self, onboarded: Onboarded, latents, return_attention: bool = False, return_scores: bool = False
     ):
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)] [, scores (Q, K)]."""
         self._check_onboarded(onboarded)
-        self._check_scores(return_scores)
         flags = (return_attention, return_scores, self.estimate)
         return map_in_chunks(
             lambda chunk: _estimated(self.net, self.variables, onboarded, chunk, *flags),
@@ -213,7 +208,6 @@ class Predictor:
         ``return_scores`` (a model with a retrieval head) also its scores of the references (Q, K).
         Encoding and prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
         self._check_onboarded(onboarded)
-        self._check_scores(return_scores)
         images = self._prepare(images, "images")
         predict = functools.partial(
             _predict_images, self.net, self.encoder.apply, self.encoder.params, self.variables, onboarded

@@ -46,6 +46,7 @@ METHODS = ("model", "oracle", "latent_nn")
 METRICS = ("acc5", "acc10", "acc15", "mean_err", "median_err")
 SYMMETRY_AWARE = ("model", "oracle")  # methods also scored with the symmetry-aware error
 RETRIEVAL = "retrieval"  # the method a network with a retrieval head adds
+ALL_METHODS = (*METHODS, RETRIEVAL)
 
 
 def methods_of(predictor) -> tuple[str, ...]:
@@ -231,7 +232,7 @@ def summarize(errors: dict) -> dict:
     refs = {}
     for k, by_object in errors.items():
         per_object = {}
-        methods = [m for m in (*METHODS, RETRIEVAL) if m in next(iter(by_object.values()))]
+        methods = [m for m in ALL_METHODS if m in next(iter(by_object.values()))]
         for name, errs in by_object.items():
             aware = errs.get("symmetry_aware", {m: errs[m] for m in SYMMETRY_AWARE})
             per_object[name] = {
@@ -273,7 +274,7 @@ def format_table(results: dict) -> str:
         {name for entry in results["refs"].values() for name, o in entry["per_object"].items() if o.get("symmetric")}
     )
     for k, entry in results["refs"].items():
-        rows = [(m, entry[m]) for m in (*METHODS, RETRIEVAL) if m in entry]
+        rows = [(m, entry[m]) for m in ALL_METHODS if m in entry]
         if symmetric:
             rows += [(f"{m}~sym", entry["symmetry_aware"][m]) for m in SYMMETRY_AWARE]
         lines += [f"{k:>5} {label:<11}" + "".join(f"{row[m]:>11.2f}" for m in METRICS) for label, row in rows]
