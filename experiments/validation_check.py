@@ -6,8 +6,8 @@ set beside their test rows in generalisation.py: a validation worth watching ord
         --data ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \
         --models src/effgrot_jax/pretrained/general_v1,src/effgrot_jax/pretrained/general_v2
 
-The validation set is built once (``train.detector_val_set``, the config's seed and ``eval``
-settings) with the first model's encoder; every model must use the same encoder.
+The validation set is built (``train.detector_val_set``, the config's seed and ``eval`` settings)
+once per image encoder: models with a segmenter see its crops through it.
 """
 
 from __future__ import annotations
@@ -59,13 +59,14 @@ def main(argv: list[str]) -> dict:
     models = [m if e is None else f"{m} ({e})" for m in paths for e in chosen]
     refs = tuple(config.eval.refs)
     objects = val_objects(train.data_paths(config), args.max_objects, max(refs))
-    encoder = loaded[0].encoder
-    val_set = train.detector_val_set(objects, encoder, loaded[0].crop_size, config.eval, config.seed)
-    rows, results = [], {}
+    val_sets, rows, results = {}, [], {}  # one validation set per image encoder (a segmenter changes the latents)
     for name, model in zip(models, loaded):
-        if model.encoder_fingerprint != encoder.fingerprint:
-            raise ValueError(f"{name} uses encoder {model.encoder_fingerprint}, the first model {encoder.fingerprint}")
-        results[name] = train.validate(model, val_set, refs)
+        key = (model.image_encoder.fingerprint, model.crop_size)
+        if key not in val_sets:
+            val_sets[key] = train.detector_val_set(
+                objects, model.image_encoder, model.crop_size, config.eval, config.seed
+            )
+        results[name] = train.validate(model, val_sets[key], refs)
 
     def cell(name, prefix=""):
         if f"val/{prefix}acc15@{refs[0]}" not in results[name]:

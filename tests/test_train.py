@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import configs, latent_cache, model, predictor, protocol, rotations, train
+from effgrot_jax import configs, latent_cache, model, predictor, protocol, rotations, segmenter, train
 from effgrot_jax.configs import tiny
 from effgrot_jax.datasets import renders
 
@@ -196,6 +196,34 @@ def test_inference_export_round_trips(reference_run, tmp_path):
     assert exported.encoder_fingerprint == trained.encoder_fingerprint
     assert exported.config.train.num_refs == trained.config.train.num_refs
     chex.assert_trees_all_close(exported.variables, jax.tree.map(np.asarray, trained.variables), atol=0)
+
+
+def test_attached_segmenter_is_saved_loaded_and_used(reference_run, tmp_path):
+    """``predictor attach-segmenter``: the model folder carries the segmenter, and every crop goes
+    through it; a segmenter that calls everything background makes every crop black."""
+    trained = predictor.load(reference_run)
+    widths = (4, 8)
+    variables = jax.tree.map(np.asarray, segmenter.init_variables(jax.random.key(0), widths, trained.crop_size))
+    variables["params"]["Conv_0"] = jax.tree.map(np.zeros_like, variables["params"]["Conv_0"])
+    variables["params"]["Conv_0"]["bias"][:] = -30.0  # the 1x1 output convolution
+    segmenter.save(tmp_path / "seg", segmenter.Segmenter(widths, variables))
+    predictor.main(["attach-segmenter", str(reference_run), str(tmp_path / "seg"), str(tmp_path / "with")])
+    loaded = predictor.load(tmp_path / "with")
+    assert (
+        loaded.segmenter.widths == widths
+        and json.loads((tmp_path / "with" / "predictor.json").read_text())["segmenter"]
+    )
+    images = np.random.default_rng(0).integers(0, 256, (3, trained.crop_size, trained.crop_size, 3), np.uint8)
+    np.testing.assert_allclose(loaded.foreground(images), 0.0, atol=1e-6)
+    np.testing.assert_allclose(loaded.encode(images), trained.encode(np.zeros_like(images)), atol=1e-5)
+    onboarded = loaded.onboard(images, np.broadcast_to(np.eye(3), (3, 3, 3)))
+    np.testing.assert_allclose(
+        loaded.predict(onboarded, images), loaded.predict_latents(onboarded, loaded.encode(images)), atol=1e-5
+    )
+    predictor.main(["attach-segmenter", str(tmp_path / "with"), "none", str(tmp_path / "without")])
+    assert predictor.load(tmp_path / "without").segmenter is None
+    with pytest.raises(ValueError, match="no segmenter"):
+        trained.foreground(images)
 
 
 def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, tiny_renders):

@@ -125,6 +125,18 @@ def corrupt_views(
     with probability ``corruption.clean_prob`` a view is returned unchanged instead.
     Masks may be bool or float alpha; they are needed for jitter, backgrounds and occluders.
     """
+    return corrupt_views_and_masks(images, masks, rng, corruption, backgrounds)[0]
+
+
+def corrupt_views_and_masks(
+    images: np.ndarray,
+    masks: np.ndarray | None,
+    rng: np.random.Generator,
+    corruption: Corruption,
+    backgrounds: BackgroundSource | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`corrupt_views` and where the object lies in each returned view: float32 masks (V, S, S)
+    in [0, 1], moved with the crop box (occluders do not change them)."""
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"corrupt_views: `images` must be uint8 (V, S, S, 3), got {images.dtype} {images.shape}")
@@ -137,8 +149,8 @@ def corrupt_views(
                 "corrupt_views: crop jitter, backgrounds and occluders need object masks; the views have none"
             )
         masks = np.ones(images.shape[:3], np.float32)
-    masks = np.asarray(masks, np.float32)
-    original = images
+    masks = np.array(masks, np.float32)
+    original, original_masks = images, masks.copy()
     if masks.shape != images.shape[:3]:
         raise ValueError(f"corrupt_views: `masks` {masks.shape} must be (V, S, S) for `images` {images.shape}")
     if corruption.shift > 0 or corruption.scale > 0:
@@ -149,13 +161,13 @@ def corrupt_views(
     out = np.empty_like(images)
     for v in range(len(images)):
         if clean[v]:
-            out[v] = original[v]
+            out[v], masks[v] = original[v], original_masks[v]
             continue
         image = images[v]
         if rng.random() < corruption.occluder_prob:
             image = add_occluder(image, masks[v], rng)
         out[v] = photometric(image, rng) if corruption.photometric else image
-    return out
+    return out, masks
 
 
 def paste_clutter(

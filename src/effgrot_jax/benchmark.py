@@ -117,7 +117,7 @@ def jax_settings(
     calls it; with ``compiler_options`` (XLA options for these compilations only, overriding the
     process's), one call of the same computation jitted here with those options."""
     rng = np.random.default_rng(0)
-    net, variables, encoder = bundle.net, bundle.variables, bundle.encoder
+    net, variables, encoder = bundle.net, bundle.variables, bundle.image_encoder  # a segmenter's cost included
 
     @functools.partial(jax.jit, compiler_options=compiler_options)
     def image_to_rotation(encoder_params, variables, references, images):
@@ -142,7 +142,7 @@ def jax_settings(
                 Setting(
                     {
                         "implementation": implementation,
-                        "encoder": encoder.name,
+                        "encoder": encoder.name + ("+segmenter" if bundle.segmenter is not None else ""),
                         "weights": weights_kind,
                         "net": f"d={net.embed_dim} x {net.depth} blocks",
                         "attention": net.attention,

@@ -47,6 +47,7 @@ from flax import traverse_util
 from safetensors.numpy import load_file, save
 
 from effgrot_jax import checkpoint, crop_camera, encoders, estimates, inplane, model, rotations, validation
+from effgrot_jax import segmenter as seg_lib
 from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.files import write_bytes_atomic
 
@@ -68,6 +69,7 @@ class Onboarded(NamedTuple):
 
 
 _combine = jax.jit(estimates.combine, static_argnums=0)
+_foreground = jax.jit(seg_lib.foreground, static_argnums=0)
 
 
 def _estimated(net, variables, onboarded, latents, return_attention, return_scores, estimate):
@@ -90,7 +92,9 @@ def _predict_images(net, encoder_apply, encoder_params, variables, onboarded, im
 class Predictor:
     """A trained net with its encoder. ``config`` and ``step``: the training run's, when known.
     ``estimate``: how :meth:`predict` turns a retrieval head's scores and the regression into one
-    rotation (:mod:`effgrot_jax.estimates`; "regression" for a net without the head)."""
+    rotation (:mod:`effgrot_jax.estimates`; "regression" for a net without the head).
+    ``segmenter``: if given, every crop (references and queries) has its background removed by it
+    before the encoder sees it (:mod:`effgrot_jax.segmenter`)."""
 
     def __init__(
         self,
@@ -101,6 +105,7 @@ class Predictor:
         config: ml_collections.ConfigDict | None = None,
         step: int | None = None,
         estimate: str = "regression",
+        segmenter: seg_lib.Segmenter | None = None,
     ):
         estimates.check_estimate(estimate, net.retrieval_dim)
         if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
@@ -114,12 +119,38 @@ class Predictor:
                 f"{channels} channels and h*w*C = {in_features}: use the encoder and crop size it was trained with"
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
-        self.config, self.step, self.estimate = config, step, estimate
-        self._encode = encoders.make_batched_encode(encoder, BATCH_SIZE)
+        self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
+        self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
+        self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
+
+    def _replace(self, **changes) -> Predictor:
+        fields = dict(
+            net=self.net,
+            variables=self.variables,
+            encoder=self.encoder,
+            crop_size=self.crop_size,
+            config=self.config,
+            step=self.step,
+            estimate=self.estimate,
+            segmenter=self.segmenter,
+        )
+        return Predictor(**{**fields, **changes})
 
     def with_estimate(self, estimate: str) -> Predictor:
         """The same model, combining its outputs by ``estimate`` (estimates.ESTIMATES)."""
-        return Predictor(self.net, self.variables, self.encoder, self.crop_size, self.config, self.step, estimate)
+        return self._replace(estimate=estimate)
+
+    def with_segmenter(self, segmenter: seg_lib.Segmenter | None) -> Predictor:
+        """The same model with ``segmenter`` removing backgrounds before encoding (None: without one)."""
+        return self._replace(segmenter=segmenter)
+
+    def foreground(self, images) -> np.ndarray:
+        """The segmenter's foreground probabilities (N, S, S) of images (N, H, W, 3) at the crop size."""
+        if self.segmenter is None:
+            raise ValueError("Predictor.foreground: this model has no segmenter (see with_segmenter)")
+        images = self._prepare(images, "images")
+        widths = tuple(self.segmenter.widths)
+        return map_in_chunks(lambda x: _foreground(widths, self.segmenter.variables, x), images, BATCH_SIZE)
 
     # ------------------------------------------------------------------ what the model expects
 
@@ -145,6 +176,11 @@ class Predictor:
     @property
     def encoder_fingerprint(self) -> str:
         return self.encoder.fingerprint
+
+    @property
+    def image_encoder(self) -> encoders.Encoder:
+        """What turns crops into latents: the encoder, with the segmenter in front when there is one."""
+        return self._image_encoder
 
     # ------------------------------------------------------------------ images -> latents -> rotations
 
@@ -210,7 +246,7 @@ class Predictor:
         self._check_onboarded(onboarded)
         images = self._prepare(images, "images")
         predict = functools.partial(
-            _predict_images, self.net, self.encoder.apply, self.encoder.params, self.variables, onboarded
+            _predict_images, self.net, self._image_encoder.apply, self._image_encoder.params, self.variables, onboarded
         )
         return map_in_chunks(
             lambda chunk: predict(chunk, return_attention, return_scores, self.estimate),
@@ -270,7 +306,10 @@ class Predictor:
             "step": self.step,
             "num_references": None if onboarded is None else onboarded.num_references,
             "estimate": self.estimate,
+            "segmenter": self.segmenter is not None,
         }
+        if self.segmenter is not None:
+            seg_lib.save(directory, self.segmenter)
         write_bytes_atomic(directory / METADATA, json.dumps(meta, indent=2).encode())
         return directory
 
@@ -349,7 +388,8 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     variables = traverse_util.unflatten_dict(as_jax(load_file(str(path / VARIABLES))), sep="/")
     net = model.EffGRot(**meta["net"])
     estimate = meta.get("estimate", "regression")  # written since the retrieval head; before it, regression
-    predictor = Predictor(net, variables, encoder, meta["crop_size"], config, meta["step"], estimate)
+    seg = seg_lib.load(path) if meta.get("segmenter") else None  # written since the segmenter; before it, none
+    predictor = Predictor(net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg)
     if meta["num_references"] is None:
         return predictor, None
     arrays = as_jax(load_file(str(path / REFERENCES)))
@@ -362,7 +402,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
 def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
     """``(1 - weight) * first + weight * second``, parameter by parameter (a weight-space average of
     two fine-tunes of one model); both must share net, encoder and latent statistics. Keeps
-    ``second``'s config and step."""
+    ``second``'s config, step, estimate and segmenter."""
     if not 0.0 <= weight <= 1.0:
         raise ValueError(f"`weight` must be in [0, 1], got {weight}")
     if first.net != second.net or first.crop_size != second.crop_size:
@@ -382,7 +422,7 @@ def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
         second.variables["params"],
     )
     variables = {**first.variables, "params": params}
-    return Predictor(first.net, variables, first.encoder, first.crop_size, second.config, second.step, second.estimate)
+    return second._replace(variables=variables)
 
 
 def main(argv=None) -> None:
@@ -399,10 +439,19 @@ def main(argv=None) -> None:
     averaging.add_argument("second", help="predictor folder, workdir or checkpoint (same net and encoder)")
     averaging.add_argument("out", help="output folder")
     averaging.add_argument("--weight", type=float, default=0.5, help="weight of SECOND (default 0.5)")
+    attach = sub.add_parser("attach-segmenter", help="write MODEL with the segmenter of SEGMENTER (train_segmenter.py)")
+    attach.add_argument("model", help="predictor folder, workdir or checkpoint")
+    attach.add_argument("segmenter", help="folder with segmenter.json (a segmenter run's WORKDIR/segmenter), or 'none'")
+    attach.add_argument("out", help="output folder")
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
+    elif args.command == "attach-segmenter":
+        seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)
+        print(
+            f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"
+        )
     else:
         averaged = average(load(args.first), load(args.second), args.weight)
         print(f"wrote {args.weight} x {args.second} + {1 - args.weight} x {args.first} -> {averaged.save(args.out)}")

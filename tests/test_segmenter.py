@@ -1,0 +1,136 @@
+"""The foreground segmenter: shapes, storage, its place in front of the encoder, its training run."""
+
+import json
+
+import chex
+import jax
+import numpy as np
+import pytest
+from conftest import make_stub_encoder
+
+from effgrot_jax import augment, segmenter, train_segmenter
+from effgrot_jax.configs import segmenter as segmenter_config
+
+WIDTHS = (4, 8)
+
+
+def _with_output_bias(seg: segmenter.Segmenter, bias: float) -> segmenter.Segmenter:
+    """The segmenter with its last convolution answering ``bias`` everywhere (weights zeroed)."""
+    params = jax.tree.map(np.asarray, seg.variables)["params"]
+    last = max((k for k in params if k.startswith("Conv_")), key=lambda k: int(k.split("_")[1]))
+    params[last] = {"kernel": np.zeros_like(params[last]["kernel"]), "bias": np.full_like(params[last]["bias"], bias)}
+    return seg._replace(variables={"params": params})
+
+
+@pytest.fixture(scope="module")
+def seg():
+    return segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, 16))
+
+
+def test_shapes_and_range(seg):
+    images = np.random.default_rng(0).random((3, 16, 16, 3), np.float32)
+    probabilities = segmenter.foreground(seg.widths, seg.variables, images)
+    chex.assert_shape(probabilities, (3, 16, 16))
+    assert 0.0 < float(probabilities.min()) and float(probabilities.max()) < 1.0
+    on_black = segmenter.remove_background(seg.widths, seg.variables, images)
+    np.testing.assert_allclose(on_black, images * np.asarray(probabilities)[..., None], rtol=1e-6)
+
+
+def test_bad_widths_raise():
+    with pytest.raises(ValueError, match="multiple of 4"):
+        segmenter.init_variables(jax.random.key(0), (4, 8, 16), 18)
+    with pytest.raises(ValueError, match="positive"):
+        segmenter.check_widths((), 16)
+
+
+def test_save_load_round_trip(tmp_path, seg):
+    segmenter.save(tmp_path / "s", seg)
+    loaded = segmenter.load(tmp_path / "s")
+    images = np.random.default_rng(1).random((2, 16, 16, 3), np.float32)
+    assert loaded.widths == WIDTHS
+    np.testing.assert_array_equal(
+        segmenter.logits(WIDTHS, loaded.variables, images), segmenter.logits(WIDTHS, seg.variables, images)
+    )
+    with pytest.raises(ValueError, match="no segmenter.json"):
+        segmenter.load(tmp_path / "missing")
+
+
+def test_in_front_of_the_encoder_blacks_out_what_it_calls_background(seg):
+    encoder = make_stub_encoder()
+    images = np.random.default_rng(2).random((2, 16, 16, 3), np.float32)
+    all_background = segmenter.in_front_of(encoder, _with_output_bias(seg, -30.0))
+    all_object = segmenter.in_front_of(encoder, _with_output_bias(seg, 30.0))
+    np.testing.assert_allclose(all_background.apply(all_background.params, images), 0.0, atol=1e-6)
+    np.testing.assert_allclose(
+        all_object.apply(all_object.params, images), encoder.apply(encoder.params, images), rtol=1e-5
+    )
+    assert all_object.fingerprint.startswith(encoder.fingerprint + "+seg-")
+    assert all_object.fingerprint != all_background.fingerprint
+
+
+def test_centre_foreground_moves_the_centroid_to_the_centre_and_leaves_empty_crops():
+    images = np.zeros((3, 16, 16, 3), np.float32)
+    images[0, 2:6, 3:9] = 1.0  # centroid (3.5, 5.5)
+    images[1, 9:13, 10:14] = 0.5
+    images[1, 9, 10] = 0.0  # an asymmetric shape: its centroid is not its box's centre
+    centred = np.asarray(segmenter.centre_foreground(images, images[..., 0] > 0))
+    for moved, original in zip(centred[:2], images[:2], strict=True):
+        rows, cols = np.nonzero(moved[..., 0] > 0)
+        weights = moved[rows, cols, 0]
+        np.testing.assert_allclose(
+            [np.average(rows, weights=weights), np.average(cols, weights=weights)], 7.5, atol=1e-4
+        )
+        np.testing.assert_allclose(moved.sum(), original.sum(), rtol=1e-5)  # moved inside the crop: nothing lost
+    np.testing.assert_array_equal(centred[2], images[2])
+
+
+def test_recentre_is_stored_and_changes_the_fingerprint(tmp_path, seg):
+    segmenter.save(tmp_path / "s", seg._replace(recentre=False))
+    assert segmenter.load(tmp_path / "s").recentre is False
+    encoder = make_stub_encoder()
+    assert (
+        segmenter.in_front_of(encoder, seg).fingerprint
+        != segmenter.in_front_of(encoder, seg._replace(recentre=False)).fingerprint
+    )
+
+
+def test_corrupted_masks_follow_the_jittered_box():
+    rng = np.random.default_rng(3)
+    images = np.zeros((6, 32, 32, 3), np.uint8)
+    images[:, 10:22, 8:20] = 200
+    masks = images[..., 0] > 0
+    jitter = augment.Corruption(shift=0.2, scale=0.2, photometric=False)
+    out, out_masks = augment.corrupt_views_and_masks(images, masks, rng, jitter, None)
+    chex.assert_shape(out_masks, (6, 32, 32))
+    assert not np.array_equal(out_masks > 0.5, masks)  # the boxes moved
+    object_pixels = out[..., 0] > 100
+    assert np.mean(object_pixels == (out_masks > 0.5)) > 0.97  # up to the interpolated edge
+
+
+def _smoke_config(data: str, steps: int):
+    config = segmenter_config.get_config()
+    config.widths = WIDTHS
+    config.data.update(path=data, crop_size=32, max_objects=4, val_objects=2)
+    config.data.background_mix.update(clutter=0.0, clutter_views=None)
+    config.train.update(num_steps=steps, batch_size=4, warmup_steps=1, every_steps=2)
+    return config
+
+
+def test_training_is_deterministic_resumes_and_exports(tmp_path, tiny_renders):
+    train_segmenter.train_and_evaluate(_smoke_config(str(tiny_renders), 4), tmp_path / "a")
+    train_segmenter.train_and_evaluate(_smoke_config(str(tiny_renders), 2), tmp_path / "b")
+    out = train_segmenter.train_and_evaluate(_smoke_config(str(tiny_renders), 4), tmp_path / "b")  # resumes at 2
+    records = [[json.loads(x) for x in (tmp_path / r / "metrics.jsonl").read_text().splitlines()] for r in "ab"]
+    assert [r["step"] for r in records[0]] == [2, 4] == [r["step"] for r in records[1]]
+    assert records[0] == records[1]
+    assert all(np.isfinite(r["loss"]) and 0.0 <= r["val_iou"] <= 1.0 for r in records[0])
+    assert segmenter.load(out).widths == WIDTHS
+
+
+def test_training_refuses_bad_settings(tmp_path, tiny_renders):
+    config = _smoke_config(str(tiny_renders), 4)
+    config.train.warmup_steps = 4
+    with pytest.raises(ValueError, match="warmup_steps"):
+        train_segmenter.train_and_evaluate(config, tmp_path / "c")
+    with pytest.raises(ValueError, match="data.path"):
+        train_segmenter.train_and_evaluate(_smoke_config("", 4), tmp_path / "d")
