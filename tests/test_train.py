@@ -216,10 +216,16 @@ def test_attached_segmenter_is_saved_loaded_and_used(reference_run, tmp_path):
     images = np.random.default_rng(0).integers(0, 256, (3, trained.crop_size, trained.crop_size, 3), np.uint8)
     np.testing.assert_allclose(loaded.foreground(images), 0.0, atol=1e-6)
     np.testing.assert_allclose(loaded.encode(images), trained.encode(np.zeros_like(images)), atol=1e-5)
+    np.testing.assert_allclose(loaded.encoder_input(images), 0.0, atol=1e-6)
+    np.testing.assert_allclose(trained.encoder_input(images), images / 255.0, atol=1e-7)
     onboarded = loaded.onboard(images, np.broadcast_to(np.eye(3), (3, 3, 3)))
     np.testing.assert_allclose(
         loaded.predict(onboarded, images), loaded.predict_latents(onboarded, loaded.encode(images)), atol=1e-5
     )
+    predictor.main(
+        ["attach-segmenter", str(reference_run), str(tmp_path / "seg"), str(tmp_path / "still"), "--no-recentre"]
+    )
+    assert predictor.load(tmp_path / "still").segmenter.recentre is False
     predictor.main(["attach-segmenter", str(tmp_path / "with"), "none", str(tmp_path / "without")])
     assert predictor.load(tmp_path / "without").segmenter is None
     with pytest.raises(ValueError, match="no segmenter"):

@@ -26,3 +26,15 @@ def test_plot_writes_a_png(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="same count"):
         viz.plot_viewing_sphere(R[:6], R[6:], R[7:], tmp_path / "x.png")
+
+
+def test_prediction_check_adds_the_encoders_view_when_given(tmp_path):
+    import cv2
+
+    crops = np.random.default_rng(0).integers(0, 256, (4, 16, 16, 3), np.uint8)
+    shown = [dict(crop=crops[0], R=np.eye(3), attention=np.array([0.5, 0.3, 0.2]), gt=None, name="q", trusted=True)]
+    plain = cv2.imread(str(viz.plot_prediction_check(shown, crops[1:], tmp_path / "plain.png")))
+    with_seen = cv2.imread(
+        str(viz.plot_prediction_check([dict(shown[0], seen=crops[0])], crops[1:], tmp_path / "seen.png"))
+    )
+    assert with_seen.shape[0] == plain.shape[0] and with_seen.shape[1] > plain.shape[1]  # one more column

@@ -12,8 +12,9 @@
    of the first object).
 4. The same objects as a real user sees them: on photos never used in training, the queries cut
    with a detector-like box (shifted and scaled by up to 10%); the second table, and
-   ``OUT/background_case.png``: query crops with the predicted axes (ground truth dashed) beside
-   the references the model attended to most.
+   ``OUT/background_case.png``: query crops with the predicted axes (ground truth dashed), what
+   the encoder saw of them (a model with a segmenter removes the background first), and the
+   references the model attended to most.
 
 The encoder weights (TAEF2 for the shipped and the fallback model) are found as
 ``effgrot_jax.encoders.resolve_weights`` does: ``$EFFGROT_WEIGHTS_DIR``, the user cache, ...
@@ -153,6 +154,7 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     onboarded = trained.onboard(obj.images[ref_idx], obj.rotations[ref_idx])
     shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
     predicted, attention = trained.predict(onboarded, obj.query_images[shown_idx], return_attention=True)
+    seen = trained.encoder_input(obj.query_images[shown_idx]) if trained.segmenter is not None else None
     shown = [
         dict(
             crop=obj.query_images[i],
@@ -161,8 +163,9 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
             gt=obj.rotations[i],
             name=f"{obj.name} view {i}",
             trusted=True,
+            **({} if seen is None else {"seen": seen[j]}),
         )
-        for i, r, a in zip(shown_idx, predicted, attention)
+        for j, (i, r, a) in enumerate(zip(shown_idx, predicted, attention))
     ]
     viz.plot_prediction_check(shown, obj.images[ref_idx], out / "background_case.png")
     return results

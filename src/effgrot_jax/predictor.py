@@ -70,6 +70,10 @@ class Onboarded(NamedTuple):
 
 _combine = jax.jit(estimates.combine, static_argnums=0)
 _foreground = jax.jit(seg_lib.foreground, static_argnums=0)
+_segmented = jax.jit(
+    lambda variables, images, widths, recentre: seg_lib.prepare(seg_lib.Segmenter(widths, variables, recentre), images),
+    static_argnums=(2, 3),
+)
 
 
 def _estimated(net, variables, onboarded, latents, return_attention, return_scores, estimate):
@@ -148,9 +152,21 @@ class Predictor:
         """The segmenter's foreground probabilities (N, S, S) of images (N, H, W, 3) at the crop size."""
         if self.segmenter is None:
             raise ValueError("Predictor.foreground: this model has no segmenter (see with_segmenter)")
-        images = self._prepare(images, "images")
         widths = tuple(self.segmenter.widths)
-        return map_in_chunks(lambda x: _foreground(widths, self.segmenter.variables, x), images, BATCH_SIZE)
+        return map_in_chunks(
+            lambda x: _foreground(widths, self.segmenter.variables, x), self._prepare(images, "images"), BATCH_SIZE
+        )
+
+    def encoder_input(self, images) -> np.ndarray:
+        """What the encoder sees of images (N, H, W, 3): float32 (N, S, S, 3) in [0, 1] at the crop
+        size, with the background removed (and the object centred) when there is a segmenter."""
+        images = self._prepare(images, "images")
+        if self.segmenter is None:
+            return images
+        seg = self.segmenter
+        return map_in_chunks(
+            lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre), images, BATCH_SIZE
+        )
 
     # ------------------------------------------------------------------ what the model expects
 
@@ -443,12 +459,15 @@ def main(argv=None) -> None:
     attach.add_argument("model", help="predictor folder, workdir or checkpoint")
     attach.add_argument("segmenter", help="folder with segmenter.json (a segmenter run's WORKDIR/segmenter), or 'none'")
     attach.add_argument("out", help="output folder")
+    attach.add_argument(
+        "--no-recentre", action="store_true", help="remove backgrounds but leave the crops where they are"
+    )
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
     elif args.command == "attach-segmenter":
-        seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)
+        seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)._replace(recentre=not args.no_recentre)
         print(
             f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"
         )

@@ -113,7 +113,8 @@ def plot_prediction_check(shown: list[dict], ref_crops: np.ndarray, path, top: i
     axes (solid; ground truth dashed where known) and the ``top`` references it attended to most.
 
     ``shown``: dicts with ``crop`` (S, S, 3) uint8, ``R`` (3, 3), ``attention`` (K,), ``gt`` (3, 3) or
-    None, ``name``, ``trusted``; ``ref_crops`` (K, S, S, 3) uint8.
+    None, ``name``, ``trusted``, and optionally ``seen`` (S, S, 3): what the encoder saw of the crop
+    (a segmenter's output), shown beside it; ``ref_crops`` (K, S, S, 3) uint8.
     """
     import matplotlib
 
@@ -122,7 +123,9 @@ def plot_prediction_check(shown: list[dict], ref_crops: np.ndarray, path, top: i
 
     if not shown:
         raise ValueError("plot_prediction_check: nothing to show")
-    fig, axes = plt.subplots(len(shown), top + 1, figsize=(2.3 * (top + 1), 2.5 * len(shown)), squeeze=False)
+    seen = all("seen" in query for query in shown)
+    columns = top + 1 + seen
+    fig, axes = plt.subplots(len(shown), columns, figsize=(2.3 * columns, 2.5 * len(shown)), squeeze=False)
     for row, query in zip(axes, shown):
         size = query["crop"].shape[0]
         row[0].imshow(query["crop"])
@@ -133,7 +136,10 @@ def plot_prediction_check(shown: list[dict], ref_crops: np.ndarray, path, top: i
             error = np.degrees(rotations.pairwise_angles_np(query["gt"][None], query["R"][None])[0, 0])
             title += f"\nerror {error:.1f} deg"
         row[0].set_title(title, fontsize=8)
-        for ax, k in zip(row[1:], np.argsort(-query["attention"])[:top]):
+        if seen:
+            row[1].imshow(query["seen"])
+            row[1].set_title("what the encoder sees", fontsize=8)
+        for ax, k in zip(row[1 + seen :], np.argsort(-query["attention"])[:top]):
             ax.imshow(ref_crops[k])
             ax.set_title(f"reference {k}: attention {query['attention'][k]:.2f}", fontsize=8)
         for ax in row:
