@@ -66,10 +66,12 @@ def test_shipped_setting_predicts_rotations():
     settings = benchmark.shipped_settings([2], [1])
     if not settings:
         pytest.skip("the shipped model's TAEF2 weights are not on this machine")
-    (setting,) = settings
-    assert setting.row["implementation"] == "effgrot-jax shipped" and setting.row["encoder"] == "taef2"
-    R = np.asarray(setting.call())
-    np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    rows = {setting.row["implementation"]: setting.row["encoder"] for setting in settings}
+    # the shipped default has a segmenter: its rows, and the same model without it
+    assert rows == {"effgrot-jax shipped": "taef2+segmenter", "effgrot-jax shipped, no segmenter": "taef2"}
+    for setting in settings:
+        R = np.asarray(setting.call())
+        np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
 
 
 def test_peer_rows_are_left_out_with_a_note_when_the_script_is_missing(monkeypatch, tmp_path, capsys):

@@ -111,6 +111,7 @@ def test_real_results_file_has_every_section():
         "fig_separation",
         "fig_threshold",
         "generalisation",
+        "mask_ceiling",
     ):
         assert (EXPERIMENTS / f"{name}.py").is_file()
         common.read_section(EXPERIMENTS / "RESULTS.md", name)
@@ -516,3 +517,28 @@ def test_validation_check_validates_every_model_on_one_set_of_detector_views(wor
     assert len(table) == 3 and table[1][1] == table[2][1]  # the same model twice: the same numbers
     with pytest.raises(ValueError, match="not a config"):
         check.main(["--config", "nope", "--data", str(workspace["train"]), "--models", str(trained)])
+
+
+def test_mask_ceiling_puts_views_on_black_and_centres_them(workspace, trained, tmp_path):
+    mask_ceiling = script("mask_ceiling")
+    objects = common.load_test_objects(str(workspace["test"]), "test", 32, 2)
+    for recentre in (False, True):
+        shown = mask_ceiling.true_mask_views(objects, 0.1, 0, recentre)
+        for obj, original in zip(shown, objects, strict=True):
+            assert obj.query_images.shape == original.images.shape and obj.query_images.dtype == np.uint8
+            if not recentre:
+                np.testing.assert_array_equal(obj.images, original.images)
+                continue
+            for view in (obj.images[0], obj.query_images[0]):  # the object's centroid is the crop's centre
+                rows, cols = np.nonzero(view.max(-1) > 0)
+                np.testing.assert_allclose([rows.mean(), cols.mean()], (view.shape[0] - 1) / 2, atol=1.0)
+    root = tmp_path / "data"
+    root.mkdir()
+    for name in mask_ceiling.TEST_SETS:
+        (root / name).symlink_to(workspace["test"])
+    results = mask_ceiling.main(
+        ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", *outputs(workspace)]
+    )
+    assert len(results) == 2 * len(mask_ceiling.TEST_SETS)
+    (table,) = section_tables(workspace, "mask_ceiling")
+    assert len(table) == 1 + len(results)

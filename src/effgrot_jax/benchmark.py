@@ -6,7 +6,7 @@ shipped model and a plain PyTorch implementation, all timed in one process.
 Rows, one per (refs, queries) and implementation:
 - ``effgrot-jax``: the ``--encoder`` and a ViT-S net (12 blocks, d=384, 6 heads; random weights).
 - ``shipped``: the default shipped model (``predictor.DEFAULT_MODEL``, TAEF2, d=256, 6 blocks), its weights
-  (``--no-shipped`` leaves it out).
+  (``--no-shipped`` leaves it out); with a segmenter, also the same model without it.
 - ``PyTorch float32`` / ``PyTorch bf16 autocast``: ``experiments/torch_peer.py`` (diffusers
   AutoencoderTiny + ``nn.TransformerEncoder`` of ViT-S size, 2 threads); only with torch and
   diffusers installed and a source checkout (``--no-peer`` leaves it out).
@@ -182,7 +182,13 @@ def shipped_settings(refs: list[int], queries: list[int]) -> list[Setting]:
     if weights_kind != "real":
         print(f"note: no row for the shipped model: it needs the {name} weights", file=sys.stderr)
         return []
-    return jax_settings("effgrot-jax shipped", predictor.load(SHIPPED, encoder), weights_kind, refs, queries)
+    shipped = predictor.load(SHIPPED, encoder)
+    settings = jax_settings("effgrot-jax shipped", shipped, weights_kind, refs, queries)
+    if shipped.segmenter is not None:  # the same model without it: what the segmenter costs
+        settings += jax_settings(
+            "effgrot-jax shipped, no segmenter", shipped.with_segmenter(None), weights_kind, refs, queries
+        )
+    return settings
 
 
 def peer_settings(refs: list[int], queries: list[int]) -> list[Setting]:

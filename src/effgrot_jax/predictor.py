@@ -337,7 +337,8 @@ class Predictor:
 
 # The shipped models: ``general`` (the default: trained for backgrounds, detector boxes and any
 # viewpoint; configs/general_clutter.py from ``general_v2``, which is configs/general_stem.py from
-# ``general_v1``, which is configs/general.py) and ``cpu`` (black backgrounds only, configs/cpu.py;
+# ``general_v1``, which is configs/general.py; since session 8 with the segmenter of
+# configs/segmenter.py in front of its encoder) and ``cpu`` (black backgrounds only, configs/cpu.py;
 # the start of general_v1's training).
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 DEFAULT_MODEL = PRETRAINED_DIR / "general"

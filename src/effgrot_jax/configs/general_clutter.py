@@ -1,5 +1,7 @@
-"""The shipped model (pretrained/general), stage 3: general_stem.py's model (stage 2, now
-pretrained/general_v2) fine-tuned on more varied backgrounds.
+"""The shipped model's net (pretrained/general), stage 3: general_stem.py's model (stage 2, now
+pretrained/general_v2) fine-tuned on more varied backgrounds. Since session 8 the shipped folder
+also holds a segmenter (configs/segmenter.py) that removes the background first; without it:
+``python -m effgrot_jax.predictor attach-segmenter src/effgrot_jax/pretrained/general none OUT``.
 
 Stage 2 on the procedural test set (experiments/RESULTS.md, "Session 4"): Acc@15 at 64 references
 is 96.6 on black, 66.5 on the training photos with jittered queries, 54.0 on unseen test photos:
