@@ -132,5 +132,9 @@ def test_training_refuses_bad_settings(tmp_path, tiny_renders):
     config.train.warmup_steps = 4
     with pytest.raises(ValueError, match="warmup_steps"):
         train_segmenter.train_and_evaluate(config, tmp_path / "c")
+    config = _smoke_config(str(tiny_renders), 4)
+    config.data.val_objects = 0
+    with pytest.raises(ValueError, match="val_objects"):
+        train_segmenter.train_and_evaluate(config, tmp_path / "e")
     with pytest.raises(ValueError, match="data.path"):
         train_segmenter.train_and_evaluate(_smoke_config("", 4), tmp_path / "d")

@@ -6,7 +6,8 @@ predicted foreground probability, so the encoder sees the object on black. Train
 renders composited on photos, built-in backgrounds and clutter (``python -m
 effgrot_jax.train_segmenter``); the crop's centre is the object, the rest is background.
 
-    variables = segmenter.init_variables(jax.random.key(0), widths=(16, 32, 64))
+    widths = (16, 32, 64, 64)
+    variables = segmenter.init_variables(jax.random.key(0), widths)
     probabilities = segmenter.foreground(widths, variables, images)   # (B, S, S, 3) in [0, 1] -> (B, S, S)
     on_black = segmenter.remove_background(widths, variables, images)  # (B, S, S, 3)
     centred = segmenter.centre_foreground(on_black, probabilities)    # foreground's centroid centred

@@ -87,13 +87,15 @@ def train_and_evaluate(config, workdir) -> Path:
         raise ValueError(
             f"need 0 <= train.warmup_steps < train.num_steps, got {config.train.warmup_steps}, {config.train.num_steps}"
         )
+    if config.data.val_objects < 1:
+        raise ValueError(f"`data.val_objects` must be >= 1 (held out for validation), got {config.data.val_objects}")
     widths = tuple(config.widths)
     segmenter.check_widths(widths, config.data.crop_size)
     corruption = augment.Corruption(**config.data.corruption.to_dict())
     source = augment.BackgroundMix(**config.data.background_mix.to_dict()).source()
     datasets = [renders.open_renders(Path(f).expanduser()) for f in folders]
     val_count, max_objects = config.data.val_objects, config.data.max_objects
-    held_out = datasets[0].object_names()[-val_count:] if val_count else []
+    held_out = datasets[0].object_names()[-val_count:]
     train_parts = [
         (d, [n for n in d.object_names() if d is not datasets[0] or n not in held_out][:max_objects]) for d in datasets
     ]
@@ -121,25 +123,25 @@ def train_and_evaluate(config, workdir) -> Path:
         return SegState(state.step + 1, optax.apply_updates(state.variables, updates), opt_state), loss
 
     predict = jax.jit(lambda v, x: segmenter.foreground(widths, v, x))
-    log = (workdir / "metrics.jsonl").open("a")
     losses = []
-    for step in tqdm(
-        range(start, config.train.num_steps), initial=start, total=config.train.num_steps, desc="segmenter"
-    ):
-        images, masks = batch(
-            train_views, np.random.default_rng([config.seed, 0, step]), config.train.batch_size, corruption, source
-        )
-        state, loss = train_step(state, images, masks)
-        losses.append(float(loss))
-        done = step + 1
-        if done % config.train.every_steps == 0 or done == config.train.num_steps:
-            val_iou = iou(np.asarray(predict(state.variables, val_images)), val_masks)
-            record = {"step": done, "loss": float(np.mean(losses)), "val_iou": val_iou}
-            log.write(json.dumps(record) + "\n")
-            log.flush()
-            tqdm.write(json.dumps(record))
-            losses = []
-            checkpoint.save(mgr, done, state, {"config": config.to_json()})
+    with (workdir / "metrics.jsonl").open("a") as log:
+        for step in tqdm(
+            range(start, config.train.num_steps), initial=start, total=config.train.num_steps, desc="segmenter"
+        ):
+            rng = np.random.default_rng([config.seed, 0, step])
+            images, masks = batch(train_views, rng, config.train.batch_size, corruption, source)
+            state, loss = train_step(state, images, masks)
+            losses.append(float(loss))
+            done = step + 1
+            if done % config.train.every_steps == 0 or done == config.train.num_steps:
+                # checkpoint first: a run killed in between resumes here and logs no step twice
+                checkpoint.save(mgr, done, state, {"config": config.to_json()})
+                val_iou = iou(np.asarray(predict(state.variables, val_images)), val_masks)
+                record = {"step": done, "loss": float(np.mean(losses)), "val_iou": val_iou}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                tqdm.write(json.dumps(record))
+                losses = []
     out = segmenter.save(workdir / EXPORT, segmenter.Segmenter(widths, jax.device_get(state.variables)))
     write_text_atomic(workdir / "config.json", config.to_json(indent=1))
     return out
