@@ -24,11 +24,13 @@ cameras (``crop_camera.cut_views``: perspective crops, labels ``R_ray^T R`` in, 
 On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped model and for an
 onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
 ``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values and
-reference rotations) and ``predictor.json`` (format, version, net fields, crop size, encoder name,
-fingerprint and ``random_init``, training config and step when known, number of references,
-``estimate``), each written atomically, ``predictor.json`` last.
+reference rotations), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
+``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
+``random_init``, training config and step when known, number of references, ``estimate``,
+``segmenter``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
+    python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
 """
 
 from __future__ import annotations
