@@ -1,4 +1,4 @@
-"""Atomic file writes: a reader (or a run killed mid-write) sees the old file or the new one, never a part."""
+"""Atomic file writes (bytes, text, safetensors): a reader (or a run killed mid-write) sees the old file or the new one, never a part."""
 
 from __future__ import annotations
 
@@ -6,6 +6,9 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import save
 
 
 def write_atomic(path, write: Callable[[Path], None]) -> Path:
@@ -31,3 +34,9 @@ def write_bytes_atomic(path, data: bytes) -> Path:
 
 def write_text_atomic(path, text: str) -> Path:
     return write_atomic(path, lambda tmp: tmp.write_text(text))
+
+
+def write_safetensors_atomic(path, arrays: dict) -> Path:
+    """``arrays`` (name -> array-like) as one safetensors file, written atomically."""
+    # np.require keeps 0-d arrays (scalar parameters) 0-d; np.ascontiguousarray would make them (1,).
+    return write_bytes_atomic(path, save({k: np.require(np.asarray(v), requirements="C") for k, v in arrays.items()}))

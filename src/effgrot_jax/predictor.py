@@ -46,12 +46,12 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from flax import traverse_util
-from safetensors.numpy import load_file, save
+from safetensors.numpy import load_file
 
 from effgrot_jax import checkpoint, crop_camera, encoders, estimates, inplane, model, rotations, validation
 from effgrot_jax import segmenter as seg_lib
 from effgrot_jax.batching import map_in_chunks
-from effgrot_jax.files import write_bytes_atomic
+from effgrot_jax.files import write_bytes_atomic, write_safetensors_atomic
 
 FORMAT = "effgrot-predictor"
 FORMAT_VERSION = 2
@@ -299,7 +299,7 @@ class Predictor:
         """Writes the predictor (and ``onboarded``'s references) to ``directory``; see the module docstring."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        _write_safetensors(directory / VARIABLES, traverse_util.flatten_dict(self.variables, sep="/"))
+        write_safetensors_atomic(directory / VARIABLES, traverse_util.flatten_dict(self.variables, sep="/"))
         if onboarded is not None:
             refs = onboarded.references
             arrays = {
@@ -309,7 +309,7 @@ class Predictor:
                 "retrieval": refs.retrieval,
                 "rotations": onboarded.rotations,
             }
-            _write_safetensors(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
+            write_safetensors_atomic(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -345,11 +345,6 @@ class Predictor:
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 DEFAULT_MODEL = PRETRAINED_DIR / "general"
 BLACK_BACKGROUND_MODEL = PRETRAINED_DIR / "cpu"  # trained on black backgrounds only (onboard's default)
-
-
-def _write_safetensors(path: Path, arrays: dict) -> None:
-    # np.require keeps 0-d arrays (scalar parameters) 0-d; np.ascontiguousarray would make them (1,).
-    write_bytes_atomic(path, save({k: np.require(np.asarray(v), requirements="C") for k, v in arrays.items()}))
 
 
 def _read_metadata(directory: Path) -> dict:

@@ -37,7 +37,7 @@ from flax import traverse_util
 from safetensors import numpy as safetensors_numpy
 
 from effgrot_jax import encoders
-from effgrot_jax.files import write_bytes_atomic, write_text_atomic
+from effgrot_jax.files import write_safetensors_atomic, write_text_atomic
 
 WEIGHTS, METADATA = "segmenter.safetensors", "segmenter.json"
 
@@ -154,9 +154,7 @@ def save(directory, seg: Segmenter) -> Path:
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     flat = traverse_util.flatten_dict(jax.device_get(seg.variables), sep="/")
-    write_bytes_atomic(
-        directory / WEIGHTS, safetensors_numpy.save({k: np.ascontiguousarray(v) for k, v in flat.items()})
-    )
+    write_safetensors_atomic(directory / WEIGHTS, flat)
     write_text_atomic(directory / METADATA, json.dumps({"widths": list(seg.widths), "recentre": seg.recentre}))
     return directory
 
