@@ -232,6 +232,51 @@ def test_attached_segmenter_is_saved_loaded_and_used(reference_run, tmp_path):
         trained.foreground(images)
 
 
+def _blackout_segmenter(folder: Path, crop_size: int, bias: float = -30.0) -> Path:
+    """A segmenter that calls every pixel background (every crop turns black), saved to ``folder``."""
+    widths = (4, 8)
+    variables = jax.tree.map(np.asarray, segmenter.init_variables(jax.random.key(0), widths, crop_size))
+    variables["params"]["Conv_0"] = jax.tree.map(np.zeros_like, variables["params"]["Conv_0"])
+    variables["params"]["Conv_0"]["bias"][:] = bias  # the 1x1 output convolution
+    return segmenter.save(folder, segmenter.Segmenter(widths, variables))
+
+
+def test_training_behind_a_segmenter_caches_its_output_and_exports_it(tiny_renders, tmp_path):
+    """``config.segmenter.path``: the caches hold latents of the segmenter's output (here all black),
+    the run's model carries the segmenter, and a workdir is not resumed behind another segmenter."""
+    config = tiny.get_config()
+    config.data.path = str(tiny_renders)
+    config.segmenter.path = str(_blackout_segmenter(tmp_path / "seg", config.data.crop_size))
+    config.train.num_steps = 2
+    train.train_and_evaluate(config, tmp_path / "run", progress=False)
+    trained = predictor.load(tmp_path / "run")
+    assert trained.segmenter is not None and trained.segmenter.widths == (4, 8)
+    images = np.random.default_rng(0).integers(0, 256, (2, config.data.crop_size, config.data.crop_size, 3), np.uint8)
+    black = trained.with_segmenter(None).encode(np.zeros_like(images))
+    np.testing.assert_allclose(trained.encode(images), black, atol=1e-5)
+    fingerprint = trained.image_encoder.fingerprint
+    assert "+seg-" in fingerprint
+    folder = latent_cache.cache_dir(
+        tiny_renders, fingerprint, config.data.crop_size, latent_cache.background_key("none", 1)
+    )
+    np.testing.assert_allclose(
+        latent_cache.load(folder, ["train_000"]).latents[0][0, 0], black[0], atol=1e-4
+    )  # stored as float16
+    predictor.main(["export", str(tmp_path / "run"), str(tmp_path / "exported")])
+    assert predictor.load(tmp_path / "exported").image_encoder.fingerprint == fingerprint
+
+    config.segmenter.path = str(_blackout_segmenter(tmp_path / "other", config.data.crop_size, bias=-20.0))
+    with pytest.raises(ValueError, match="was trained with encoder"):
+        train.train_and_evaluate(config, tmp_path / "run", progress=False)
+    _blackout_segmenter(tmp_path / "seg", config.data.crop_size, bias=-20.0)  # the run's segmenter replaced
+    with pytest.raises(ValueError, match="with its segmenter"):
+        predictor.load(tmp_path / "run")
+    config.segmenter.path = str(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="config.segmenter.path"):
+        train.train_and_evaluate(config, tmp_path / "fresh", progress=False)
+    assert not (tmp_path / "fresh").exists()
+
+
 def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, tiny_renders):
     """Training validation and the evaluation protocol on the same latents agree exactly."""
     trained = predictor.load(reference_run)

@@ -373,6 +373,18 @@ def _check_fingerprint(encoder, expected: str, source) -> None:
         )
 
 
+def configured_segmenter(config) -> seg_lib.Segmenter | None:
+    """The segmenter a training config puts in front of its encoder (``config.segmenter.path``), or None."""
+    path = config.get("segmenter", {}).get("path") if config is not None else None
+    if not path:
+        return None
+    if not seg_lib.exists(Path(path).expanduser()):
+        raise ValueError(
+            f"`config.segmenter.path` {path!r} has no {seg_lib.METADATA} (train_segmenter's WORKDIR/segmenter)"
+        )
+    return seg_lib.load(Path(path).expanduser())
+
+
 def load(path=None, encoder=None) -> Predictor:
     """The predictor of a folder written by :meth:`Predictor.save` (a shipped model), a training
     workdir (its latest checkpoint) or a checkpoint folder; None: the shipped default model
@@ -391,9 +403,13 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
         config = meta["config"]
         encoder = encoder or _encoder_for(config, meta["encoder_name"], bool(config.encoder.random_init))
         _check_fingerprint(encoder, meta["encoder_fingerprint"], path)
-        return Predictor(
-            model.net_from_config(config.model), variables, encoder, int(config.data.crop_size), config, meta["step"]
-        ), None
+        seg = configured_segmenter(config)
+        if seg is not None:
+            _check_fingerprint(
+                seg_lib.in_front_of(encoder, seg), meta["image_encoder_fingerprint"], f"{path} with its segmenter"
+            )
+        net = model.net_from_config(config.model)
+        return Predictor(net, variables, encoder, int(config.data.crop_size), config, meta["step"], segmenter=seg), None
     meta = _read_metadata(path)
     config = None if meta["config"] is None else checkpoint.config_from_json(meta["config"])
     encoder = encoder or _encoder_for(config, meta["encoder"]["name"], meta["encoder"]["random_init"])

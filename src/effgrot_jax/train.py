@@ -39,6 +39,7 @@ from effgrot_jax import (
     predictor,
     protocol,
     rotations,
+    segmenter,
 )
 from effgrot_jax.datasets import renders
 from effgrot_jax.datasets.types import ObjectViews
@@ -451,16 +452,19 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     workdir = Path(workdir).absolute()
     _check_config(config)
     encoder = encoders.from_config(config.encoder) if encoder is None else encoder
-    _check_workdir(workdir, encoder)
+    seg = predictor.configured_segmenter(config)
+    image_encoder = encoder if seg is None else segmenter.in_front_of(encoder, seg)
+    _check_workdir(workdir, image_encoder)
     is_main = jax.process_index() == 0
     start_from = _load_init_checkpoint(config, encoder) if config.init.checkpoint else None
-    batches, val_set, stats, latent_shape = _open_data(config, encoder, progress and is_main)
+    batches, val_set, stats, latent_shape = _open_data(config, image_encoder, progress and is_main)
     if start_from is not None:
         stats = start_from.variables["latent_stats"]
     workdir.mkdir(parents=True, exist_ok=True)
     if is_main:
         (workdir / "config.json").write_text(config.to_json(indent=1))
-        (workdir / "encoder.json").write_text(json.dumps({"name": encoder.name, "fingerprint": encoder.fingerprint}))
+        info = {"name": image_encoder.name, "fingerprint": image_encoder.fingerprint}
+        (workdir / "encoder.json").write_text(json.dumps(info))
 
     net = model.net_from_config(config.model)
     optimizer, schedule = make_optimizer(config.optimizer, config.train.num_steps)
@@ -482,22 +486,25 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
         "config": json.loads(config.to_json()),
         "encoder_name": encoder.name,
         "encoder_fingerprint": encoder.fingerprint,
+        "image_encoder_fingerprint": image_encoder.fingerprint,  # with the segmenter in front, if any
         "latent_shape": list(latent_shape),
     }
     step_fn = make_train_step(
         net, optimizer, schedule, mesh, config.train.rotation_augmentation, config.train.retrieval
     )
+    bundle = functools.partial(
+        predictor.Predictor, net, encoder=encoder, crop_size=config.data.crop_size, segmenter=seg
+    )
     state = train_loop(
-        config, state, step_fn, batches, val_set, net, encoder, mesh, mgr, metadata, workdir, progress and is_main
+        config, state, step_fn, batches, val_set, bundle, mesh, mgr, metadata, workdir, progress and is_main
     )
     mgr.wait_until_finished()
     return state
 
 
-def train_loop(
-    config, state, step_fn, batches, val_set, net, encoder, mesh, mgr, metadata, workdir, progress
-) -> TrainState:
-    """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots."""
+def train_loop(config, state, step_fn, batches, val_set, bundle, mesh, mgr, metadata, workdir, progress) -> TrainState:
+    """Steps from ``state.step`` to ``config.train.num_steps``: logs, validates, checkpoints, plots.
+    ``bundle(variables)``: the predictor that validation evaluates."""
     start, num_steps = int(local_copy(state.step)), config.train.num_steps
     log = MetricsLog(workdir, start, jax.process_index() == 0)
     pending, last_time, last_step = [], time.perf_counter(), start
@@ -520,8 +527,7 @@ def train_loop(
             log.write(done, averaged)
         if val_set is not None and (done % config.eval.every_steps == 0 or done == num_steps):
             variables = local_copy({"params": state.params, "latent_stats": state.latent_stats})
-            bundle = predictor.Predictor(net, variables, encoder, config.data.crop_size)
-            results = validate(bundle, val_set, config.eval.refs)
+            results = validate(bundle(variables), val_set, config.eval.refs)
             log.write(done, results)
             bar.write(f"step {done}: " + ", ".join(f"{k} {v:.1f}" for k, v in results.items()))
         if done % config.checkpoint.every_steps == 0 or done == num_steps:

@@ -60,6 +60,10 @@ def get_config() -> ml_collections.ConfigDict:
             random_init=False,
         )
     )
+    # A foreground segmenter in front of the encoder (a folder with segmenter.json: train_segmenter's
+    # WORKDIR/segmenter, or a predictor folder that has one): the caches, the validation and the
+    # exported predictor all see its output. "" trains on the crops as they are.
+    config.segmenter = ml_collections.ConfigDict(dict(path=""))
     config.data = ml_collections.ConfigDict(
         dict(
             path=ml_collections.FieldReference(None, field_type=str),
