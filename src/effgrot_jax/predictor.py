@@ -338,10 +338,10 @@ class Predictor:
 
 
 # The shipped models: ``general`` (the default: trained for backgrounds, detector boxes and any
-# viewpoint; configs/general_clutter.py from ``general_v2``, which is configs/general_stem.py from
-# ``general_v1``, which is configs/general.py; since session 8 with the segmenter of
-# configs/segmenter.py in front of its encoder) and ``cpu`` (black backgrounds only, configs/cpu.py;
-# the start of general_v1's training).
+# viewpoint, behind the segmenter of configs/segmenter.py; configs/general_segmented.py from
+# ``general_v3``, which is configs/general_clutter.py with that segmenter attached, from
+# ``general_v2`` (configs/general_stem.py), from ``general_v1`` (configs/general.py)) and ``cpu``
+# (black backgrounds only, configs/cpu.py; the start of general_v1's training).
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 DEFAULT_MODEL = PRETRAINED_DIR / "general"
 BLACK_BACKGROUND_MODEL = PRETRAINED_DIR / "cpu"  # trained on black backgrounds only (onboard's default)

@@ -1,7 +1,8 @@
-"""The shipped model's net (pretrained/general), stage 3: general_stem.py's model (stage 2, now
-pretrained/general_v2) fine-tuned on more varied backgrounds. Since session 8 the shipped folder
-also holds a segmenter (configs/segmenter.py) that removes the background first; without it:
-``python -m effgrot_jax.predictor attach-segmenter src/effgrot_jax/pretrained/general none OUT``.
+"""Stage 3 (pretrained/general_v3, the default's net in sessions 4-8): general_stem.py's model
+(stage 2, pretrained/general_v2) fine-tuned on more varied backgrounds. Session 8 shipped it with a
+segmenter (configs/segmenter.py) in front of its encoder, as general_v3 holds it; without it:
+``python -m effgrot_jax.predictor attach-segmenter src/effgrot_jax/pretrained/general_v3 none OUT``.
+Stage 4 (general_segmented.py, the default now) is this net fine-tuned behind that segmenter.
 
 Stage 2 on the procedural test set (experiments/RESULTS.md, "Session 4"): Acc@15 at 64 references
 is 96.6 on black, 66.5 on the training photos with jittered queries, 54.0 on unseen test photos:
@@ -33,6 +34,7 @@ from effgrot_jax import photos
 from effgrot_jax.configs import general_stem
 
 STAGE_2_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v2")
+STAGE_3_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v3")  # this config's model
 CLUTTER_VIEWS = str(photos.default_root().parent / "data" / "clutter_pool")
 
 

@@ -1,4 +1,4 @@
-"""A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general)
+"""A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general_v3)
 trained longer, at a higher learning rate, on exactly stage 3's caches and background mix.
 
 Stage 3 underfits: its training Acc@15 rose only from 33 to 38.5 over its 6,000 steps at 1e-4 and
@@ -12,18 +12,14 @@ memorise them.
         --workdir ~/.cache/effgrot_jax/runs/general_long
 """
 
-from pathlib import Path
-
 import ml_collections
 
 from effgrot_jax.configs import general_clutter
 
-STAGE_3_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
-
 
 def get_config() -> ml_collections.ConfigDict:
     config = general_clutter.get_config()
-    config.init.checkpoint = STAGE_3_MODEL
+    config.init.checkpoint = general_clutter.STAGE_3_MODEL
     config.train.num_steps = 9000
     config.optimizer.update(lr=2e-4, warmup_steps=300, end_lr=1e-5)
     return config

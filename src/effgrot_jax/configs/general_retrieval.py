@@ -1,4 +1,4 @@
-"""A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general)
+"""A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general_v3)
 with a retrieval head.
 
 Measured (experiments/RESULTS.md, "Session 7"): retrieval where the references are dense
@@ -26,12 +26,12 @@ cores, with no encoder pass (the caches exist). A first run at ``weight = 0.1``,
 
 import ml_collections
 
-from effgrot_jax.configs import general_clutter, general_long
+from effgrot_jax.configs import general_clutter
 
 
 def get_config() -> ml_collections.ConfigDict:
     config = general_clutter.get_config()
-    config.init.checkpoint = general_long.STAGE_3_MODEL
+    config.init.checkpoint = general_clutter.STAGE_3_MODEL
     config.model.retrieval_dim = 128
     config.train.num_steps = 5000
     config.train.retrieval.update(weight=1.0, target_deg=5.0)

@@ -1,4 +1,4 @@
-"""A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general)
+"""A stage 4 candidate, measured and not shipped: stage 3 (general_clutter.py, pretrained/general_v3)
 fine-tuned on a wider set of photographs, validated on photos it never trains on.
 
 Measured (experiments/RESULTS.md, "Session 6"): +1.1 to +2.0 points Acc@15 on the procedural
@@ -22,12 +22,12 @@ cores: 90 minutes); the training mix and schedule are general_clutter.py's, 5,00
 
 import ml_collections
 
-from effgrot_jax.configs import general_clutter, general_long
+from effgrot_jax.configs import general_clutter
 
 
 def get_config() -> ml_collections.ConfigDict:
     config = general_clutter.get_config()
-    config.init.checkpoint = general_long.STAGE_3_MODEL
+    config.init.checkpoint = general_clutter.STAGE_3_MODEL
     config.train.num_steps = 5000
     config.data.background_mix.photos = "train_wide"
     config.eval.update(detector_views=True, photos="val", every_steps=1000)
