@@ -447,7 +447,8 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     """Trains (or resumes) the run in ``workdir``; returns the final state.
 
     ``encoder``: an ``encoders.Encoder`` to use instead of the one ``config.encoder`` names (tests,
-    custom encoders); its fingerprint keys the latent cache and is saved with the checkpoints.
+    custom encoders); its fingerprint is saved with the checkpoints and keys the latent cache (with
+    ``config.segmenter.path``, the fingerprint of the segmenter in front of it keys the cache).
     """
     workdir = Path(workdir).absolute()
     _check_config(config)
