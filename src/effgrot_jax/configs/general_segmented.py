@@ -18,8 +18,8 @@ experiments/generalisation.py and lost up to 2.4 on black. Changes to general_cl
     python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_segmented src/effgrot_jax/pretrained/general
 
 (the datasets and the clutter pool as in general.py and general_clutter.py. Both caches are new;
-measured on 2 cores, with other jobs for the first half: 2.2-4.2 s per object and cache, 22 + 18
-minutes for v2_train360's query and reference caches, 10.5 + 11 for v1_train300's. The 4,000
+measured on 2 cores, with other jobs for the first half: 2.1-4.2 s per object and cache, 22 + 18
+minutes for v2_train360's query and reference caches, 10.5 + 9.5 for v1_train300's. The 4,000
 steps then took about 20 minutes, 3.2-4.0 steps/s.)
 """
 
