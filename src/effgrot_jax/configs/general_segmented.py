@@ -23,9 +23,13 @@ minutes for v2_train360's query and reference caches, 10.5 + 9.5 for v1_train300
 steps then took about 20 minutes, 3.2-4.0 steps/s.)
 """
 
+from pathlib import Path
+
 import ml_collections
 
 from effgrot_jax.configs import general_clutter
+
+STAGE_4_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")  # this config's model
 
 
 def get_config() -> ml_collections.ConfigDict:
