@@ -2,7 +2,8 @@
 (stage 2, pretrained/general_v2) fine-tuned on more varied backgrounds. Session 8 shipped it with a
 segmenter (configs/segmenter.py) in front of its encoder, as general_v3 holds it; without it:
 ``python -m effgrot_jax.predictor attach-segmenter src/effgrot_jax/pretrained/general_v3 none OUT``.
-Stage 4 (general_segmented.py, the default now) is this net fine-tuned behind that segmenter.
+Stage 4 (general_segmented.py) is this net fine-tuned behind that segmenter, and stage 5
+(general_resegmented.py, the default now) stage 4 fine-tuned behind a longer-trained one.
 
 Stage 2 on the procedural test set (experiments/RESULTS.md, "Session 4"): Acc@15 at 64 references
 is 96.6 on black, 66.5 on the training photos with jittered queries, 54.0 on unseen test photos:

@@ -1,5 +1,6 @@
-"""Stage 5: stage 4 (general_segmented.py) fine-tuned behind the longer segmenter of
-segmenter_long.py, on new caches of that segmenter's output. Changes to general_segmented.py:
+"""Stage 5, the shipped default (pretrained/general): stage 4 (general_segmented.py) fine-tuned
+behind the longer-trained segmenter of segmenter_long.py, on new caches of that segmenter's output.
+Changes to general_segmented.py:
 - ``init.checkpoint``: stage 4, which has already learnt the crops a segmenter gives;
 - ``segmenter.path``: segmenter_long.py's export (validation IoU 0.90 where segmenter.py's is 0.87);
 - 3,000 steps at a lower peak rate (3e-5).
@@ -10,6 +11,13 @@ segmenter_long.py, on new caches of that segmenter's output. Changes to general_
     python -m effgrot_jax.train --config configs/general_resegmented.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
         --workdir ~/.cache/effgrot_jax/runs/general_resegmented
+    python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_resegmented src/effgrot_jax/pretrained/general
+
+(the datasets and the clutter pool as in general.py and general_clutter.py. Measured on 2 cores in
+session 10: the four new caches 44 minutes, 1.8-2.0 s per object and cache (v2_train360's query
+cache, beside an evaluation, 2.9); the 3,000 steps 11 min 44 s, about 4.3 steps/s. Against stage 4
+it gains on every row of experiments/generalisation.py at every K: experiments/RESULTS.md,
+"Session 10".)
 """
 
 import ml_collections

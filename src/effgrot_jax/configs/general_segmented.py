@@ -1,4 +1,4 @@
-"""Stage 4, the shipped default's net (pretrained/general): stage 3 (general_clutter.py,
+"""Stage 4 (pretrained/general_v4, the default in session 9): stage 3 (general_clutter.py,
 pretrained/general_v3) fine-tuned behind the segmenter it was shipped with in session 8, so that it
 learns the crops the segmenter gives it (objects on black, centred on their foreground) instead of
 meeting them first at test time.
@@ -15,7 +15,7 @@ experiments/generalisation.py and lost up to 2.4 on black. Changes to general_cl
     python -m effgrot_jax.train --config configs/general_segmented.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
         --workdir ~/.cache/effgrot_jax/runs/general_segmented
-    python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_segmented src/effgrot_jax/pretrained/general
+    python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_segmented src/effgrot_jax/pretrained/general_v4
 
 (the datasets and the clutter pool as in general.py and general_clutter.py. Both caches are new;
 measured on 2 cores, with other jobs for the first half: 2.1-4.2 s per object and cache, 22 + 18
@@ -29,7 +29,7 @@ import ml_collections
 
 from effgrot_jax.configs import general_clutter
 
-STAGE_4_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")  # this config's model
+STAGE_4_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v4")  # this config's model
 
 
 def get_config() -> ml_collections.ConfigDict:

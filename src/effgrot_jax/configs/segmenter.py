@@ -9,8 +9,9 @@ occluders, photometric changes):
 Validation: the last ``data.val_objects`` objects of the first folder (never trained on) on the
 validation photos, queries' corruption, IoU of the thresholded mask.
 
-pretrained/general_v3 (stage 3) carries the segmenter of this command, and the shipped default
-(pretrained/general, configs/general_segmented.py) was trained behind it:
+pretrained/general_v3 (stage 3) carries the segmenter of this command, and stage 4
+(pretrained/general_v4, configs/general_segmented.py) was trained behind it; segmenter_long.py
+trains the shipped default's segmenter (3x the steps):
     python -m effgrot_jax.predictor attach-segmenter MODEL ~/.cache/effgrot_jax/runs/segmenter/segmenter OUT
 Measured on 2 cores (session 8, other jobs beside it): 2,000 steps in 40 minutes, about 1.1 steps/s,
 validation IoU 0.73 at step 250, 0.83 at 1,000 and 0.87 at 2,000 (``metrics.jsonl``).

@@ -4,6 +4,12 @@
     python -m effgrot_jax.train_segmenter --config configs/segmenter_long.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
         --workdir ~/.cache/effgrot_jax/runs/segmenter_long
+
+The shipped default (pretrained/general, general_resegmented.py) carries this command's segmenter
+and was trained behind it. Validation IoU (``metrics.jsonl``): 0.827 at step 1,000, 0.899 at 4,000
+and 0.910 at 6,000, where segmenter.py's 2,000 steps end at 0.869. Measured on 2 cores: steps
+1,500-6,000 in 37 min 50 s, about 2.0 steps/s (session 10); the first 1,500 ran in session 9
+beside other jobs.
 """
 
 import ml_collections
