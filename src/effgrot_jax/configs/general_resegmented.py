@@ -2,8 +2,8 @@
 behind the longer-trained segmenter of segmenter_long.py, on new caches of that segmenter's output.
 Changes to general_segmented.py:
 - ``init.checkpoint``: stage 4, which has already learnt the crops a segmenter gives;
-- ``segmenter.path``: segmenter_long.py's export (validation IoU 0.90 where segmenter.py's is 0.87);
-- 3,000 steps at a lower peak rate (3e-5).
+- ``segmenter.path``: segmenter_long.py's export (validation IoU 0.91 where segmenter.py's is 0.87);
+- 3,000 steps at a lower peak rate (3e-5), warmup 100 steps.
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_long.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\

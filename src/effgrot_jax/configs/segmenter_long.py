@@ -1,5 +1,5 @@
-"""A longer segmenter run than segmenter.py: 6,000 steps (3x) on the first 330 objects of each folder
-(segmenter.py: 200), the rest as segmenter.py:
+"""A longer segmenter run than segmenter.py: 6,000 steps (3x) on up to 330 objects a folder
+(segmenter.py: 200; the 20 held-out objects stay out), the rest as segmenter.py:
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_long.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
