@@ -82,8 +82,13 @@ SPLITS: dict[str, tuple[Photo, ...]] = {
 }
 
 
+def cache_root() -> Path:
+    """The folder for everything the project rebuilds (photos, datasets, runs): $EFFGROT_CACHE_DIR or ~/.cache/effgrot_jax."""
+    return Path(os.environ.get("EFFGROT_CACHE_DIR", Path.home() / ".cache" / "effgrot_jax"))
+
+
 def default_root() -> Path:
-    return Path(os.environ.get("EFFGROT_CACHE_DIR", Path.home() / ".cache" / "effgrot_jax")) / "photos"
+    return cache_root() / "photos"
 
 
 def _installed_file(member: str) -> Path | None:

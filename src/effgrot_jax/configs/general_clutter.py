@@ -36,7 +36,7 @@ from effgrot_jax.configs import general_stem
 
 STAGE_2_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v2")
 STAGE_3_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v3")  # this config's model
-CLUTTER_VIEWS = str(photos.default_root().parent / "data" / "clutter_pool")
+CLUTTER_VIEWS = str(photos.cache_root() / "data" / "clutter_pool")
 
 
 def get_config() -> ml_collections.ConfigDict:

@@ -11,7 +11,7 @@ validation photos, queries' corruption, IoU of the thresholded mask.
 
 pretrained/general_v3 (stage 3) carries the segmenter of this command, and stage 4
 (pretrained/general_v4, configs/general_segmented.py) was trained behind it; segmenter_long.py
-trains the shipped default's segmenter (3x the steps):
+trains the shipped default's segmenter (3x the steps). Any model takes it with
     python -m effgrot_jax.predictor attach-segmenter MODEL ~/.cache/effgrot_jax/runs/segmenter/segmenter OUT
 Measured on 2 cores (session 8, other jobs beside it): 2,000 steps in 40 minutes, about 1.1 steps/s,
 validation IoU 0.73 at step 250, 0.83 at 1,000 and 0.87 at 2,000 (``metrics.jsonl``).

@@ -17,7 +17,7 @@ import ml_collections
 from effgrot_jax import photos
 from effgrot_jax.configs import segmenter
 
-SEGMENTER = str(photos.default_root().parent / "runs" / "segmenter_long" / "segmenter")  # the command's export
+SEGMENTER = str(photos.cache_root() / "runs" / "segmenter_long" / "segmenter")  # the command's export
 
 
 def get_config() -> ml_collections.ConfigDict:
