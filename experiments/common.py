@@ -158,7 +158,7 @@ def evaluate_checkpoint(args):
     refs = parse_counts(args.refs, "--refs")
     trained = load_checkpoint(args.checkpoint)
     objects = load_test_objects(args.data, args.split, trained.crop_size, args.max_objects)
-    errors = protocol.per_query_errors(trained, objects, refs, getattr(args, "inplane_aug", False), progress=True)
+    errors = protocol.per_query_errors(trained, objects, refs, getattr(args, "inplane_aug", None), progress=True)
     return trained, errors
 
 

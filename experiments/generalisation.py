@@ -144,11 +144,7 @@ def main(argv: list[str]) -> dict:
     parser.add_argument(
         "--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one"
     )
-    parser.add_argument(
-        "--inplane-aug",
-        action="store_true",
-        help="test-time augmentation: add in-plane rolled copies of every reference (own section)",
-    )
+    inplane.add_policy_argument(parser)  # an explicit policy writes its own section
     parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -167,21 +163,21 @@ def main(argv: list[str]) -> dict:
         results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
 
+    policy = predictor.inplane_aug if args.inplane_aug is None else args.inplane_aug
     photo_words = {
         "test": "test split of `effgrot_jax.photos` (never used in training),",
         "train": "training split of `effgrot_jax.photos` (the photos training saw),",
     }[args.photo_split]
     body = (
-        f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
         f"behind references and queries; queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
     )
     command = common.command_line(NAME, argv)
     section, title = NAME, "Generalisation: backgrounds, detector boxes, viewpoints, real meshes"
-    if args.inplane_aug:
-        section, title = f"{NAME}_inplane", title + ", with in-plane rolled references at test time"
-        body = f"Every reference also in-plane rolled by {list(inplane.INPLANE_ANGLES_DEG)} deg.\n\n{body}"
+    if args.inplane_aug is not None:
+        section, title = f"{NAME}_inplane_{policy}", title + f", in-plane augmentation {policy!r} at test time"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

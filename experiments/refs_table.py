@@ -12,7 +12,7 @@ from pathlib import Path
 
 import common
 
-from effgrot_jax import protocol
+from effgrot_jax import inplane, protocol
 
 NAME = "refs_table"
 METHOD_LABELS = {
@@ -43,7 +43,7 @@ def tables(results: dict) -> str:
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     common.add_checkpoint_args(parser)
-    parser.add_argument("--inplane-aug", action="store_true", help="add in-plane rolled copies of every reference")
+    inplane.add_policy_argument(parser)
     parser.add_argument("--out-json", default=None, help="also write the results.json of evaluate here")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
@@ -54,7 +54,7 @@ def main(argv: list[str]) -> dict:
         "split": args.split,
         "step": trained.step,
         "encoder": trained.encoder_name,
-        "inplane_aug": args.inplane_aug,
+        "inplane_aug": trained.inplane_aug if args.inplane_aug is None else args.inplane_aug,
         "objects": len(next(iter(errors.values()))),
         "refs": protocol.summarize(errors),
     }
@@ -62,7 +62,7 @@ def main(argv: list[str]) -> dict:
         f"Checkpoint `{args.checkpoint}` (step {trained.step}, encoder {trained.encoder_name}), "
         f"{results['objects']} objects of split `{args.split}` of `{args.data}`; references by farthest-point "
         "sampling, every other view a query"
-        + (", references with in-plane augmentation" if args.inplane_aug else "")
+        + f", in-plane augmentation policy {results['inplane_aug']!r} (inplane.py)"
         + ".\n\n"
         + tables(results)
     )

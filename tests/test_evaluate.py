@@ -175,7 +175,7 @@ def test_symmetric_objects_get_the_symmetry_aware_error_too(tiny_setup):
 def test_inplane_aug_only_adds_references(tiny_setup):
     trained, encoder, objects = tiny_setup
     plain = protocol.per_query_errors(trained, objects[:1], [4])
-    aug = protocol.per_query_errors(trained, objects[:1], [4], inplane_aug=True)
+    aug = protocol.per_query_errors(trained, objects[:1], [4], inplane_aug="always")
     assert np.all(aug[4]["obj0"]["oracle"] <= plain[4]["obj0"]["oracle"] + 1e-3)
     assert np.any(aug[4]["obj0"]["oracle"] < plain[4]["obj0"]["oracle"] - 1.0)
 

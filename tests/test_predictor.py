@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import inplane, model, rotations
+from data_gen.api import look_at_views
+from effgrot_jax import inplane, model, onboard, rotations
 from effgrot_jax.predictor import Predictor, average, load_onboarded
 
 CROP = 16
@@ -74,12 +75,33 @@ def test_predict_matches_model_on_resized_latents(onboarded):
 def test_inplane_augmented_references_are_the_rolled_views(onboarded):
     predictor, _, ref_R = onboarded
     images = _images(6, size=CROP)
-    augmented = predictor.onboard(images, ref_R, inplane_aug=True)
+    augmented = predictor.onboard(images, ref_R, inplane_aug="always")
     rolled_images, rolled_R = inplane.augment_inplane(images.astype(np.float32) / 255.0, ref_R)
     expected = predictor.onboard(rolled_images, rolled_R)
     assert augmented.rotations.shape == (6 * len(inplane.INPLANE_ANGLES_DEG), 3, 3)
     chex.assert_trees_all_close(augmented.rotations, rolled_R, atol=1e-6)
     chex.assert_trees_all_close(augmented.references.tokens, expected.references.tokens, atol=1e-5)
+
+
+def test_the_inplane_policy_decides_from_the_references_and_is_saved(tmp_path):
+    upright = look_at_views(np.linspace(0, 300, 6), np.full(6, 20.0))[0]
+    rolled = np.stack(
+        [np.asarray(rotations.inplane_rotation(a)) @ r for a, r in zip(np.linspace(-0.6, 0.6, 6), upright)]
+    )
+    auto = _predictor().with_inplane_aug("auto")
+    images = _images(6, size=CROP)
+    assert auto.onboard(images, upright).num_references == 6
+    assert auto.onboard(images, rolled).num_references == 6 * len(inplane.INPLANE_ANGLES_DEG)
+    assert auto.onboard(images, rolled, inplane_aug="never").num_references == 6
+    auto.save(tmp_path / "auto")
+    assert load_onboarded(tmp_path / "auto", encoder=_encoder())[0].inplane_aug == "auto"
+    with pytest.raises(ValueError, match="policy must be one of"):
+        auto.with_inplane_aug("yes")
+    # An onboarded object's folder keeps one crop per reference, rolled copies included.
+    folder = onboard.write_object(tmp_path / "obj", auto, images, rolled, {"format": "test"})
+    written = len(list((folder / onboard.CROPS).glob("*.png")))
+    stored = load_onboarded(folder, encoder=_encoder())[1].num_references
+    assert written == stored == json.loads((folder / onboard.OBJECT_JSON).read_text())["num_references"] == 30
 
 
 def test_attention_output(onboarded):

@@ -127,7 +127,10 @@ def jax_settings(
     settings = []
     for num_refs in refs:
         ref_rotations = rotations.random_rotations(jax.random.fold_in(jax.random.key(1), num_refs), (num_refs,))
-        onboarded = bundle.onboard(rng.random((num_refs, CROP, CROP, 3), np.float32), ref_rotations)
+        # Exactly num_refs references: random rotations roll, and a model's "auto" policy would add rolled copies.
+        onboarded = bundle.onboard(
+            rng.random((num_refs, CROP, CROP, 3), np.float32), ref_rotations, inplane_aug="never"
+        )
         for num_queries in queries:
             images = rng.random((num_queries, CROP, CROP, 3), np.float32)
             device_images = jnp.asarray(images)

@@ -1,7 +1,7 @@
 """Evaluation command: rotation accuracy of a trained model on unseen objects, beside two baselines.
 
     python -m effgrot_jax.evaluate --checkpoint runs/cpu --data data/renders --refs 16,32,64 \
-        --out results.json [--split test] [--inplane-aug]
+        --out results.json [--split test] [--inplane-aug [never|always|auto]]
     python -m effgrot_jax.evaluate --checkpoint DIR --format bop --data /data/lm \
         [--bop-ref-split train] [--bop-query-split test] [--detections dets.json] [--objects 1,5] \
         [--correction warp|rotate|none] [--min-visib-fract 0.1]
@@ -21,7 +21,7 @@ results.json::
       "format": "renders" | "bop" | "co3d",
       "split": str,                 # renders: the split evaluated; bop: the query split
       "encoder": str,               # encoder name
-      "inplane_aug": bool,
+      "inplane_aug": str,           # the in-plane policy used (inplane.POLICIES)
       "objects": int,               # number of objects evaluated
       "refs": {
         "16": {                     # one entry per K in --refs
@@ -44,7 +44,7 @@ import json
 import sys
 from pathlib import Path
 
-from effgrot_jax import crop_camera, datasets, predictor, protocol, validation
+from effgrot_jax import crop_camera, datasets, inplane, predictor, protocol, validation
 from effgrot_jax.validation import parse_counts
 
 
@@ -56,7 +56,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--refs", default="16,32,64", help="comma-separated reference counts")
     parser.add_argument("--out", default="results.json")
     parser.add_argument("--split", default="test", help="renders: the split to evaluate")
-    parser.add_argument("--inplane-aug", action="store_true", help="add in-plane rolled copies of every reference")
+    inplane.add_policy_argument(parser)
     parser.add_argument(
         "--objects", default="", help="comma-separated object names (renders, co3d sequences) or BOP obj ids"
     )

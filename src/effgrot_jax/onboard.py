@@ -28,7 +28,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from effgrot_jax import conventions, predictor, rotations, validation
+from effgrot_jax import conventions, inplane, predictor, rotations, validation
 from effgrot_jax.datasets import posed
 from effgrot_jax.files import write_bytes_atomic, write_text_atomic
 
@@ -83,9 +83,12 @@ def photo_references(path, crop_size: int, refs: int | None = None, margin: floa
 
 
 def write_object(out, model: predictor.Predictor, crops: np.ndarray, ref_rotations: np.ndarray, source: dict) -> Path:
-    """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder."""
+    """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
+    where the model's in-plane policy rolls them, the rolled copies are references and crops too."""
     out = Path(out)
-    onboarded = model.onboard(crops, ref_rotations)
+    if model.rolls_references(ref_rotations):
+        crops, ref_rotations = inplane.augment_inplane(crops, ref_rotations)
+    onboarded = model.onboard(crops, ref_rotations, inplane_aug="never")
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)
     for i, crop in enumerate(crops):

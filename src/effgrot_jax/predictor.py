@@ -10,6 +10,7 @@ CLIs) goes through it.
     R, scores = predictor.predict(obj, query_images, return_scores=True)   # a net with a retrieval head: (Q, K)
     R_best = predictor.retrieve(obj, scores)            # the top-scored reference's rotation (Q, 3, 3)
     predictor.estimate                                  # how predict combines regression and retrieval (estimates.py)
+    predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
@@ -27,10 +28,11 @@ onboarded object: ``variables.safetensors`` (params and latent_stats, flattened 
 reference rotations), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
-``segmenter``), each written atomically, ``predictor.json`` last.
+``segmenter``, ``inplane_aug``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
+    python -m effgrot_jax.predictor inplane-aug MODEL POLICY OUT   # MODEL onboarding by POLICY (inplane.POLICIES)
 """
 
 from __future__ import annotations
@@ -100,7 +102,8 @@ class Predictor:
     ``estimate``: how :meth:`predict` turns a retrieval head's scores and the regression into one
     rotation (:mod:`effgrot_jax.estimates`; "regression" for a net without the head).
     ``segmenter``: if given, every crop (references and queries) has its background removed by it
-    before the encoder sees it (:mod:`effgrot_jax.segmenter`)."""
+    before the encoder sees it (:mod:`effgrot_jax.segmenter`). ``inplane_aug``: the policy by which
+    :meth:`onboard` adds in-plane rolled copies of the references (:data:`inplane.POLICIES`)."""
 
     def __init__(
         self,
@@ -112,8 +115,10 @@ class Predictor:
         step: int | None = None,
         estimate: str = "regression",
         segmenter: seg_lib.Segmenter | None = None,
+        inplane_aug: str = "never",
     ):
         estimates.check_estimate(estimate, net.retrieval_dim)
+        inplane.check_policy(inplane_aug)
         if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
             raise ValueError(f"`crop_size` must be a positive multiple of {encoders.DOWNSAMPLING}, got {crop_size}")
         channels, in_features = model.latent_channels(variables), model.latent_features(variables)
@@ -126,6 +131,7 @@ class Predictor:
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
+        self.inplane_aug = inplane_aug
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
 
@@ -139,12 +145,22 @@ class Predictor:
             step=self.step,
             estimate=self.estimate,
             segmenter=self.segmenter,
+            inplane_aug=self.inplane_aug,
         )
         return Predictor(**{**fields, **changes})
 
     def with_estimate(self, estimate: str) -> Predictor:
         """The same model, combining its outputs by ``estimate`` (estimates.ESTIMATES)."""
         return self._replace(estimate=estimate)
+
+    def with_inplane_aug(self, policy: str) -> Predictor:
+        """The same model, onboarding by the in-plane augmentation ``policy`` (inplane.POLICIES)."""
+        return self._replace(inplane_aug=policy)
+
+    def rolls_references(self, ref_rotations, policy: str | None = None) -> bool:
+        """Whether references with rotations (K, 3, 3) get in-plane rolled copies under ``policy``
+        (None: this model's :attr:`inplane_aug`)."""
+        return inplane.wants_rolls(self.inplane_aug if policy is None else policy, ref_rotations)
 
     def with_segmenter(self, segmenter: seg_lib.Segmenter | None) -> Predictor:
         """The same model with ``segmenter`` removing backgrounds before encoding (None: without one)."""
@@ -218,17 +234,18 @@ class Predictor:
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
         return Onboarded(model.onboard(self.net, self.variables, latents, ref_rotations), ref_rotations)
 
-    def onboard(self, images, ref_rotations, inplane_aug: bool = False) -> Onboarded:
+    def onboard(self, images, ref_rotations, inplane_aug: str | None = None) -> Onboarded:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3).
 
-        ``inplane_aug``: also every reference rolled in-plane by each of
-        ``inplane.INPLANE_ANGLES_DEG`` (image and rotation together, paper 4.1): 5x the references,
-        for queries seen with camera roll the references lack (each query then costs more).
+        ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
+        by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
+        (image and rotation together, paper 4.1): 5x the references, for queries seen with camera
+        roll (each query then costs more).
         """
         images = self._prepare(images, "images")
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
-        if inplane_aug:
+        if self.rolls_references(ref_rotations, inplane_aug):
             images, ref_rotations = inplane.augment_inplane(images, ref_rotations)
         return self.onboard_latents(self._encode(images), ref_rotations)
 
@@ -325,6 +342,7 @@ class Predictor:
             "num_references": None if onboarded is None else onboarded.num_references,
             "estimate": self.estimate,
             "segmenter": self.segmenter is not None,
+            "inplane_aug": self.inplane_aug,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -420,7 +438,8 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     net = model.EffGRot(**meta["net"])
     estimate = meta.get("estimate", "regression")  # written since the retrieval head; before it, regression
     seg = seg_lib.load(path) if meta.get("segmenter") else None  # written since the segmenter; before it, none
-    predictor = Predictor(net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg)
+    policy = meta.get("inplane_aug", "never")  # written since session 11; before it, never
+    predictor = Predictor(net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy)
     if meta["num_references"] is None:
         return predictor, None
     arrays = as_jax(load_file(str(path / REFERENCES)))
@@ -465,6 +484,9 @@ def main(argv=None) -> None:
     export.add_argument(
         "--estimate", default="regression", choices=estimates.ESTIMATES, help="how predict combines its outputs"
     )
+    export.add_argument(
+        "--inplane-aug", default="never", choices=inplane.POLICIES, help="when onboard adds in-plane rolled references"
+    )
     averaging = sub.add_parser("average", help="write the weight-space average (1 - w) * FIRST + w * SECOND")
     averaging.add_argument("first", help="predictor folder, workdir or checkpoint")
     averaging.add_argument("second", help="predictor folder, workdir or checkpoint (same net and encoder)")
@@ -477,14 +499,22 @@ def main(argv=None) -> None:
     attach.add_argument(
         "--no-recentre", action="store_true", help="remove backgrounds but leave the crops where they are"
     )
+    policy = sub.add_parser("inplane-aug", help="write MODEL onboarding by the in-plane augmentation POLICY")
+    policy.add_argument("model", help="predictor folder, workdir or checkpoint")
+    policy.add_argument("policy", choices=inplane.POLICIES, help="never, always, or auto (when the references roll)")
+    policy.add_argument("out", help="output folder (may be MODEL)")
     args = parser.parse_args(argv)
     if args.command == "export":
-        predictor = load(args.run).with_estimate(args.estimate)
+        predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
     elif args.command == "attach-segmenter":
         seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)._replace(recentre=not args.no_recentre)
         print(
             f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"
+        )
+    elif args.command == "inplane-aug":
+        print(
+            f"wrote {args.model} with in-plane policy {args.policy} -> {load(args.model).with_inplane_aug(args.policy).save(args.out)}"
         )
     else:
         averaged = average(load(args.first), load(args.second), args.weight)

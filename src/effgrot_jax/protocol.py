@@ -6,9 +6,11 @@ is a query. Objects with a separate query set (:class:`~effgrot_jax.datasets.typ
 e.g. BOP: references from the train split, queries from the test split) take the K references
 from their reference pool by FPS and every query view. Views with ``query_images`` (a query's
 crop, e.g. a detector's, differing from the reference's) are queried through those images.
-``inplane_aug`` (paper 4.1) adds to every
-reference its in-plane rolls by ``inplane.INPLANE_ANGLES_DEG``, so K references become
-``K * len(INPLANE_ANGLES_DEG)`` (the angle 0 is the reference itself).
+In-plane augmentation (paper 4.1) adds to every reference its in-plane rolls by
+``inplane.INPLANE_ANGLES_DEG``, so K references become ``K * len(INPLANE_ANGLES_DEG)`` (the angle 0
+is the reference itself). ``inplane_aug`` is its policy (``inplane.POLICIES``; None: the
+predictor's own, as :meth:`~effgrot_jax.predictor.Predictor.onboard` applies it), decided per
+object and K from the reference rotations.
 
 Methods, all given the same references: ``model`` (the network), ``oracle`` (copies the rotation
 of the reference nearest in rotation to the ground truth: the upper bound of template matching),
@@ -158,13 +160,14 @@ def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
     return predictor.encode(pool.images), None if query_images is None else predictor.encode(query_images)
 
 
-def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latents=None) -> dict:
+def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, latents=None) -> dict:
     """Every method's predictions for one object with ``k`` references.
 
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
     ``(pool latents, query latents or None)`` (:func:`encode_object` when None). Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3)}``
-    (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` with ``inplane_aug``.
+    (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
+    ``inplane_aug`` (a policy, see the module docstring) rolls the references.
     """
     _, pool, queries = pool_and_queries(obj)
     pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
@@ -176,7 +179,7 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
     ref_latents, ref_rotations = pool_latents[ref_idx], np.asarray(pool.rotations[ref_idx], np.float32)
-    if inplane_aug:
+    if predictor.rolls_references(ref_rotations, inplane_aug):
         ref_images, ref_rotations = inplane.augment_inplane(pool.images[ref_idx], ref_rotations)
         ref_latents = predictor.encode(ref_images)
     query_rotations = np.asarray(query_rotations, np.float32)
@@ -197,14 +200,15 @@ def object_predictions(predictor, obj, k: int, inplane_aug: bool = False, latent
 
 
 def per_query_errors(
-    predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False, latents=None
+    predictor, objects, refs_list, inplane_aug: str | None = None, progress: bool = False, latents=None
 ) -> dict:
     """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``; a
     symmetric object's entry also holds ``"symmetry_aware": {method: (Q,)}`` (:data:`SYMMETRY_AWARE`).
 
     ``objects``: a sequence of ``ObjectViews`` (references by FPS, the other views are queries) or
-    :class:`EvalObject` (separate reference pool and queries); ``latents``: optional precomputed
-    ``(pool latents, query latents or None)`` per object (then ``images`` may be None, unless ``inplane_aug``).
+    :class:`EvalObject` (separate reference pool and queries); ``inplane_aug``: the in-plane
+    policy (None: the predictor's); ``latents``: optional precomputed ``(pool latents, query latents
+    or None)`` per object (then ``images`` may be None, unless the references are rolled).
     """
     refs_list = check_inputs(objects, refs_list)
     if latents is not None and len(latents) != len(objects):
@@ -252,13 +256,13 @@ def summarize(errors: dict) -> dict:
 
 
 def evaluate_objects(
-    predictor, objects, refs_list, inplane_aug: bool = False, progress: bool = False, latents=None
+    predictor, objects, refs_list, inplane_aug: str | None = None, progress: bool = False, latents=None
 ) -> dict:
     """``{"encoder", "inplane_aug", "objects", "refs"}`` as in results.json (see ``effgrot_jax.evaluate``)."""
     errors = per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents)
     return {
         "encoder": predictor.encoder_name,
-        "inplane_aug": bool(inplane_aug),
+        "inplane_aug": predictor.inplane_aug if inplane_aug is None else inplane_aug,
         "objects": len(objects),
         "refs": summarize(errors),
     }
