@@ -47,6 +47,11 @@ def main(argv: list[str]) -> dict:
         default="",
         help="comma-separated estimates (estimates.py) to try on every model; default: its own",
     )
+    parser.add_argument(
+        "--inplane-augs",
+        default="",
+        help="comma-separated in-plane policies (inplane.py: never, always, auto) to try on every model; default: its own",
+    )
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     if not (Path(configs.__file__).parent / f"{args.config}.py").is_file():
@@ -54,9 +59,18 @@ def main(argv: list[str]) -> dict:
     config = importlib.import_module(f"effgrot_jax.configs.{args.config}").get_config()
     config.data.path = args.data
     paths = [m for m in args.models.split(",") if m]
-    chosen = [e for e in args.estimates.split(",") if e] or [None]
-    loaded = [b if e is None else b.with_estimate(e) for b in map(common.load_checkpoint, paths) for e in chosen]
-    models = [m if e is None else f"{m} ({e})" for m in paths for e in chosen]
+    variants = [
+        (estimate, policy)
+        for estimate in [e for e in args.estimates.split(",") if e] or [None]
+        for policy in [p for p in args.inplane_augs.split(",") if p] or [None]
+    ]
+
+    def variant(bundle, estimate, policy):
+        bundle = bundle if estimate is None else bundle.with_estimate(estimate)
+        return bundle if policy is None else bundle.with_inplane_aug(policy)
+
+    loaded = [variant(b, *v) for b in map(common.load_checkpoint, paths) for v in variants]
+    models = [m + "".join(f" ({x})" for x in v if x is not None) for m in paths for v in variants]
     refs = tuple(config.eval.refs)
     objects = val_objects(train.data_paths(config), args.max_objects, max(refs))
     val_sets, rows, results = {}, [], {}  # one validation set per image encoder (a segmenter changes the latents)

@@ -3,6 +3,7 @@
     python -m effgrot_jax.onboard --mesh mug.obj --out mug [--refs 64] [--up-axis z] [--elevation -10 80]
     python -m effgrot_jax.onboard --photos scene_or_model_or_table --out mug [--format bop|colmap|table]
         [--obj-id N] [--images DIR] [--masks DIR] [--table-convention opencv] [--refs 64]
+    ... [--inplane-aug never|always|auto]   # default: the model's policy (the shipped model's: auto)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
 ``--refs`` viewpoints chosen by farthest-point sampling among 50 candidates per reference, drawn
@@ -13,7 +14,10 @@ mask or the whole image (see there). With more photos than ``--refs``, FPS picks
 The folder (``--out``) is the model's bundle (``effgrot_jax.predictor``: variables, the
 references' cached keys/values and rotations, the encoder fingerprint) plus ``object.json``
 (format, how the object was onboarded, the convention of the stored rotations: always
-``opencv``) and ``reference_crops/NNNN.png`` (what the references look like, for ``--show``).
+``opencv``) and ``reference_crops/NNNN.png`` (what the references look like, for ``--show``). Where
+the in-plane policy (``effgrot_jax.inplane``) rolls the references, the rolled copies are
+references and crops too. Mesh references are rendered upright, so ``auto`` leaves them as they
+are; ``--inplane-aug always`` is for queries that will be seen with camera roll.
 Read it back with :func:`load_object`; ``effgrot_jax.predict`` takes it as ``--object``.
 """
 
@@ -160,6 +164,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--out", required=True, help="folder to write the onboarded object to")
     parser.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder (default: the shipped one)")
     parser.add_argument("--refs", type=int, default=64, help="number of references (mesh: rendered; photos: at most)")
+    inplane.add_policy_argument(parser)  # e.g. "always" for upright references and queries seen with camera roll
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
     mesh.add_argument(
@@ -179,6 +184,7 @@ def run(args: argparse.Namespace) -> Path:
     if args.refs < 2:
         raise ValueError(f"`--refs` must be at least 2, got {args.refs}")
     model = predictor.load(args.model)
+    model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
     if args.mesh is not None:
         if not Path(args.mesh).is_file():
             raise ValueError(f"`--mesh` {args.mesh} does not exist")
@@ -202,7 +208,10 @@ def run(args: argparse.Namespace) -> Path:
             "margin": args.margin,
         }
     out = write_object(args.out, model, crops, ref_rotations, source)
-    print(f"onboarded {len(crops)} references -> {out}", file=sys.stderr)
+    print(
+        f"onboarded {len(crops)} views as {json.loads((out / OBJECT_JSON).read_text())['num_references']} references -> {out}",
+        file=sys.stderr,
+    )
     return out
 
 

@@ -169,7 +169,7 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
     (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references.
     """
-    _, pool, queries = pool_and_queries(obj)
+    obj_name, pool, queries = pool_and_queries(obj)
     pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
     if queries is None:
         ref_idx, query_idx = split_references(pool.rotations, k)
@@ -180,6 +180,10 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
         query_rotations = queries.rotations
     ref_latents, ref_rotations = pool_latents[ref_idx], np.asarray(pool.rotations[ref_idx], np.float32)
     if predictor.rolls_references(ref_rotations, inplane_aug):
+        if pool.images is None:
+            raise ValueError(
+                f"object {obj_name!r}: in-plane rolled references need its images, and it has latents only"
+            )
         ref_images, ref_rotations = inplane.augment_inplane(pool.images[ref_idx], ref_rotations)
         ref_latents = predictor.encode(ref_images)
     query_rotations = np.asarray(query_rotations, np.float32)

@@ -253,7 +253,8 @@ def detector_val_set(objects, encoder, crop_size: int, eval_config, seed: int) -
         return encoders.encode(encoder, encoders.resize_square(images, crop_size))
 
     latents = [(encode(obj.images), encode(obj.query_images)) for obj in shown]
-    numbered = [obj._replace(name=f"{i}/{obj.name}", images=None, query_images=None) for i, obj in enumerate(shown)]
+    # The reference images stay for a model whose in-plane policy rolls references (inplane.py).
+    numbered = [obj._replace(name=f"{i}/{obj.name}", query_images=None) for i, obj in enumerate(shown)]
     return ValSet(numbered, latents)
 
 
