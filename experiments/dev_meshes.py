@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from effgrot_jax import photos
+
 PYBULLET = "pybullet==3.2.7"
 RANDOM_URDF_IDS = tuple(range(500, 1000, 10))
 # target file -> (member of pybullet_data, rotation to z-up as in the URDF that uses it, or None)
@@ -46,10 +48,6 @@ RENDERS = {  # dataset folder -> extra data_gen options
     "dev_meshes_sphere": ["--elevation", "-90", "90", "--roll", "30"],
 }
 RENDER_OPTIONS = ["--views", "150", "--size", "64", "--seed", "2", "--split-fractions", "0", "0", "1"]
-
-
-def default_cache() -> Path:
-    return Path(os.environ.get("EFFGROT_CACHE_DIR", Path.home() / ".cache" / "effgrot_jax"))
 
 
 # ----------------------------------------------------------------------------- the package
@@ -287,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--cache", type=Path, default=default_cache(), help="root of dev_meshes/ and data/")
+    parser.add_argument("--cache", type=Path, default=photos.cache_root(), help="root of dev_meshes/ and data/")
     parser.add_argument(
         "--pybullet-data",
         type=Path,

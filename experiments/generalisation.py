@@ -25,7 +25,7 @@ import numpy as np
 from effgrot_jax import augment, estimates, inplane, photos, protocol
 
 NAME = "generalisation"
-DEFAULT_ROOT = Path.home() / ".cache" / "effgrot_jax" / "data"
+DEFAULT_ROOT = photos.cache_root() / "data"
 # name -> the data_gen arguments that render it (data_gen version 1 objects: the shipped models' test objects)
 _TEST_SET_ARGS = "--procedural-version 1 --procedural 50 --views 150 --size 64 --split-fractions 0 0 1".split()
 TEST_SETS = {
