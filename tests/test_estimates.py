@@ -48,10 +48,8 @@ def test_estimates_jit_and_give_rotations(estimate):
 
 def test_bad_estimates_are_refused():
     with pytest.raises(ValueError, match="must be one of"):
-        estimates.check_estimate("best", 8)
-    with pytest.raises(ValueError, match="'retrieval' needs a model with a retrieval head"):
-        estimates.check_estimate("retrieval", 0)
-    estimates.check_estimate("regression", 0)
+        estimates.check_estimate("best")
+    estimates.check_estimate("regression")
 
 
 def test_command_line_prints_the_spacing_of_fps_references(make_renders, capsys):

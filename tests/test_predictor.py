@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from data_gen.api import look_at_views
-from effgrot_jax import inplane, model, onboard, rotations
+from effgrot_jax import baselines, inplane, model, onboard, rotations
 from effgrot_jax.predictor import Predictor, average, load_onboarded
 
 CROP = 16
@@ -161,10 +161,28 @@ def test_retrieval_scores_survive_save_and_load_and_pick_references(tmp_path):
     reloaded, reloaded_obj = load_onboarded(tmp_path / "r", _encoder())
     assert reloaded.estimate == "retrieval"
     np.testing.assert_array_equal(reloaded.predict(reloaded_obj, queries), predictor.retrieve(obj, scores))
-    with pytest.raises(ValueError, match="needs a model with a retrieval head"):
-        _predictor().with_estimate("retrieval")
     with pytest.raises(ValueError, match="return_scores.*retrieval head"):
         _predictor().predict(_predictor().onboard(_images(2), ref_R[:2]), queries, return_scores=True)
+
+
+def test_a_net_without_a_retrieval_head_retrieves_by_latents(tmp_path):
+    predictor = _predictor()
+    ref_R = np.asarray(rotations.random_rotations(jax.random.key(5), (6,)))
+    ref_images, queries = _images(6, seed=5), _images(4, seed=6)
+    obj = predictor.onboard(ref_images, ref_R)
+    latents = predictor.encode(queries)
+    stats = predictor.latent_stats
+    nearest = baselines.latent_nearest_neighbour(obj.latents, ref_R, latents, stats["mean"], stats["std"])[0]
+    retrieving = predictor.with_estimate("retrieval")
+    np.testing.assert_allclose(retrieving.predict(obj, queries), nearest, atol=1e-6)
+    np.testing.assert_allclose(retrieving.predict_latents(obj, latents), nearest, atol=1e-6)
+    # A query that is a reference retrieves that reference.
+    np.testing.assert_allclose(retrieving.predict(obj, ref_images[2:3]), ref_R[2:3], atol=1e-6)
+    retrieving.save(tmp_path / "r", obj)
+    loaded, loaded_obj = load_onboarded(tmp_path / "r", _encoder())
+    np.testing.assert_allclose(loaded.predict(loaded_obj, queries), nearest, atol=1e-6)
+    with pytest.raises(ValueError, match="saved without them; onboard them again"):
+        retrieving.predict(loaded_obj._replace(latents=None), queries)
 
 
 def test_bad_inputs_raise(onboarded):

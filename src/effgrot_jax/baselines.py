@@ -41,9 +41,14 @@ def latent_nearest_neighbour(ref_latents, ref_rotations, query_latents, mean=0.0
     ``mean``, ``std`` (C,) are the model's ``latent_stats``.
     Returns ``(rotations (Q, 3, 3), indices (Q,))``.
     """
-    refs = standardise_latents(ref_latents, mean, std).reshape(len(ref_latents), -1)
-    queries = standardise_latents(query_latents, mean, std).reshape(len(query_latents), -1)
-    # |q - r|^2 without the |q|^2 term, which does not change the argmin.
-    sq_dist = jnp.sum(refs * refs, axis=1)[None, :] - 2.0 * queries @ refs.T  # (Q, K)
-    indices = jnp.argmin(sq_dist, axis=1)
+    indices = jnp.argmax(latent_scores(ref_latents, query_latents, mean, std), axis=1)
     return jnp.asarray(ref_rotations)[indices], indices
+
+
+def latent_scores(ref_latents, query_latents, mean=0.0, std=1.0):
+    """Scores (Q, K) of references by their standardised latents' L2 distance to each query's, higher
+    is nearer: ``-|q - r|^2`` without the ``|q|^2`` term, which does not change a query's ranking.
+    ``ref_latents`` (K, h, w, C), ``query_latents`` (Q, h, w, C), ``mean``, ``std`` (C,)."""
+    refs = standardise_latents(ref_latents, mean, std).reshape(ref_latents.shape[0], -1)
+    queries = standardise_latents(query_latents, mean, std).reshape(query_latents.shape[0], -1)
+    return 2.0 * queries @ refs.T - jnp.sum(refs * refs, axis=1)[None, :]

@@ -1,7 +1,8 @@
-"""One rotation per query from a net with a retrieval head: its regression, its retrieval, or both.
+"""One rotation per query from a regression and retrieval scores: the regression, the retrieval, or both.
 
-Such a net gives, per query, a regressed rotation ``R`` (Q, 3, 3) and scores of the K references
-(Q, K) (model.py). ``estimate`` picks how they become the answer:
+Per query the net regresses a rotation ``R`` (Q, 3, 3); the K references get scores (Q, K): a
+retrieval head's (model.py), or for a net without one the latent nearest neighbour's
+(``baselines.latent_scores``: the ranking of ``baselines.latent_nearest_neighbour``). ``estimate`` picks how they become the answer:
 
 - ``"regression"``: ``R`` (what a net without the head gives);
 - ``"retrieval"``: the rotation of the top-scored reference;
@@ -37,12 +38,10 @@ def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
     return jnp.median(jnp.min(angles, axis=-1))
 
 
-def check_estimate(estimate: str, retrieval_dim: int) -> None:
-    """Raises ValueError for an unknown estimate, or one a net without a retrieval head cannot give."""
+def check_estimate(estimate: str) -> None:
+    """Raises ValueError for an unknown estimate."""
     if estimate not in ESTIMATES:
         raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
-    if estimate != "regression" and not retrieval_dim:
-        raise ValueError(f"`estimate` {estimate!r} needs a model with a retrieval head (net.retrieval_dim > 0)")
 
 
 def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotations: jax.Array) -> jax.Array:

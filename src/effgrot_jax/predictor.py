@@ -24,7 +24,7 @@ cameras (``crop_camera.cut_views``: perspective crops, labels ``R_ray^T R`` in, 
 
 On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped model and for an
 onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
-``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values and
+``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values, latents and
 reference rotations), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
@@ -50,7 +50,7 @@ import numpy as np
 from flax import traverse_util
 from safetensors.numpy import load_file
 
-from effgrot_jax import checkpoint, crop_camera, encoders, estimates, inplane, model, rotations, validation
+from effgrot_jax import baselines, checkpoint, crop_camera, encoders, estimates, inplane, model, rotations, validation
 from effgrot_jax import segmenter as seg_lib
 from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.files import write_bytes_atomic, write_safetensors_atomic
@@ -62,10 +62,13 @@ BATCH_SIZE = 64  # images encoded (and queries predicted) per call: bounds activ
 
 
 class Onboarded(NamedTuple):
-    """One object's onboarded references: ``references`` the net's cached pytree, ``rotations`` (K, 3, 3)."""
+    """One object's onboarded references: ``references`` the net's cached pytree, ``rotations`` (K, 3, 3),
+    ``latents`` (K, h, w, C) their encoder latents (the latent scores of a net without a retrieval head,
+    estimates.py; None in objects saved before they were kept)."""
 
     references: model.References
     rotations: np.ndarray
+    latents: jax.Array | None = None
 
     @property
     def num_references(self) -> int:
@@ -81,14 +84,20 @@ _segmented = jax.jit(
 
 
 def _estimated(net, variables, onboarded, latents, return_attention, return_scores, estimate):
-    """model.predict (which checks concrete latents) with the rotations combined by ``estimate``."""
-    with_scores = return_scores or estimate != "regression"
-    out = model.predict(net, variables, onboarded.references, latents, return_attention, with_scores)
+    """model.predict (which checks concrete latents) with the rotations combined by ``estimate``, by the
+    retrieval head's scores or, for a net without one, the latent scores (``baselines.latent_scores``)."""
     if estimate == "regression":
-        return out
-    regressed, *extras = out  # extras: [attention,] scores
-    combined = _combine(estimate, regressed, extras[-1], jnp.asarray(onboarded.rotations, jnp.float32))
-    extras = extras if return_scores else extras[:-1]
+        return model.predict(net, variables, onboarded.references, latents, return_attention, return_scores)
+    head = bool(net.retrieval_dim)
+    out = model.predict(net, variables, onboarded.references, latents, return_attention, return_scores or head)
+    regressed, *extras = out if isinstance(out, tuple) else (out,)  # extras: [attention,] [scores]
+    if head:
+        scores = extras[-1]
+        extras = extras if return_scores else extras[:-1]
+    else:
+        stats = variables["latent_stats"]
+        scores = baselines.latent_scores(onboarded.latents, latents, stats["mean"], stats["std"])
+    combined = _combine(estimate, regressed, scores, jnp.asarray(onboarded.rotations, jnp.float32))
     return (combined, *extras) if extras else combined
 
 
@@ -117,7 +126,7 @@ class Predictor:
         segmenter: seg_lib.Segmenter | None = None,
         inplane_aug: str = "never",
     ):
-        estimates.check_estimate(estimate, net.retrieval_dim)
+        estimates.check_estimate(estimate)
         inplane.check_policy(inplane_aug)
         if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
             raise ValueError(f"`crop_size` must be a positive multiple of {encoders.DOWNSAMPLING}, got {crop_size}")
@@ -232,7 +241,8 @@ class Predictor:
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
-        return Onboarded(model.onboard(self.net, self.variables, latents, ref_rotations), ref_rotations)
+        references = model.onboard(self.net, self.variables, latents, ref_rotations)
+        return Onboarded(references, ref_rotations, jnp.asarray(latents, jnp.float32))
 
     def onboard(self, images, ref_rotations, inplane_aug: str | None = None) -> Onboarded:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3).
@@ -254,6 +264,11 @@ class Predictor:
             raise ValueError(
                 "Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
                 f"its result, got {type(onboarded).__name__}"
+            )
+        if self.estimate != "regression" and not self.net.retrieval_dim and onboarded.latents is None:
+            raise ValueError(
+                f"Predictor.predict: estimate {self.estimate!r} scores the references by their latents, and these "
+                "references were saved without them; onboard them again"
             )
 
     def _pads_queries(self) -> bool:
@@ -325,6 +340,7 @@ class Predictor:
                 "values": refs.values,
                 "retrieval": refs.retrieval,
                 "rotations": onboarded.rotations,
+                "latents": onboarded.latents,
             }
             write_safetensors_atomic(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
@@ -446,7 +462,8 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     references = model.References(
         tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"), retrieval=arrays.get("retrieval")
     )
-    return predictor, Onboarded(references, np.asarray(arrays["rotations"]))
+    latents = arrays.get("latents")  # written since session 11
+    return predictor, Onboarded(references, np.asarray(arrays["rotations"]), latents)
 
 
 def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
