@@ -14,6 +14,11 @@ def _rotation_about_z(deg):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)
 
 
+def _rotation_about_x(deg):
+    c, s = np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg))
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], np.float32)
+
+
 REFS = jnp.asarray(np.stack([_rotation_about_z(a) for a in (0, 40, 80, 120, 160)]))
 
 
@@ -28,7 +33,7 @@ def test_each_estimate_on_a_constructed_case():
     np.testing.assert_array_equal(combine("snapped"), REFS[2])  # within 30 deg of 75: only 80
     # REFS are 40 deg apart: not dense, so the regression; at 15 deg apart, the retrieval.
     np.testing.assert_array_equal(combine("dense_retrieval"), regressed[0])
-    dense = jnp.asarray(np.stack([_rotation_about_z(a) for a in range(0, 135, 15)]))
+    dense = jnp.asarray(np.stack([_rotation_about_x(a) for a in range(0, 135, 15)]))
     assert float(estimates.reference_spacing_deg(dense)) == pytest.approx(15.0, abs=1e-3)
     dense_scores = jnp.zeros((1, 9)).at[0, 7].set(1.0)
     out = estimates.combine("dense_retrieval", regressed, dense_scores, dense)
@@ -61,3 +66,11 @@ def test_command_line_prints_the_spacing_of_fps_references(make_renders, capsys)
     assert medians[0] > medians[1] > 0  # more references, closer together
     with pytest.raises(SystemExit, match="no objects in its 'val' split"):
         estimates.main([str(data), "--split", "val"])
+
+
+def test_rolled_copies_do_not_make_references_dense():
+    views = np.stack([_rotation_about_x(a) for a in range(0, 200, 40)])  # 40 deg apart
+    rolled = np.concatenate([np.stack([_rotation_about_z(r) @ v for v in views]) for r in (-20, 0, 20)])
+    assert float(estimates.reference_spacing_deg(jnp.asarray(views))) == pytest.approx(40.0, abs=1e-3)
+    assert float(estimates.reference_spacing_deg(jnp.asarray(rolled))) > estimates.DENSE_DEG
+    assert float(estimates.reference_spacing_deg(jnp.asarray(views[:1]))) == np.inf

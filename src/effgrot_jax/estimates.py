@@ -32,10 +32,13 @@ DENSE_DEG = 20.0
 
 
 def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
-    """Median over references (K, 3, 3) of the angle to the nearest other reference, degrees (); inf for K = 1."""
+    """Median over references (K, 3, 3) of the angle to the nearest other reference seen from another
+    direction, degrees (); inf where there is none (K = 1). In-plane rolled copies of a view
+    (inplane.py) share its camera axis: they add rolls, not viewpoints, so they do not make references dense."""
     angles = rotations.geodesic_angle_deg(ref_rotations[:, None], ref_rotations[None])
-    angles = jnp.where(jnp.eye(ref_rotations.shape[0], dtype=bool), jnp.inf, angles)
-    return jnp.median(jnp.min(angles, axis=-1))
+    axes = ref_rotations[:, 2, :]  # each camera's viewing axis in object coordinates
+    same_direction = axes @ axes.T > 1.0 - 1e-6  # within about 0.1 deg, the diagonal included
+    return jnp.median(jnp.min(jnp.where(same_direction, jnp.inf, angles), axis=-1))
 
 
 def check_estimate(estimate: str) -> None:
