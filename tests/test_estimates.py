@@ -19,12 +19,12 @@ def _rotation_about_x(deg):
     return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], np.float32)
 
 
-REFS = jnp.asarray(np.stack([_rotation_about_z(a) for a in (0, 40, 80, 120, 160)]))
+REFS = jnp.asarray(np.stack([_rotation_about_x(a) for a in (0, 40, 80, 120, 160)]))
 
 
 def test_each_estimate_on_a_constructed_case():
     # One query regressed at 75 deg; the head ranks the references 160 > 0 > 80 > 40 > 120.
-    regressed = jnp.asarray(_rotation_about_z(75))[None]
+    regressed = jnp.asarray(_rotation_about_x(75))[None]
     scores = jnp.asarray([[4.0, 1.0, 3.0, 0.0, 5.0]])
     combine = lambda name: np.asarray(estimates.combine(name, regressed, scores, REFS))[0]  # noqa: E731
     np.testing.assert_array_equal(combine("regression"), regressed[0])
@@ -38,7 +38,7 @@ def test_each_estimate_on_a_constructed_case():
     dense_scores = jnp.zeros((1, 9)).at[0, 7].set(1.0)
     out = estimates.combine("dense_retrieval", regressed, dense_scores, dense)
     np.testing.assert_array_equal(np.asarray(out)[0], dense[7])
-    far = jnp.asarray(_rotation_about_z(-100))[None]  # no reference within 30 deg: the regression stays
+    far = jnp.asarray(_rotation_about_x(-100))[None]  # no reference within 30 deg: the regression stays
     np.testing.assert_array_equal(np.asarray(estimates.combine("snapped", far, scores, REFS))[0], far[0])
 
 
@@ -68,9 +68,9 @@ def test_command_line_prints_the_spacing_of_fps_references(make_renders, capsys)
         estimates.main([str(data), "--split", "val"])
 
 
-def test_rolled_copies_do_not_make_references_dense():
-    views = np.stack([_rotation_about_x(a) for a in range(0, 200, 40)])  # 40 deg apart
-    rolled = np.concatenate([np.stack([_rotation_about_z(r) @ v for v in views]) for r in (-20, 0, 20)])
-    assert float(estimates.reference_spacing_deg(jnp.asarray(views))) == pytest.approx(40.0, abs=1e-3)
-    assert float(estimates.reference_spacing_deg(jnp.asarray(rolled))) > estimates.DENSE_DEG
+def test_rolled_references_are_as_dense_as_their_views():
+    views = np.asarray(rotations.random_rotations(jax.random.key(4), (12,)))
+    rolled = np.concatenate([np.stack([_rotation_about_z(r) @ v for v in views]) for r in (0, -20, 20, 40)])
+    spacing = float(estimates.reference_spacing_deg(jnp.asarray(views)))
+    assert float(estimates.reference_spacing_deg(jnp.asarray(rolled))) == pytest.approx(spacing, abs=1e-3)
     assert float(estimates.reference_spacing_deg(jnp.asarray(views[:1]))) == np.inf

@@ -4,7 +4,7 @@ Per query the net regresses a rotation ``R`` (Q, 3, 3); the K references get sco
 retrieval head's (model.py), or for a net without one the latent nearest neighbour's
 (``baselines.latent_scores``: the ranking of ``baselines.latent_nearest_neighbour``). ``estimate`` picks how they become the answer:
 
-- ``"regression"``: ``R`` (what a net without the head gives);
+- ``"regression"``: ``R`` (the default);
 - ``"retrieval"``: the rotation of the top-scored reference;
 - ``"top3_by_regression"``: of the three top-scored references, the one nearest ``R``
   (retrieval proposes, regression disambiguates);
@@ -32,13 +32,17 @@ DENSE_DEG = 20.0
 
 
 def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
-    """Median over references (K, 3, 3) of the angle to the nearest other reference seen from another
-    direction, degrees (); inf where there is none (K = 1). In-plane rolled copies of a view
-    (inplane.py) share its camera axis: they add rolls, not viewpoints, so they do not make references dense."""
+    """Median over viewpoints of references (K, 3, 3) of the angle to the nearest other viewpoint,
+    degrees (); inf where there is one viewpoint. References sharing a camera axis are in-plane rolls
+    of one view (inplane.py): they are one viewpoint, the first of them, so rolled references are as
+    dense as the views they were rolled from."""
     angles = rotations.geodesic_angle_deg(ref_rotations[:, None], ref_rotations[None])
     axes = ref_rotations[:, 2, :]  # each camera's viewing axis in object coordinates
-    same_direction = axes @ axes.T > 1.0 - 1e-6  # within about 0.1 deg, the diagonal included
-    return jnp.median(jnp.min(jnp.where(same_direction, jnp.inf, angles), axis=-1))
+    same_axis = axes @ axes.T > 1.0 - 1e-6  # within about 0.1 deg, the diagonal included
+    k = ref_rotations.shape[0]
+    first = ~jnp.any(same_axis & (jnp.arange(k)[None, :] < jnp.arange(k)[:, None]), axis=1)  # (K,)
+    nearest = jnp.min(jnp.where(same_axis | ~first[None, :], jnp.inf, angles), axis=-1)
+    return jnp.nanmedian(jnp.where(first, nearest, jnp.nan))
 
 
 def check_estimate(estimate: str) -> None:
