@@ -163,7 +163,7 @@ def main(argv: list[str]) -> dict:
         results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
 
-    policy = predictor.inplane_aug if args.inplane_aug is None else args.inplane_aug
+    policy = predictor.inplane_policy(args.inplane_aug)
     photo_words = {
         "test": "test split of `effgrot_jax.photos` (never used in training),",
         "train": "training split of `effgrot_jax.photos` (the photos training saw),",

@@ -54,7 +54,7 @@ def main(argv: list[str]) -> dict:
         "split": args.split,
         "step": trained.step,
         "encoder": trained.encoder_name,
-        "inplane_aug": trained.inplane_aug if args.inplane_aug is None else args.inplane_aug,
+        "inplane_aug": trained.inplane_policy(args.inplane_aug),
         "objects": len(next(iter(errors.values()))),
         "refs": protocol.summarize(errors),
     }

@@ -31,7 +31,7 @@ import ml_collections
 import numpy as np
 
 from data_gen import job
-from effgrot_jax import augment, datasets, encoders, photos, predictor, protocol, train, viz
+from effgrot_jax import augment, datasets, encoders, inplane, photos, predictor, protocol, train, viz
 from effgrot_jax.configs import tiny
 from effgrot_jax.validation import parse_counts
 
@@ -151,7 +151,10 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     print(protocol.format_table(results))
     obj = on_photos[0]
     ref_idx, query_idx = protocol.split_references(obj.rotations, k)
-    onboarded = trained.onboard(obj.images[ref_idx], obj.rotations[ref_idx])
+    ref_crops, ref_rotations = inplane.apply_policy(
+        trained.inplane_policy(), obj.images[ref_idx], obj.rotations[ref_idx]
+    )
+    onboarded = trained.onboard(ref_crops, ref_rotations, inplane_aug="never")  # one crop per reference, rolls included
     shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
     predicted, attention = trained.predict(onboarded, obj.query_images[shown_idx], return_attention=True)
     seen = trained.encoder_input(obj.query_images[shown_idx]) if trained.segmenter is not None else None
@@ -167,7 +170,7 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
         )
         for j, (i, r, a) in enumerate(zip(shown_idx, predicted, attention))
     ]
-    viz.plot_prediction_check(shown, obj.images[ref_idx], out / "background_case.png")
+    viz.plot_prediction_check(shown, ref_crops, out / "background_case.png")
     return results
 
 

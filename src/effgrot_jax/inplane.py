@@ -75,6 +75,11 @@ def augment_inplane(images: np.ndarray, view_rotations: np.ndarray, angles_deg=I
     return np.concatenate([r[0] for r in rolled]), np.concatenate([r[1] for r in rolled])
 
 
+def apply_policy(policy: str, images: np.ndarray, view_rotations: np.ndarray):
+    """The references ``policy`` makes of views (V, S, S, 3), (V, 3, 3): as given, or with their rolls (:func:`augment_inplane`)."""
+    return augment_inplane(images, view_rotations) if wants_rolls(policy, view_rotations) else (images, view_rotations)
+
+
 def add_policy_argument(parser) -> None:
     """``--inplane-aug [POLICY]`` on an argparse parser: the flag alone is "always"; absent, None (the model's own)."""
     parser.add_argument(

@@ -3,7 +3,7 @@
     python -m effgrot_jax.onboard --mesh mug.obj --out mug [--refs 64] [--up-axis z] [--elevation -10 80]
     python -m effgrot_jax.onboard --photos scene_or_model_or_table --out mug [--format bop|colmap|table]
         [--obj-id N] [--images DIR] [--masks DIR] [--table-convention opencv] [--refs 64]
-    ... [--inplane-aug never|always|auto]   # default: the model's policy (the shipped model's: auto)
+    ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json; pretrained/cpu: never)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
 ``--refs`` viewpoints chosen by farthest-point sampling among 50 candidates per reference, drawn
@@ -90,8 +90,7 @@ def write_object(out, model: predictor.Predictor, crops: np.ndarray, ref_rotatio
     """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
     where the model's in-plane policy rolls them, the rolled copies are references and crops too."""
     out = Path(out)
-    if model.rolls_references(ref_rotations):
-        crops, ref_rotations = inplane.augment_inplane(crops, ref_rotations)
+    crops, ref_rotations = inplane.apply_policy(model.inplane_policy(), crops, ref_rotations)
     onboarded = model.onboard(crops, ref_rotations, inplane_aug="never")
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)

@@ -166,10 +166,14 @@ class Predictor:
         """The same model, onboarding by the in-plane augmentation ``policy`` (inplane.POLICIES)."""
         return self._replace(inplane_aug=policy)
 
+    def inplane_policy(self, policy: str | None = None) -> str:
+        """``policy``, or this model's :attr:`inplane_aug` where it is None."""
+        return self.inplane_aug if policy is None else policy
+
     def rolls_references(self, ref_rotations, policy: str | None = None) -> bool:
         """Whether references with rotations (K, 3, 3) get in-plane rolled copies under ``policy``
         (None: this model's :attr:`inplane_aug`)."""
-        return inplane.wants_rolls(self.inplane_aug if policy is None else policy, ref_rotations)
+        return inplane.wants_rolls(self.inplane_policy(policy), ref_rotations)
 
     def with_segmenter(self, segmenter: seg_lib.Segmenter | None) -> Predictor:
         """The same model with ``segmenter`` removing backgrounds before encoding (None: without one)."""
@@ -255,8 +259,7 @@ class Predictor:
         images = self._prepare(images, "images")
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
-        if self.rolls_references(ref_rotations, inplane_aug):
-            images, ref_rotations = inplane.augment_inplane(images, ref_rotations)
+        images, ref_rotations = inplane.apply_policy(self.inplane_policy(inplane_aug), images, ref_rotations)
         return self.onboard_latents(self._encode(images), ref_rotations)
 
     def _check_onboarded(self, onboarded) -> None:
@@ -469,7 +472,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
 def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
     """``(1 - weight) * first + weight * second``, parameter by parameter (a weight-space average of
     two fine-tunes of one model); both must share net, encoder and latent statistics. Keeps
-    ``second``'s config, step, estimate and segmenter."""
+    ``second``'s config, step, estimate, segmenter and in-plane policy."""
     if not 0.0 <= weight <= 1.0:
         raise ValueError(f"`weight` must be in [0, 1], got {weight}")
     if first.net != second.net or first.crop_size != second.crop_size:

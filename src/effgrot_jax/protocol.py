@@ -266,7 +266,7 @@ def evaluate_objects(
     errors = per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents)
     return {
         "encoder": predictor.encoder_name,
-        "inplane_aug": predictor.inplane_aug if inplane_aug is None else inplane_aug,
+        "inplane_aug": predictor.inplane_policy(inplane_aug),
         "objects": len(objects),
         "refs": summarize(errors),
     }
