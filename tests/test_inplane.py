@@ -28,7 +28,7 @@ def test_upright_views_have_no_roll_spread_in_any_object_frame():
 
 def test_camera_roll_shows_in_the_spread():
     views = _views()
-    assert inplane.roll_spread_deg(_rolled(views, 2.0)) < inplane.UPRIGHT_DEG  # a hand-held camera held upright
+    assert inplane.roll_spread_deg(_rolled(views, 5.0)) < inplane.UPRIGHT_DEG / 2  # a hand-held camera held upright
     assert inplane.roll_spread_deg(_rolled(views, 30.0)) > inplane.UPRIGHT_DEG  # roll +-30 deg, as the sphere test sets
     random = np.asarray(rotations.random_rotations(jax.random.key(1), (16,)))
     assert inplane.roll_spread_deg(random) > 2 * inplane.UPRIGHT_DEG

@@ -3,8 +3,9 @@
 
 Rolled copies help where the queries are seen with camera roll the references lack, and cost
 accuracy where nothing is rolled (experiments/RESULTS.md, "Session 11"). The references tell
-which case a user is in: a tabletop capture has every camera upright about one object axis, a
-hand-held or whole-sphere one does not (:func:`roll_spread_deg`). The policies:
+which case a user is in: in a tabletop or turntable capture every camera is upright about one
+object axis (seen from above or below alike); with cameras rolled about their own axis, as a
+hand-held one is, they are not (:func:`roll_spread_deg`). The policies:
 
 - ``"never"``: the references as given;
 - ``"always"``: every reference also rolled by each of :data:`INPLANE_ANGLES_DEG`;

@@ -109,7 +109,7 @@ def _predict_images(net, encoder_apply, encoder_params, variables, onboarded, im
 class Predictor:
     """A trained net with its encoder. ``config`` and ``step``: the training run's, when known.
     ``estimate``: how :meth:`predict` turns a retrieval head's scores and the regression into one
-    rotation (:mod:`effgrot_jax.estimates`; "regression" for a net without the head).
+    rotation (:mod:`effgrot_jax.estimates`; a net without the head scores references by their latents).
     ``segmenter``: if given, every crop (references and queries) has its background removed by it
     before the encoder sees it (:mod:`effgrot_jax.segmenter`). ``inplane_aug``: the policy by which
     :meth:`onboard` adds in-plane rolled copies of the references (:data:`inplane.POLICIES`)."""
