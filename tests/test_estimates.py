@@ -38,6 +38,13 @@ def test_each_estimate_on_a_constructed_case():
     dense_scores = jnp.zeros((1, 9)).at[0, 7].set(1.0)
     out = estimates.combine("dense_retrieval", regressed, dense_scores, dense)
     np.testing.assert_array_equal(np.asarray(out)[0], dense[7])
+    # checked_regression: retrieval only where dense and more than 30 deg from the regression.
+    check = lambda reg, sc, refs: np.asarray(estimates.combine("checked_regression", reg, sc, refs))[0]  # noqa: E731
+    np.testing.assert_array_equal(check(regressed, scores, REFS), regressed[0])  # 85 deg off, but not dense
+    far_scores = jnp.zeros((1, 9)).at[0, 8].set(1.0)  # 120 deg: 45 from the regression, which is overruled
+    np.testing.assert_array_equal(check(regressed, far_scores, dense), dense[8])
+    near_scores = jnp.zeros((1, 9)).at[0, 6].set(1.0)  # 90 deg: 15 from the regression, which stays
+    np.testing.assert_array_equal(check(regressed, near_scores, dense), regressed[0])
     far = jnp.asarray(_rotation_about_x(-100))[None]  # no reference within 30 deg: the regression stays
     np.testing.assert_array_equal(np.asarray(estimates.combine("snapped", far, scores, REFS))[0], far[0])
 

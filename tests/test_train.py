@@ -196,6 +196,19 @@ def test_inference_export_round_trips(reference_run, tmp_path):
     assert exported.encoder_fingerprint == trained.encoder_fingerprint
     assert exported.config.train.num_refs == trained.config.train.num_refs
     chex.assert_trees_all_close(exported.variables, jax.tree.map(np.asarray, trained.variables), atol=0)
+    assert (exported.estimate, exported.inplane_aug) == ("regression", "never")
+    # configure changes what it is given and keeps the rest.
+    predictor.main(["configure", str(tmp_path / "export"), str(tmp_path / "c"), "--estimate", "checked_regression"])
+    predictor.main(["configure", str(tmp_path / "c"), str(tmp_path / "c"), "--inplane-aug", "auto"])
+    configured = predictor.load(tmp_path / "c")
+    assert (configured.estimate, configured.inplane_aug) == ("checked_regression", "auto")
+    chex.assert_trees_all_close(configured.variables, exported.variables, atol=0)
+    # Folders written before the in-plane policy was saved onboard without rolls.
+    meta_path = tmp_path / "c" / "predictor.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["inplane_aug"]
+    meta_path.write_text(json.dumps(meta))
+    assert predictor.load(tmp_path / "c").inplane_aug == "never"
 
 
 def test_attached_segmenter_is_saved_loaded_and_used(reference_run, tmp_path):

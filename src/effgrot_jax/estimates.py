@@ -13,7 +13,11 @@ retrieval head's (model.py), or for a net without one the latent nearest neighbo
   retrieved rotation is at best as near as the nearest reference, so retrieval can only win where
   references are close together: where the median angle from a reference to its nearest other
   reference is at most ``DENSE_DEG`` (64 FPS references on the tabletop band give 15-18 deg, 32
-  give 25-30, and 64 over the whole sphere 28-30; experiments/RESULTS.md, "Session 7").
+  give 25-30, and 64 over the whole sphere 28-30; experiments/RESULTS.md, "Session 7");
+- ``"checked_regression"``: the regression, overruled by the retrieval where the references are dense
+  and the two disagree by more than ``OVERRULE_DEG``. Where a dense reference set has nothing that
+  looks like the query near the regressed rotation, the regression is the one that is lost (on shapes
+  unlike the training objects); where they agree, the regression is the finer of the two.
 
 All are pure and jittable. Are your references dense? ``python -m effgrot_jax.estimates DATA``
 prints their spacing over a data_gen folder's objects.
@@ -26,9 +30,10 @@ import jax.numpy as jnp
 
 from effgrot_jax import rotations
 
-ESTIMATES = ("regression", "retrieval", "top3_by_regression", "snapped", "dense_retrieval")
+ESTIMATES = ("regression", "retrieval", "top3_by_regression", "snapped", "dense_retrieval", "checked_regression")
 SNAP_DEG = 30.0
 DENSE_DEG = 20.0
+OVERRULE_DEG = 30.0  # twice Acc@15's threshold: the two answers cannot both be right
 
 
 def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
@@ -69,6 +74,11 @@ def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotation
     if estimate == "dense_retrieval":
         dense = reference_spacing_deg(ref_rotations) <= DENSE_DEG
         return jnp.where(dense, combine("retrieval", regressed, scores, ref_rotations), regressed)
+    if estimate == "checked_regression":
+        retrieved = combine("retrieval", regressed, scores, ref_rotations)
+        disagree = rotations.geodesic_angle_deg(regressed, retrieved) > OVERRULE_DEG  # (Q,)
+        overruled = disagree & (reference_spacing_deg(ref_rotations) <= DENSE_DEG)
+        return jnp.where(overruled[:, None, None], retrieved, regressed)
     raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
 
 

@@ -32,7 +32,7 @@ reference rotations), ``segmenter.safetensors`` and ``segmenter.json`` (only wit
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
-    python -m effgrot_jax.predictor inplane-aug MODEL POLICY OUT   # MODEL onboarding by POLICY (inplane.POLICIES)
+    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P   # MODEL with E and/or P
 """
 
 from __future__ import annotations
@@ -519,10 +519,11 @@ def main(argv=None) -> None:
     attach.add_argument(
         "--no-recentre", action="store_true", help="remove backgrounds but leave the crops where they are"
     )
-    policy = sub.add_parser("inplane-aug", help="write MODEL onboarding by the in-plane augmentation POLICY")
-    policy.add_argument("model", help="predictor folder, workdir or checkpoint")
-    policy.add_argument("policy", choices=inplane.POLICIES, help="never, always, or auto (when the references roll)")
-    policy.add_argument("out", help="output folder (may be MODEL)")
+    configure = sub.add_parser("configure", help="write MODEL with another estimate and/or in-plane policy")
+    configure.add_argument("model", help="predictor folder, workdir or checkpoint")
+    configure.add_argument("out", help="output folder (may be MODEL)")
+    configure.add_argument("--estimate", choices=estimates.ESTIMATES, help="default: MODEL's")
+    configure.add_argument("--inplane-aug", choices=inplane.POLICIES, help="default: MODEL's")
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -532,9 +533,13 @@ def main(argv=None) -> None:
         print(
             f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"
         )
-    elif args.command == "inplane-aug":
+    elif args.command == "configure":
+        configured = load(args.model)
+        configured = configured.with_estimate(args.estimate or configured.estimate)
+        configured = configured.with_inplane_aug(args.inplane_aug or configured.inplane_aug)
         print(
-            f"wrote {args.model} with in-plane policy {args.policy} -> {load(args.model).with_inplane_aug(args.policy).save(args.out)}"
+            f"wrote {args.model} with estimate {configured.estimate} and in-plane policy {configured.inplane_aug}"
+            f" -> {configured.save(args.out)}"
         )
     else:
         averaged = average(load(args.first), load(args.second), args.weight)

@@ -1,0 +1,29 @@
+"""Stage 6 (tried in session 12): stage 5 (general_resegmented.py) fine-tuned with a third dataset of
+whole-sphere views of version-1 objects. The training sets view version-1 objects (the textured
+primitives of the procedural test sets) from the tabletop band only, and whole-sphere views are
+version-2 objects: 144 of the 660 objects. v1_sphere200 adds 200 version-1 objects seen from the
+whole sphere with roll +-30 deg, as the whole-sphere test set is, from another seed.
+Changes to general_resegmented.py: ``init.checkpoint`` is stage 5 and ``segmenter.path`` its folder, which
+holds segmenter_long.py's segmenter (rebuildable where that run is gone); the data paths below.
+
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/v1_sphere200 --procedural-version 1 \\
+        --procedural 200 --views 100 --size 64 --seed 50 --elevation -90 90 --roll 30 --workers 2
+    python -m effgrot_jax.train --config configs/general_sphere.py \\
+        --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300,~/.cache/effgrot_jax/data/v1_sphere200 \\
+        --workdir ~/.cache/effgrot_jax/runs/general_sphere
+"""
+
+from pathlib import Path
+
+import ml_collections
+
+from effgrot_jax.configs import general_resegmented
+
+STAGE_5_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = general_resegmented.get_config()
+    config.init.checkpoint = STAGE_5_MODEL
+    config.segmenter.path = STAGE_5_MODEL
+    return config
