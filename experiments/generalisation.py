@@ -144,7 +144,7 @@ def main(argv: list[str]) -> dict:
     parser.add_argument(
         "--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one"
     )
-    inplane.add_policy_argument(parser)  # an explicit policy writes its own section
+    inplane.add_policy_argument(parser)  # an explicit policy or estimate writes its own section
     parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -177,7 +177,9 @@ def main(argv: list[str]) -> dict:
     command = common.command_line(NAME, argv)
     section, title = NAME, "Generalisation: backgrounds, detector boxes, viewpoints, real meshes"
     if args.inplane_aug is not None:
-        section, title = f"{NAME}_inplane_{policy}", title + f", in-plane augmentation {policy!r} at test time"
+        section, title = f"{section}_inplane_{policy}", title + f", in-plane augmentation {policy!r} at test time"
+    if args.estimate is not None:  # an explicit estimate, like a policy, writes its own section
+        section, title = f"{section}_estimate_{args.estimate}", title + f", estimate {args.estimate!r}"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

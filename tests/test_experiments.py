@@ -456,6 +456,14 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     (table,) = section_tables(workspace, "generalisation")
     assert len(table) == 1 + len(results) and table[0][0] == "condition"
     assert common.read_section(readme, "generalisation")
+    # Another estimate is written beside the model's own section, not over it.
+    only = ["--only", "procedural, tabletop, black", "--estimate", "checked_regression"]
+    script("generalisation").main(
+        ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", *only, *outputs(workspace)]
+    )
+    assert section_tables(workspace, "generalisation") == [table]
+    (other,) = section_tables(workspace, "generalisation_estimate_checked_regression")
+    assert len(other) == 2
 
 
 def test_generalisation_table_adds_a_column_for_a_retrieval_head():

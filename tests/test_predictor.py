@@ -161,8 +161,6 @@ def test_retrieval_scores_survive_save_and_load_and_pick_references(tmp_path):
     reloaded, reloaded_obj = load_onboarded(tmp_path / "r", _encoder())
     assert reloaded.estimate == "retrieval"
     np.testing.assert_array_equal(reloaded.predict(reloaded_obj, queries), predictor.retrieve(obj, scores))
-    with pytest.raises(ValueError, match="return_scores.*retrieval head"):
-        _predictor().predict(_predictor().onboard(_images(2), ref_R[:2]), queries, return_scores=True)
 
 
 def test_a_net_without_a_retrieval_head_retrieves_by_latents(tmp_path):
@@ -176,6 +174,11 @@ def test_a_net_without_a_retrieval_head_retrieves_by_latents(tmp_path):
     retrieving = predictor.with_estimate("retrieval")
     np.testing.assert_allclose(retrieving.predict(obj, queries), nearest, atol=1e-6)
     np.testing.assert_allclose(retrieving.predict_latents(obj, latents), nearest, atol=1e-6)
+    # The scores it ranked by come back on request, from either estimate.
+    regressed, scores = predictor.predict(obj, queries, return_scores=True)
+    chex.assert_shape(scores, (4, 6))
+    np.testing.assert_allclose(predictor.retrieve(obj, scores), nearest, atol=1e-6)
+    np.testing.assert_allclose(regressed, predictor.predict(obj, queries), atol=1e-6)
     # A query that is a reference retrieves that reference.
     np.testing.assert_allclose(retrieving.predict(obj, ref_images[2:3]), ref_R[2:3], atol=1e-6)
     retrieving.save(tmp_path / "r", obj)
@@ -183,6 +186,8 @@ def test_a_net_without_a_retrieval_head_retrieves_by_latents(tmp_path):
     np.testing.assert_allclose(loaded.predict(loaded_obj, queries), nearest, atol=1e-6)
     with pytest.raises(ValueError, match="saved without them; onboard them again"):
         retrieving.predict(loaded_obj._replace(latents=None), queries)
+    with pytest.raises(ValueError, match="scores rank the references by their latents"):
+        predictor.predict(loaded_obj._replace(latents=None), queries, return_scores=True)
 
 
 def test_bad_inputs_raise(onboarded):

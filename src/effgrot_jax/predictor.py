@@ -85,20 +85,22 @@ _segmented = jax.jit(
 
 def _estimated(net, variables, onboarded, latents, return_attention, return_scores, estimate):
     """model.predict (which checks concrete latents) with the rotations combined by ``estimate``, by the
-    retrieval head's scores or, for a net without one, the latent scores (``baselines.latent_scores``)."""
-    if estimate == "regression":
-        return model.predict(net, variables, onboarded.references, latents, return_attention, return_scores)
+    retrieval head's scores or, for a net without one, the latent scores (``baselines.latent_scores``),
+    which ``return_scores`` returns too."""
+    wants_scores = return_scores or estimate != "regression"
     head = bool(net.retrieval_dim)
-    out = model.predict(net, variables, onboarded.references, latents, return_attention, return_scores or head)
-    regressed, *extras = out if isinstance(out, tuple) else (out,)  # extras: [attention,] [scores]
-    if head:
-        scores = extras[-1]
-        extras = extras if return_scores else extras[:-1]
-    else:
+    out = model.predict(net, variables, onboarded.references, latents, return_attention, wants_scores and head)
+    regressed, *extras = out if isinstance(out, tuple) else (out,)  # extras: [attention,] [head's scores]
+    scores = None
+    if head and wants_scores:
+        scores = extras.pop()
+    elif wants_scores:
         stats = variables["latent_stats"]
         scores = baselines.latent_scores(onboarded.latents, latents, stats["mean"], stats["std"])
-    combined = _combine(estimate, regressed, scores, jnp.asarray(onboarded.rotations, jnp.float32))
-    return (combined, *extras) if extras else combined
+    if estimate != "regression":
+        regressed = _combine(estimate, regressed, scores, jnp.asarray(onboarded.rotations, jnp.float32))
+    extras += [scores] if return_scores else []
+    return (regressed, *extras) if extras else regressed
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 6, 7, 8))
@@ -262,15 +264,17 @@ class Predictor:
         images, ref_rotations = inplane.apply_policy(self.inplane_policy(inplane_aug), images, ref_rotations)
         return self.onboard_latents(self._encode(images), ref_rotations)
 
-    def _check_onboarded(self, onboarded) -> None:
+    def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):
             raise ValueError(
                 "Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
                 f"its result, got {type(onboarded).__name__}"
             )
-        if self.estimate != "regression" and not self.net.retrieval_dim and onboarded.latents is None:
+        scored = return_scores or self.estimate != "regression"
+        if scored and not self.net.retrieval_dim and onboarded.latents is None:
+            why = "scores" if return_scores else f"estimate {self.estimate!r}"
             raise ValueError(
-                f"Predictor.predict: estimate {self.estimate!r} scores the references by their latents, and these "
+                f"Predictor.predict: {why} rank the references by their latents, and these "
                 "references were saved without them; onboard them again"
             )
 
@@ -282,7 +286,7 @@ class Predictor:
         self, onboarded: Onboarded, latents, return_attention: bool = False, return_scores: bool = False
     ):
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)] [, scores (Q, K)]."""
-        self._check_onboarded(onboarded)
+        self._check_onboarded(onboarded, return_scores)
         flags = (return_attention, return_scores, self.estimate)
         return map_in_chunks(
             lambda chunk: _estimated(self.net, self.variables, onboarded, chunk, *flags),
@@ -294,9 +298,10 @@ class Predictor:
     def predict(self, onboarded: Onboarded, images, return_attention: bool = False, return_scores: bool = False):
         """Rotations (Q, 3, 3) float32 numpy of query images (Q, H, W, 3); with ``return_attention``
         also the last layer's attention over the references (Q, K), rows summing to 1; with
-        ``return_scores`` (a model with a retrieval head) also its scores of the references (Q, K).
+        ``return_scores`` also the references' scores (Q, K): a retrieval head's, or for a net without
+        one the latent scores (``baselines.latent_scores``, higher is nearer).
         Encoding and prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
-        self._check_onboarded(onboarded)
+        self._check_onboarded(onboarded, return_scores)
         images = self._prepare(images, "images")
         predict = functools.partial(
             _predict_images, self.net, self._image_encoder.apply, self._image_encoder.params, self.variables, onboarded
