@@ -88,15 +88,22 @@ def main(argv: list[str]) -> dict:
         return " / ".join(f"{results[name][f'val/{prefix}acc15@{k}']:.1f}" for k in refs)
 
     retrieval = any(cell(name, "retrieval_") != "-" for name in models)
-    for name in models:
-        rows.append([f"`{name}`", cell(name), *([cell(name, "retrieval_")] if retrieval else [])])
-    oracle = " / ".join(f"{results[models[0]][f'val/oracle_acc15@{k}']:.1f}" for k in refs)
+    for name in models:  # the oracle per row: rolled references change it
+        rows.append(
+            [f"`{name}`", cell(name), *([cell(name, "retrieval_")] if retrieval else []), cell(name, "oracle_")]
+        )
     body = (
         f"{len(objects)} held-out objects of `{args.data}`, on the photos `{config.eval.photos or 'train'}`, "
         f"query boxes jittered by up to "
-        f"{config.eval.query_jitter:.0%} (seed {config.seed}); oracle {oracle}.\n\n"
+        f"{config.eval.query_jitter:.0%} (seed {config.seed}).\n\n"
         + common.markdown_table(
-            ["model", f"val Acc@15 (K={'/'.join(map(str, refs))})", *(["retrieval head"] if retrieval else [])], rows
+            [
+                "model",
+                f"val Acc@15 (K={'/'.join(map(str, refs))})",
+                *(["retrieval head"] if retrieval else []),
+                "oracle",
+            ],
+            rows,
         )
     )
     title = "Validation on detector views: does it order models as the test rows do?"

@@ -523,6 +523,7 @@ def test_validation_check_validates_every_model_on_one_set_of_detector_views(wor
     assert list(results) == [str(trained)]  # one entry per distinct model
     (table,) = section_tables(workspace, "validation_check")
     assert len(table) == 3 and table[1][1] == table[2][1]  # the same model twice: the same numbers
+    assert table[0][-1] == "oracle" and table[1][-1] == table[2][-1] != "-"
     with pytest.raises(ValueError, match="not a config"):
         check.main(["--config", "nope", "--data", str(workspace["train"]), "--models", str(trained)])
 
