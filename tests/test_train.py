@@ -309,6 +309,12 @@ def test_validation_gives_the_numbers_of_the_evaluation_protocol(reference_run, 
     encoded = protocol.evaluate_objects(trained, objects, (8,))["refs"]["8"]
     assert abs(encoded["model"]["acc15"] - validation["val/acc15@8"]) <= 100 / 24 + 1e-9
     assert encoded["oracle"]["acc15"] == validation["val/oracle_acc15@8"]
+    # Rolled references need images: latents alone are refused, naming the object.
+    latents_only = [objects[0]._replace(images=None)]
+    with pytest.raises(ValueError, match=f"object {objects[0].name!r}: in-plane rolled references need its images"):
+        protocol.evaluate_objects(
+            trained, latents_only, (4,), inplane_aug="always", latents=[(data.latents[0][:, 0], None)]
+        )
 
 
 def test_sigkill_then_resume_matches_uninterrupted_run(reference_run, tiny_renders, tmp_root):
