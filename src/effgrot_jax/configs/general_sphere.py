@@ -11,6 +11,12 @@ holds segmenter_long.py's segmenter (rebuildable where that run is gone); the da
     python -m effgrot_jax.train --config configs/general_sphere.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300,~/.cache/effgrot_jax/data/v1_sphere200 \\
         --workdir ~/.cache/effgrot_jax/runs/general_sphere
+    python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_sphere OUT --estimate checked_regression --inplane-aug auto
+
+Measured on 2 cores in session 12: the six training caches and their validation sets 72 minutes
+(about 2.4 s per object and cache, 4 s beside evaluations), the 3,000 steps 15 min 51 s. Not shipped:
+the whole-sphere rows gain 2.4-3.5 points at K = 32 and 64 and every row loses 0.3-1.6 at K = 16
+(experiments/RESULTS.md, "Session 12").
 """
 
 from pathlib import Path
