@@ -15,7 +15,7 @@ holds segmenter_long.py's segmenter (rebuildable where that run is gone); the da
 
 Measured on 2 cores in session 12: the six training caches and their validation sets 72 minutes
 (about 2.4 s per object and cache, 4 s beside evaluations), the 3,000 steps 15 min 51 s. Not shipped:
-the whole-sphere rows gain 2.4-3.5 points at K = 32 and 64 and every row loses 0.3-1.6 at K = 16
+the whole-sphere rows gain 0.8-3.5 points at K = 32 and 64, and every row but one loses 0.3-1.6 at K = 16
 (experiments/RESULTS.md, "Session 12").
 """
 
