@@ -7,7 +7,7 @@ CLIs) goes through it.
     obj = predictor.onboard(ref_images, ref_rotations)  # (K, H, W, 3), (K, 3, 3) -> Onboarded
     R = predictor.predict(obj, query_images)            # (Q, 3, 3) numpy
     R, attention = predictor.predict(obj, query_images, return_attention=True)   # attention (Q, K)
-    R, scores = predictor.predict(obj, query_images, return_scores=True)   # a net with a retrieval head: (Q, K)
+    R, scores = predictor.predict(obj, query_images, return_scores=True)   # (Q, K): a retrieval head's, else latent scores
     R_best = predictor.retrieve(obj, scores)            # the top-scored reference's rotation (Q, 3, 3)
     predictor.estimate                                  # how predict combines regression and retrieval (estimates.py)
     predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
@@ -272,7 +272,7 @@ class Predictor:
             )
         scored = return_scores or self.estimate != "regression"
         if scored and not self.net.retrieval_dim and onboarded.latents is None:
-            why = "scores" if return_scores else f"estimate {self.estimate!r}"
+            why = "scores" if return_scores else f"the scores of estimate {self.estimate!r}"
             raise ValueError(
                 f"Predictor.predict: {why} rank the references by their latents, and these "
                 "references were saved without them; onboard them again"
