@@ -541,7 +541,7 @@ def main(argv=None) -> None:
     elif args.command == "configure":
         configured = load(args.model)
         configured = configured.with_estimate(args.estimate or configured.estimate)
-        configured = configured.with_inplane_aug(args.inplane_aug or configured.inplane_aug)
+        configured = configured.with_inplane_aug(configured.inplane_policy(args.inplane_aug))
         print(
             f"wrote {args.model} with estimate {configured.estimate} and in-plane policy {configured.inplane_aug}"
             f" -> {configured.save(args.out)}"
