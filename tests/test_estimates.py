@@ -62,6 +62,9 @@ def test_bad_estimates_are_refused():
     with pytest.raises(ValueError, match="must be one of"):
         estimates.check_estimate("best")
     estimates.check_estimate("regression")
+    assert [estimates.uses_scores(e) for e in estimates.ESTIMATES] == [False] + [True] * (len(estimates.ESTIMATES) - 1)
+    with pytest.raises(ValueError, match="must be one of"):
+        estimates.uses_scores("best")
 
 
 def test_command_line_prints_the_spacing_of_fps_references(make_renders, capsys):

@@ -93,6 +93,10 @@ def test_the_inplane_policy_decides_from_the_references_and_is_saved(tmp_path):
     assert auto.onboard(images, upright).num_references == 6
     assert auto.onboard(images, rolled).num_references == 6 * len(inplane.INPLANE_ANGLES_DEG)
     assert auto.onboard(images, rolled, inplane_aug="never").num_references == 6
+    views, view_rotations = auto.reference_views(images, rolled)  # what onboard makes, as images
+    assert views.dtype == images.dtype and views.shape == (30, CROP, CROP, 3) and view_rotations.shape == (30, 3, 3)
+    np.testing.assert_allclose(view_rotations[12:18], rolled, atol=1e-6)  # angle-major: the 0 deg roll is third
+    assert auto.reference_views(images, upright)[0] is images
     auto.save(tmp_path / "auto")
     assert load_onboarded(tmp_path / "auto", encoder=_encoder())[0].inplane_aug == "auto"
     with pytest.raises(ValueError, match="policy must be one of"):

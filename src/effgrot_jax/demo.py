@@ -31,7 +31,7 @@ import ml_collections
 import numpy as np
 
 from data_gen import job
-from effgrot_jax import augment, datasets, encoders, inplane, photos, predictor, protocol, train, viz
+from effgrot_jax import augment, datasets, encoders, photos, predictor, protocol, train, viz
 from effgrot_jax.configs import tiny
 from effgrot_jax.validation import parse_counts
 
@@ -151,9 +151,7 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     print(protocol.format_table(results))
     obj = on_photos[0]
     ref_idx, query_idx = protocol.split_references(obj.rotations, k)
-    ref_crops, ref_rotations = inplane.apply_policy(
-        trained.inplane_policy(), obj.images[ref_idx], obj.rotations[ref_idx]
-    )
+    ref_crops, ref_rotations = trained.reference_views(obj.images[ref_idx], obj.rotations[ref_idx])
     onboarded = trained.onboard(ref_crops, ref_rotations, inplane_aug="never")  # one crop per reference, rolls included
     shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
     predicted, attention = trained.predict(onboarded, obj.query_images[shown_idx], return_attention=True)

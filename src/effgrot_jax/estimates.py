@@ -56,6 +56,12 @@ def check_estimate(estimate: str) -> None:
         raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
 
 
+def uses_scores(estimate: str) -> bool:
+    """Whether ``estimate`` needs the references' scores (every one but the regression)."""
+    check_estimate(estimate)
+    return estimate != "regression"
+
+
 def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotations: jax.Array) -> jax.Array:
     """Regressed rotations (Q, 3, 3), retrieval scores (Q, K), reference rotations (K, 3, 3) -> (Q, 3, 3)."""
     if estimate == "regression":

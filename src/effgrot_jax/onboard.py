@@ -90,7 +90,7 @@ def write_object(out, model: predictor.Predictor, crops: np.ndarray, ref_rotatio
     """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
     where the model's in-plane policy rolls them, the rolled copies are references and crops too."""
     out = Path(out)
-    crops, ref_rotations = inplane.apply_policy(model.inplane_policy(), crops, ref_rotations)
+    crops, ref_rotations = model.reference_views(crops, ref_rotations)
     onboarded = model.onboard(crops, ref_rotations, inplane_aug="never")
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)

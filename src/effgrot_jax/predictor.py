@@ -87,7 +87,7 @@ def _estimated(net, variables, onboarded, latents, return_attention, return_scor
     """model.predict (which checks concrete latents) with the rotations combined by ``estimate``, by the
     retrieval head's scores or, for a net without one, the latent scores (``baselines.latent_scores``),
     which ``return_scores`` returns too."""
-    wants_scores = return_scores or estimate != "regression"
+    wants_scores = return_scores or estimates.uses_scores(estimate)
     head = bool(net.retrieval_dim)
     out = model.predict(net, variables, onboarded.references, latents, return_attention, wants_scores and head)
     regressed, *extras = out if isinstance(out, tuple) else (out,)  # extras: [attention,] [head's scores]
@@ -177,6 +177,12 @@ class Predictor:
         (None: this model's :attr:`inplane_aug`)."""
         return inplane.wants_rolls(self.inplane_policy(policy), ref_rotations)
 
+    def reference_views(self, images, ref_rotations, inplane_aug: str | None = None):
+        """The references :meth:`onboard` makes of views (K, S, S, 3), (K, 3, 3) under the in-plane policy
+        ``inplane_aug`` (None: this model's): as given, or with their rolled copies (K' = 5K, angle-major),
+        images in their own dtype. Onboard the result with ``inplane_aug="never"`` to keep one crop per reference."""
+        return inplane.apply_policy(self.inplane_policy(inplane_aug), images, ref_rotations)
+
     def with_segmenter(self, segmenter: seg_lib.Segmenter | None) -> Predictor:
         """The same model with ``segmenter`` removing backgrounds before encoding (None: without one)."""
         return self._replace(segmenter=segmenter)
@@ -261,7 +267,7 @@ class Predictor:
         images = self._prepare(images, "images")
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
-        images, ref_rotations = inplane.apply_policy(self.inplane_policy(inplane_aug), images, ref_rotations)
+        images, ref_rotations = self.reference_views(images, ref_rotations, inplane_aug)
         return self.onboard_latents(self._encode(images), ref_rotations)
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
@@ -270,7 +276,7 @@ class Predictor:
                 "Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
                 f"its result, got {type(onboarded).__name__}"
             )
-        scored = return_scores or self.estimate != "regression"
+        scored = return_scores or estimates.uses_scores(self.estimate)
         if scored and not self.net.retrieval_dim and onboarded.latents is None:
             why = "scores" if return_scores else f"the scores of estimate {self.estimate!r}"
             raise ValueError(

@@ -41,7 +41,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from effgrot_jax import baselines, inplane, rotations, symmetry
+from effgrot_jax import baselines, rotations, symmetry
 from effgrot_jax.datasets.types import EvalObject
 
 METHODS = ("model", "oracle", "latent_nn")
@@ -184,7 +184,7 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
             raise ValueError(
                 f"object {obj_name!r}: in-plane rolled references need its images, and it has latents only"
             )
-        ref_images, ref_rotations = inplane.augment_inplane(pool.images[ref_idx], ref_rotations)
+        ref_images, ref_rotations = predictor.reference_views(pool.images[ref_idx], ref_rotations, inplane_aug)
         ref_latents = predictor.encode(ref_images)
     query_rotations = np.asarray(query_rotations, np.float32)
     stats = predictor.latent_stats
