@@ -7,6 +7,10 @@ in-plane-rotated copies of the query.
     python experiments/trust_scores.py --checkpoint src/effgrot_jax/pretrained/cpu \
         --data ~/.cache/effgrot_jax/data/procedural_test --max-objects 20 [--inplane] [--cache DIR]
 
+The references are onboarded as the model onboards them: by its estimate, and rolled in-plane where
+its policy (or ``--inplane-aug``) rolls them, so the scores are those ``python -m effgrot_jax.predict``
+flags by.
+
 Conditions per object: ``fpsK``, K FPS references over all views, every other view a query (the
 evaluation protocol), for each K in ``--refs``; ``holeK`` (``--hole K``, 0 to skip): K FPS
 references among the views seen from outside an azimuth wedge of ``HOLE_DEG`` degrees, so the
@@ -31,7 +35,7 @@ from effgrot_jax import confidence, inplane, protocol, rotations, viz
 NAME = "trust_scores"
 BAD_DEG = 30.0
 HOLE_DEG = 90.0
-CACHE_VERSION = 2  # bump when the scores computed per object change
+CACHE_VERSION = 3  # bump when the scores computed per object change
 ROLL_ANGLES_DEG = (-20.0, -10.0, 10.0, 20.0)
 SCORES = {
     "reference_gap": "angle to the nearest reference / reference spacing",
@@ -59,8 +63,9 @@ def conditions(view_rotations: np.ndarray, refs: list[int], hole: int) -> dict:
     return out
 
 
-def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool) -> dict:
-    """{condition: {"error": (Q,), score name: (Q,)}} for one ObjectViews."""
+def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool, inplane_aug: str | None = None) -> dict:
+    """{condition: {"error": (Q,), score name: (Q,)}} for one ObjectViews, the references onboarded as
+    the model does (its estimate; ``inplane_aug``, None: its in-plane policy, may roll them)."""
     latents = trained.encode(obj.images)
     rolled = (
         [trained.encode(inplane.rotate_inplane(obj.images, obj.rotations, a)[0]) for a in ROLL_ANGLES_DEG]
@@ -69,8 +74,8 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool) 
     )
     out = {}
     for label, (ref_idx, query_idx) in conditions(obj.rotations, refs, hole).items():
-        ref_rotations = obj.rotations[ref_idx]
-        args = (trained, latents[ref_idx], ref_rotations)
+        ref_latents, ref_rotations = protocol.reference_latents(trained, obj, latents, ref_idx, inplane_aug)
+        args = (trained, ref_latents, ref_rotations)
         predicted, attention = common.predict_latents(*args, latents[query_idx])
         out[label] = {
             "error": common.angle_deg(predicted, obj.rotations[query_idx]),
@@ -84,9 +89,12 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool) 
     return out
 
 
-def cached_object_scores(cache, trained, obj, refs: list[int], hole: int, with_inplane: bool) -> dict:
+def cached_object_scores(
+    cache, trained, obj, refs: list[int], hole: int, with_inplane: bool, inplane_aug: str | None = None
+) -> dict:
     """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` is given."""
-    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if with_inplane else "") + f"_v{CACHE_VERSION}"
+    settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if with_inplane else "")
+    settings += f"_{trained.estimate}_refs-{trained.inplane_policy(inplane_aug)}_v{CACHE_VERSION}"
     path = None if cache is None else Path(cache) / f"{obj.name}_{settings}.npz"
     if path is not None and path.is_file():
         with np.load(path) as stored:
@@ -95,7 +103,7 @@ def cached_object_scores(cache, trained, obj, refs: list[int], hole: int, with_i
                 label, name = key.split("/", 1)
                 scores.setdefault(label, {})[name] = stored[key]
             return scores
-    scores = object_scores(trained, obj, refs, hole, with_inplane)
+    scores = object_scores(trained, obj, refs, hole, with_inplane, inplane_aug)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp.npz")
@@ -188,6 +196,7 @@ def main(argv: list[str]) -> dict:
         help="objects the thresholds are chosen on (default: the first half)",
     )
     parser.add_argument("--cache", default=None, help="folder keeping each object's scores, reused by a rerun")
+    inplane.add_policy_argument(parser)
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     trained = common.load_checkpoint(args.checkpoint)
@@ -197,12 +206,15 @@ def main(argv: list[str]) -> dict:
         raise ValueError(f"`--calibration-objects` must be between 1 and {len(objects) - 1}, got {n_calib}")
     per_object = {}
     for number, obj in enumerate(objects):
-        per_object[obj.name] = cached_object_scores(args.cache, trained, obj, refs, args.hole, args.inplane)
+        per_object[obj.name] = cached_object_scores(
+            args.cache, trained, obj, refs, args.hole, args.inplane, args.inplane_aug
+        )
         print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
     names = [obj.name for obj in objects]
     table, thresholds = report(per_object, names[:n_calib], names[n_calib:])
     body = (
-        f"Checkpoint `{args.checkpoint}` (step {trained.step}); `{args.data}` split `{args.split}`: thresholds chosen "
+        f"Checkpoint `{args.checkpoint}` (step {trained.step}, estimate `{trained.estimate}`, in-plane policy "
+        f"`{trained.inplane_policy(args.inplane_aug)}`); `{args.data}` split `{args.split}`: thresholds chosen "
         f"on the first {n_calib} objects (pooled over the conditions), reported on the other {len(names) - n_calib}. "
         f"A query is bad when its error exceeds {BAD_DEG:g} degrees and flagged when its score exceeds the "
         f"threshold. Conditions: `fpsK` K FPS references over all views; `holeK` K FPS references from outside a "

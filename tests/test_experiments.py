@@ -207,6 +207,21 @@ def test_fig_threshold(workspace, trained):
         assert values == sorted(values)  # accuracy cannot fall as the threshold grows
 
 
+def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, trained, tmp_path):
+    args = ["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8", "--hole", "0"]
+    args += ["--cache", str(tmp_path / "cache"), *outputs(workspace)]
+    never, always = (script("trust_scores").main([*args, "--inplane-aug", p]) for p in ("never", "always"))
+    assert len(list((tmp_path / "cache").glob("*_refs-never_*.npz"))) == 2
+    assert len(list((tmp_path / "cache").glob("*_refs-always_*.npz"))) == 2
+    name = next(iter(never["per_object"]))
+    plain, rolled = never["per_object"][name]["fps4"], always["per_object"][name]["fps4"]
+    chex.assert_equal_shape([plain["error"], rolled["error"], rolled["attention_spread_deg"]])
+    assert not np.allclose(plain["attention_entropy"], rolled["attention_entropy"])  # over 20 references, not 4
+    again = script("trust_scores").main([*args, "--inplane-aug", "always"])  # read back from the cache
+    np.testing.assert_array_equal(again["per_object"][name]["fps4"]["error"], rolled["error"])
+    assert "in-plane policy `always`" in common.read_section(workspace["results"], "trust_scores_test")
+
+
 def test_accuracy_curve_averages_objects():
     fig_threshold = script("fig_threshold")
     errors = {"a": {"model": np.array([1.0, 20.0])}, "b": {"model": np.array([1.0, 1.0, 1.0, 40.0])}}

@@ -160,6 +160,19 @@ def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
     return predictor.encode(pool.images), None if query_images is None else predictor.encode(query_images)
 
 
+def reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug: str | None = None):
+    """Latents (K', h, w, C) and rotations (K', 3, 3) float32 of the references ``ref_idx`` of a view
+    pool (``ObjectViews``, its latents (V, h, w, C)), as the predictor onboards them: the pool's own
+    latents, or where ``inplane_aug`` (None: the predictor's policy) rolls them, the rolled views'."""
+    ref_rotations = np.asarray(pool.rotations[ref_idx], np.float32)
+    if not predictor.rolls_references(ref_rotations, inplane_aug):
+        return pool_latents[ref_idx], ref_rotations
+    if pool.images is None:
+        raise ValueError(f"object {pool.name!r}: in-plane rolled references need its images, and it has latents only")
+    ref_images, ref_rotations = predictor.reference_views(pool.images[ref_idx], ref_rotations, inplane_aug)
+    return predictor.encode(ref_images), ref_rotations
+
+
 def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, latents=None) -> dict:
     """Every method's predictions for one object with ``k`` references.
 
@@ -178,14 +191,7 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
     else:
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
-    ref_latents, ref_rotations = pool_latents[ref_idx], np.asarray(pool.rotations[ref_idx], np.float32)
-    if predictor.rolls_references(ref_rotations, inplane_aug):
-        if pool.images is None:
-            raise ValueError(
-                f"object {obj_name!r}: in-plane rolled references need its images, and it has latents only"
-            )
-        ref_images, ref_rotations = predictor.reference_views(pool.images[ref_idx], ref_rotations, inplane_aug)
-        ref_latents = predictor.encode(ref_images)
+    ref_latents, ref_rotations = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
     query_rotations = np.asarray(query_rotations, np.float32)
     stats = predictor.latent_stats
     onboarded = predictor.onboard_latents(ref_latents, ref_rotations)
