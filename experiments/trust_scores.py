@@ -18,7 +18,8 @@ wedge's queries lie outside the references' coverage (the paper's Figure 4 D fai
 threshold of each score is chosen on the first ``--calibration-objects`` objects, pooled over
 the conditions (the one maximising caught share minus wrongly-flagged share), and reported on the
 others: the share of queries with error > 30 degrees it flags (caught) and the share of the others
-it flags too (good flagged), with the threshold-free AUROC beside.
+it flags too (good flagged), with the threshold-free AUROC beside. The flag ``predict`` ships
+(``confidence.FLAG_SCORE`` above ``confidence.FLAG_THRESHOLD``) is reported at its own threshold too.
 """
 
 from __future__ import annotations
@@ -152,17 +153,20 @@ def report(per_object: dict, calibration: list[str], held_out: list[str]) -> tup
     names = [s for s in SCORES if s in calib]
     thresholds = {s: choose_threshold(calib[s], calib["error"] > BAD_DEG) for s in names}
     labels = list(per_object[held_out[0]])
+    rated = [(s, SCORES[s], thresholds[s]) for s in names]
+    # What python -m effgrot_jax.predict flags by, beside the threshold these objects would choose.
+    rated += [(confidence.FLAG_SCORE, f"{SCORES[confidence.FLAG_SCORE]}, the shipped flag", confidence.FLAG_THRESHOLD)]
     rows = []
-    for s in names:
+    for s, title, threshold in rated:
         for label in [None, *labels]:
             data = pooled(per_object, held_out, label)
             bad = data["error"] > BAD_DEG
-            caught, wrong = flag_rates(data[s], bad, thresholds[s])
+            caught, wrong = flag_rates(data[s], bad, threshold)
             rows.append(
                 [
-                    SCORES[s],
+                    title,
                     label or "all",
-                    f"{thresholds[s]:.3g}",
+                    f"{threshold:.3g}",
                     int(bad.sum()),
                     len(bad),
                     caught,

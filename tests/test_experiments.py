@@ -20,7 +20,7 @@ from conftest import write_renders
 
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint, rotations
+from effgrot_jax import checkpoint, confidence, rotations
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -219,7 +219,11 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     assert not np.allclose(plain["attention_entropy"], rolled["attention_entropy"])  # over 20 references, not 4
     again = script("trust_scores").main([*args, "--inplane-aug", "always"])  # read back from the cache
     np.testing.assert_array_equal(again["per_object"][name]["fps4"]["error"], rolled["error"])
-    assert "in-plane policy `always`" in common.read_section(workspace["results"], "trust_scores_test")
+    section = common.read_section(workspace["results"], "trust_scores_test")
+    assert "in-plane policy `always`" in section
+    ((header, *rows),) = common.parse_markdown_tables(section)
+    shipped = [row for row in rows if row[0].endswith("the shipped flag")]
+    assert len(shipped) == 1 + 2 and {row[2] for row in shipped} == {f"{confidence.FLAG_THRESHOLD:.3g}"}
 
 
 def test_accuracy_curve_averages_objects():
