@@ -18,8 +18,8 @@ wedge's queries lie outside the references' coverage (the paper's Figure 4 D fai
 threshold of each score is chosen on the first ``--calibration-objects`` objects, pooled over
 the conditions (the one maximising caught share minus wrongly-flagged share), and reported on the
 others: the share of queries with error > 30 degrees it flags (caught) and the share of the others
-it flags too (good flagged), with the threshold-free AUROC beside. The flag ``predict`` ships
-(``confidence.FLAG_SCORE`` above ``confidence.FLAG_THRESHOLD``) is reported at its own threshold too.
+it flags too (good flagged), with the threshold-free AUROC beside. The model's own flag
+(``confidence.FLAG_SCORE`` above its ``flag_threshold``, what ``predict`` flags by) is reported too.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ from effgrot_jax import confidence, inplane, protocol, rotations, viz
 NAME = "trust_scores"
 BAD_DEG = 30.0
 HOLE_DEG = 90.0
-CACHE_VERSION = 3  # bump when the scores computed per object change
+CACHE_VERSION = 4  # bump when the scores computed per object change
 ROLL_ANGLES_DEG = (-20.0, -10.0, 10.0, 20.0)
 SCORES = {
     "reference_gap": "angle to the nearest reference / reference spacing",
@@ -146,7 +146,7 @@ def pooled(per_object: dict, names, label=None) -> dict:
     return {key: np.concatenate([e[key] for e in entries]) for key in entries[0]}
 
 
-def report(per_object: dict, calibration: list[str], held_out: list[str]) -> tuple[str, dict]:
+def report(per_object: dict, calibration: list[str], held_out: list[str], flag_threshold: float) -> tuple[str, dict]:
     calib = pooled(per_object, calibration)
     if not (calib["error"] > BAD_DEG).any():
         raise ValueError(f"the calibration objects have no query with error > {BAD_DEG:g} deg: use more objects")
@@ -155,7 +155,7 @@ def report(per_object: dict, calibration: list[str], held_out: list[str]) -> tup
     labels = list(per_object[held_out[0]])
     rated = [(s, SCORES[s], thresholds[s]) for s in names]
     # What python -m effgrot_jax.predict flags by, beside the threshold these objects would choose.
-    rated += [(confidence.FLAG_SCORE, f"{SCORES[confidence.FLAG_SCORE]}, the shipped flag", confidence.FLAG_THRESHOLD)]
+    rated += [(confidence.FLAG_SCORE, f"{SCORES[confidence.FLAG_SCORE]}, the model's flag", flag_threshold)]
     rows = []
     for s, title, threshold in rated:
         for label in [None, *labels]:
@@ -215,7 +215,7 @@ def main(argv: list[str]) -> dict:
         )
         print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
     names = [obj.name for obj in objects]
-    table, thresholds = report(per_object, names[:n_calib], names[n_calib:])
+    table, thresholds = report(per_object, names[:n_calib], names[n_calib:], trained.flag_threshold)
     body = (
         f"Checkpoint `{args.checkpoint}` (step {trained.step}, estimate `{trained.estimate}`, in-plane policy "
         f"`{trained.inplane_policy(args.inplane_aug)}`); `{args.data}` split `{args.split}`: thresholds chosen "

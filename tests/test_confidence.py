@@ -30,11 +30,29 @@ def test_attention_entropy_is_zero_for_one_reference_and_one_for_uniform():
         confidence.attention_entropy(np.ones((3, 1)))
 
 
-def test_attention_spread_weighs_the_angles_to_the_references():
-    refs = _about_z([0.0, 40.0, 80.0])
+def _about_x(deg):
+    """Rotations about the camera x axis: each one a different viewpoint."""
+    z_to_x = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    return z_to_x @ _about_z(deg) @ z_to_x.T
+
+
+def test_attention_spread_weighs_the_angles_to_the_viewpoints():
+    refs = _about_x([0.0, 40.0, 80.0])
     attention = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.0]])
-    spread = confidence.attention_spread_deg(_about_z([0.0, 20.0]), attention, refs)
+    spread = confidence.attention_spread_deg(_about_x([0.0, 20.0]), attention, refs)
     np.testing.assert_allclose(spread, [0.0, 20.0], atol=0.05)
+    # Rolled copies of those references are their viewpoints: attention shared among the copies of
+    # the right one, as among the rolled copies of the answer, costs nothing.
+    images = np.zeros((3, 8, 8, 3), np.uint8)
+    _, rolled = inplane.augment_inplane(images, refs.astype(np.float32))
+    np.testing.assert_array_equal(confidence.viewpoints(rolled), np.tile(np.arange(3), 5))
+    shared = np.zeros((2, 15))
+    shared[0, 0::3] = 0.2  # the five copies of reference 0
+    shared[1, [0, 1]] = 0.5
+    predicted = np.stack([rolled[3], _about_x(20.0)])  # reference 0 rolled by -20 deg; between 0 and 1
+    np.testing.assert_allclose(confidence.attention_spread_deg(predicted, shared, rolled), [0.0, 20.0], atol=0.05)
+    per_reference = np.sum(shared * np.rad2deg(rotations.pairwise_angles_np(predicted, rolled)), axis=1)
+    np.testing.assert_allclose(per_reference[0], 0.2 * (20 + 0 + 20 + 40 + 60), atol=0.05)  # what it is not
 
 
 def test_inplane_disagreement_undoes_the_roll_of_rotate_inplane():

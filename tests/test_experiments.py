@@ -222,8 +222,8 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     section = common.read_section(workspace["results"], "trust_scores_test")
     assert "in-plane policy `always`" in section
     ((header, *rows),) = common.parse_markdown_tables(section)
-    shipped = [row for row in rows if row[0].endswith("the shipped flag")]
-    assert len(shipped) == 1 + 2 and {row[2] for row in shipped} == {f"{confidence.FLAG_THRESHOLD:.3g}"}
+    flagged = [row for row in rows if row[0].endswith("the model's flag")]
+    assert len(flagged) == 1 + 2 and {row[2] for row in flagged} == {f"{confidence.FLAG_THRESHOLD:.3g}"}  # its default
 
 
 def test_accuracy_curve_averages_objects():

@@ -41,9 +41,12 @@ def _predict_errors(object_dir, photos_dir, R_true, tmp_path, convention="opencv
     )
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert [line["image"].rsplit("/", 1)[1] for line in lines] == [f"{v:03d}.png" for v in range(len(R_true))]
+    threshold = onboard.load_object(object_dir).predictor.flag_threshold  # the model's own
     for line in lines:
         assert line["convention"] == convention and line["time_ms"] > 0
         assert {"score", "value", "threshold", "trusted"} <= set(line["confidence"])
+        assert line["confidence"]["threshold"] == threshold
+        assert line["confidence"]["trusted"] == (line["confidence"]["value"] <= threshold)
         np.testing.assert_allclose(conventions.quaternion_to_matrix(line["quaternion"]), line["R"], atol=1e-4)
     R = conventions.to_opencv(np.array([line["R"] for line in lines]), convention)
     return np.degrees(np.diag(rotations.pairwise_angles_np(R, R_true)))

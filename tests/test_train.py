@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import configs, latent_cache, model, predictor, protocol, rotations, segmenter, train
+from effgrot_jax import confidence, configs, latent_cache, model, predictor, protocol, rotations, segmenter, train
 from effgrot_jax.configs import tiny
 from effgrot_jax.datasets import renders
 
@@ -200,15 +200,22 @@ def test_inference_export_round_trips(reference_run, tmp_path):
     # configure changes what it is given and keeps the rest.
     predictor.main(["configure", str(tmp_path / "export"), str(tmp_path / "c"), "--estimate", "checked_regression"])
     predictor.main(["configure", str(tmp_path / "c"), str(tmp_path / "c"), "--inplane-aug", "auto"])
+    predictor.main(["configure", str(tmp_path / "c"), str(tmp_path / "c"), "--flag-threshold", "57.5"])
     configured = predictor.load(tmp_path / "c")
     assert (configured.estimate, configured.inplane_aug) == ("checked_regression", "auto")
+    assert configured.flag_threshold == 57.5
     chex.assert_trees_all_close(configured.variables, exported.variables, atol=0)
-    # Folders written before the in-plane policy was saved onboard without rolls.
+    assert exported.flag_threshold == confidence.FLAG_THRESHOLD
+    with pytest.raises(ValueError, match="flag_threshold"):
+        configured.with_flag_threshold(-1.0)
+    # Folders written before the in-plane policy and the flag threshold were saved onboard without
+    # rolls and flag at the default threshold.
     meta_path = tmp_path / "c" / "predictor.json"
     meta = json.loads(meta_path.read_text())
-    del meta["inplane_aug"]
+    del meta["inplane_aug"], meta["flag_threshold"]
     meta_path.write_text(json.dumps(meta))
-    assert predictor.load(tmp_path / "c").inplane_aug == "never"
+    old = predictor.load(tmp_path / "c")
+    assert (old.inplane_aug, old.flag_threshold) == ("never", confidence.FLAG_THRESHOLD)
 
 
 def test_attached_segmenter_is_saved_loaded_and_used(reference_run, tmp_path):

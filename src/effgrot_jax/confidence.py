@@ -11,7 +11,7 @@
   query, rolled back, lie from the prediction for the query itself.
 
 ``experiments/trust_scores.py`` measures which of them catches errors above 30 degrees; the
-flag of ``python -m effgrot_jax.predict`` uses the winner at its measured threshold.
+flag of ``python -m effgrot_jax.predict`` uses the winner at the model's measured threshold.
 Numpy only.
 """
 
@@ -21,9 +21,10 @@ import numpy as np
 
 from effgrot_jax import rotations
 
-# The flag of ``python -m effgrot_jax.predict``: "not trusted" when this score exceeds the threshold,
-# chosen on 10 procedural test objects (16/32/64 FPS references and a coverage hole) by
-# experiments/trust_scores.py, the best of the candidates there (experiments/RESULTS.md).
+# The flag of ``python -m effgrot_jax.predict``: "not trusted" when this score exceeds the model's
+# ``Predictor.flag_threshold``, the best of the candidates of experiments/trust_scores.py
+# (experiments/RESULTS.md). FLAG_THRESHOLD is the default: the threshold chosen for pretrained/cpu on 10
+# procedural test objects (16/32/64 FPS references and a coverage hole). Each model's own is chosen the same way.
 FLAG_SCORE, FLAG_THRESHOLD = "attention_spread_deg", 44.5
 
 
@@ -54,11 +55,22 @@ def attention_entropy(attention) -> np.ndarray:
     return -np.sum(p * np.log(np.clip(p, 1e-12, None)), axis=1) / np.log(p.shape[1])
 
 
+def viewpoints(ref_rotations) -> np.ndarray:
+    """(K,) int: for each reference (K, 3, 3), the first reference sharing its camera axis. In-plane
+    rolled copies of a view (inplane.py) are one viewpoint; so are estimates.reference_spacing_deg's."""
+    axes = np.asarray(ref_rotations, np.float64)[:, 2, :]  # each camera's viewing axis in object coordinates
+    return np.argmax(axes @ axes.T > 1.0 - 1e-6, axis=1)  # within about 0.1 deg
+
+
 def attention_spread_deg(predicted, attention, ref_rotations) -> np.ndarray:
-    """Sum over references of attention (Q, K) times the angle (degrees) from each prediction
-    (Q, 3, 3) to that reference (K, 3, 3): (Q,)."""
+    """Sum over viewpoints of the attention (Q, K) on their references times the angle (degrees) from
+    each prediction (Q, 3, 3) to the nearest of them (K, 3, 3): (Q,). A viewpoint is usually one
+    reference; rolled copies of a view (:func:`viewpoints`) are one, so attention shared among them
+    costs nothing where one of them agrees with the answer."""
     angles = np.rad2deg(rotations.pairwise_angles_np(predicted, ref_rotations))
-    return np.sum(np.asarray(attention, np.float64) * angles, axis=1)
+    attention = np.asarray(attention, np.float64)
+    groups = viewpoints(ref_rotations)
+    return sum(attention[:, groups == g].sum(1) * angles[:, groups == g].min(1) for g in np.unique(groups))
 
 
 def scores(predicted, attention, ref_rotations) -> dict[str, np.ndarray]:

@@ -82,7 +82,16 @@ def predict_batch(obj: OnboardedObject, photos, margin: float) -> dict:
     R_crop, attention = obj.predictor.predict(obj.onboarded, crops, return_attention=True)
     R = (R_ray @ R_crop).astype(np.float32)  # back to each photo's own camera
     scores = confidence.scores(R_crop, attention, obj.onboarded.rotations)
-    return {"crops": crops, "R": R, "R_crop": R_crop, "R_ray": R_ray, "attention": attention, "scores": scores}
+    flag = obj.predictor.flag_threshold
+    return {
+        "crops": crops,
+        "R": R,
+        "R_crop": R_crop,
+        "R_ray": R_ray,
+        "attention": attention,
+        "scores": scores,
+        "flag": flag,
+    }
 
 
 def records(photos, out: dict, convention: str, time_ms: float) -> list[dict]:
@@ -91,7 +100,7 @@ def records(photos, out: dict, convention: str, time_ms: float) -> list[dict]:
     quaternions = conventions.matrix_to_quaternion(R_out)
     lines = []
     for i, photo in enumerate(photos):
-        value = float(out["scores"][confidence.FLAG_SCORE][i])
+        value, threshold = float(out["scores"][confidence.FLAG_SCORE][i]), out["flag"]
         line = {
             "image": str(photo.image),
             "R": np.round(R_out[i], 6).tolist(),
@@ -100,8 +109,8 @@ def records(photos, out: dict, convention: str, time_ms: float) -> list[dict]:
             "confidence": {
                 "score": confidence.FLAG_SCORE,
                 "value": round(value, 4),
-                "threshold": confidence.FLAG_THRESHOLD,
-                "trusted": value <= confidence.FLAG_THRESHOLD,
+                "threshold": threshold,
+                "trusted": value <= threshold,
             },
             "scores": {name: round(float(v[i]), 4) for name, v in out["scores"].items()},
             "time_ms": round(time_ms, 2),

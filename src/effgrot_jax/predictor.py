@@ -28,11 +28,11 @@ onboarded object: ``variables.safetensors`` (params and latent_stats, flattened 
 reference rotations), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
-``segmenter``, ``inplane_aug``), each written atomically, ``predictor.json`` last.
+``segmenter``, ``inplane_aug``, ``flag_threshold``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
-    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P   # MODEL with E and/or P
+    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T   # any of them
 """
 
 from __future__ import annotations
@@ -50,7 +50,18 @@ import numpy as np
 from flax import traverse_util
 from safetensors.numpy import load_file
 
-from effgrot_jax import baselines, checkpoint, crop_camera, encoders, estimates, inplane, model, rotations, validation
+from effgrot_jax import (
+    baselines,
+    checkpoint,
+    confidence,
+    crop_camera,
+    encoders,
+    estimates,
+    inplane,
+    model,
+    rotations,
+    validation,
+)
 from effgrot_jax import segmenter as seg_lib
 from effgrot_jax.batching import map_in_chunks
 from effgrot_jax.files import write_bytes_atomic, write_safetensors_atomic
@@ -114,7 +125,9 @@ class Predictor:
     rotation (:mod:`effgrot_jax.estimates`; a net without the head scores references by their latents).
     ``segmenter``: if given, every crop (references and queries) has its background removed by it
     before the encoder sees it (:mod:`effgrot_jax.segmenter`). ``inplane_aug``: the policy by which
-    :meth:`onboard` adds in-plane rolled copies of the references (:data:`inplane.POLICIES`)."""
+    :meth:`onboard` adds in-plane rolled copies of the references (:data:`inplane.POLICIES`).
+    ``flag_threshold``: above it, ``confidence.FLAG_SCORE`` marks a prediction not to be trusted (``predict``'s
+    flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``."""
 
     def __init__(
         self,
@@ -127,9 +140,12 @@ class Predictor:
         estimate: str = "regression",
         segmenter: seg_lib.Segmenter | None = None,
         inplane_aug: str = "never",
+        flag_threshold: float = confidence.FLAG_THRESHOLD,
     ):
         estimates.check_estimate(estimate)
         inplane.check_policy(inplane_aug)
+        if not (np.isfinite(flag_threshold) and flag_threshold > 0):
+            raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
         if crop_size <= 0 or crop_size % encoders.DOWNSAMPLING:
             raise ValueError(f"`crop_size` must be a positive multiple of {encoders.DOWNSAMPLING}, got {crop_size}")
         channels, in_features = model.latent_channels(variables), model.latent_features(variables)
@@ -142,7 +158,7 @@ class Predictor:
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
-        self.inplane_aug = inplane_aug
+        self.inplane_aug, self.flag_threshold = inplane_aug, float(flag_threshold)
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
 
@@ -157,6 +173,7 @@ class Predictor:
             estimate=self.estimate,
             segmenter=self.segmenter,
             inplane_aug=self.inplane_aug,
+            flag_threshold=self.flag_threshold,
         )
         return Predictor(**{**fields, **changes})
 
@@ -167,6 +184,10 @@ class Predictor:
     def with_inplane_aug(self, policy: str) -> Predictor:
         """The same model, onboarding by the in-plane augmentation ``policy`` (inplane.POLICIES)."""
         return self._replace(inplane_aug=policy)
+
+    def with_flag_threshold(self, threshold: float) -> Predictor:
+        """The same model, flagging predictions whose ``confidence.FLAG_SCORE`` exceeds ``threshold``."""
+        return self._replace(flag_threshold=threshold)
 
     def inplane_policy(self, policy: str | None = None) -> str:
         """``policy``, or this model's :attr:`inplane_aug` where it is None."""
@@ -373,6 +394,7 @@ class Predictor:
             "estimate": self.estimate,
             "segmenter": self.segmenter is not None,
             "inplane_aug": self.inplane_aug,
+            "flag_threshold": self.flag_threshold,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -469,7 +491,10 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     estimate = meta.get("estimate", "regression")  # written since the retrieval head; before it, regression
     seg = seg_lib.load(path) if meta.get("segmenter") else None  # written since the segmenter; before it, none
     policy = meta.get("inplane_aug", "never")  # written since session 11; before it, never
-    predictor = Predictor(net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy)
+    flag = meta.get("flag_threshold", confidence.FLAG_THRESHOLD)  # written since session 13; before it, the constant
+    predictor = Predictor(
+        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag_threshold=flag
+    )
     if meta["num_references"] is None:
         return predictor, None
     arrays = as_jax(load_file(str(path / REFERENCES)))
@@ -535,6 +560,7 @@ def main(argv=None) -> None:
     configure.add_argument("out", help="output folder (may be MODEL)")
     configure.add_argument("--estimate", choices=estimates.ESTIMATES, help="default: MODEL's")
     configure.add_argument("--inplane-aug", choices=inplane.POLICIES, help="default: MODEL's")
+    configure.add_argument("--flag-threshold", type=float, help="predict's trust flag (experiments/trust_scores.py)")
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -548,9 +574,10 @@ def main(argv=None) -> None:
         configured = load(args.model)
         configured = configured.with_estimate(args.estimate or configured.estimate)
         configured = configured.with_inplane_aug(configured.inplane_policy(args.inplane_aug))
+        configured = configured.with_flag_threshold(args.flag_threshold or configured.flag_threshold)
         print(
-            f"wrote {args.model} with estimate {configured.estimate} and in-plane policy {configured.inplane_aug}"
-            f" -> {configured.save(args.out)}"
+            f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug}"
+            f" and flag threshold {configured.flag_threshold:g} -> {configured.save(args.out)}"
         )
     else:
         averaged = average(load(args.first), load(args.second), args.weight)
