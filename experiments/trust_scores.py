@@ -224,11 +224,11 @@ def main(argv: list[str]) -> dict:
         f"threshold. Conditions: `fpsK` K FPS references over all views; `holeK` K FPS references from outside a "
         f"{HOLE_DEG:g}-degree azimuth wedge (queries everywhere).\n\n{table}"
     )
-    section = f"{NAME}_{Path(args.data).name}" + ("_inplane" if args.inplane else "")
+    section = f"{NAME}_{Path(args.checkpoint).name}_{Path(args.data).name}" + ("_inplane" if args.inplane else "")
     common.write_section(
         args.results,
         section,
-        f"Which score flags errors above 30 degrees ({Path(args.data).name})",
+        f"Which score flags errors above 30 degrees ({Path(args.checkpoint).name}, {Path(args.data).name})",
         body,
         common.command_line(NAME, argv),
     )

@@ -219,7 +219,7 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     assert not np.allclose(plain["attention_entropy"], rolled["attention_entropy"])  # over 20 references, not 4
     again = script("trust_scores").main([*args, "--inplane-aug", "always"])  # read back from the cache
     np.testing.assert_array_equal(again["per_object"][name]["fps4"]["error"], rolled["error"])
-    section = common.read_section(workspace["results"], "trust_scores_test")
+    section = common.read_section(workspace["results"], f"trust_scores_{trained.name}_test")
     assert "in-plane policy `always`" in section
     ((header, *rows),) = common.parse_markdown_tables(section)
     flagged = [row for row in rows if row[0].endswith("the model's flag")]
