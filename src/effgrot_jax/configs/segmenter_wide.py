@@ -4,6 +4,11 @@ the FLOPs) and 4,000 steps (segmenter_long.py: 6,000), so that it trains in abou
     python -m effgrot_jax.train_segmenter --config configs/segmenter_wide.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
         --workdir ~/.cache/effgrot_jax/runs/segmenter_wide
+
+Measured in session 13, on 2 cores beside other jobs: 87 minutes. Validation IoU 0.848 at step 1,000, 0.894 at 2,250 and 0.918
+at 4,000 (segmenter_long.py: 0.910 at 6,000). Attached to the shipped default's net in place of segmenter_long's segmenter, it
+gains 0.3-1.9 points on the procedural photo rows and loses up to 1.9 on the real meshes (experiments/RESULTS.md, "Session 13"):
+tried, not shipped.
 """
 
 import ml_collections
