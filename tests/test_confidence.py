@@ -46,6 +46,8 @@ def test_attention_spread_weighs_the_angles_to_the_viewpoints():
     images = np.zeros((3, 8, 8, 3), np.uint8)
     _, rolled = inplane.augment_inplane(images, refs.astype(np.float32))
     np.testing.assert_array_equal(confidence.viewpoints(rolled), np.tile(np.arange(3), 5))
+    rounded = np.round(np.asarray(rotations.random_rotations(jax.random.key(3), (6,)), np.float64), 4)  # as typed in
+    np.testing.assert_array_equal(confidence.viewpoints(rounded), np.arange(6))
     shared = np.zeros((2, 15))
     shared[0, 0::3] = 0.2  # the five copies of reference 0
     shared[1, [0, 1]] = 0.5

@@ -20,7 +20,7 @@ from conftest import write_renders
 
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint, confidence, rotations
+from effgrot_jax import checkpoint, predictor, rotations
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -208,7 +208,9 @@ def test_fig_threshold(workspace, trained):
 
 
 def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, trained, tmp_path):
-    args = ["--checkpoint", str(trained), "--data", str(workspace["test"]), "--refs", "4,8", "--hole", "0"]
+    flagged_model = tmp_path / "flagged"  # the trained run with a flag threshold of its own
+    predictor.main(["configure", str(trained), str(flagged_model), "--flag-threshold", "50"])
+    args = ["--checkpoint", str(flagged_model), "--data", str(workspace["test"]), "--refs", "4,8", "--hole", "0"]
     args += ["--cache", str(tmp_path / "cache"), *outputs(workspace)]
     never, always = (script("trust_scores").main([*args, "--inplane-aug", p]) for p in ("never", "always"))
     assert len(list((tmp_path / "cache").glob("*_refs-never_*.npz"))) == 2
@@ -219,11 +221,11 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     assert not np.allclose(plain["attention_entropy"], rolled["attention_entropy"])  # over 20 references, not 4
     again = script("trust_scores").main([*args, "--inplane-aug", "always"])  # read back from the cache
     np.testing.assert_array_equal(again["per_object"][name]["fps4"]["error"], rolled["error"])
-    section = common.read_section(workspace["results"], f"trust_scores_{trained.name}_test")
+    section = common.read_section(workspace["results"], "trust_scores_flagged_test")
     assert "in-plane policy `always`" in section
     ((header, *rows),) = common.parse_markdown_tables(section)
     flagged = [row for row in rows if row[0].endswith("the model's flag")]
-    assert len(flagged) == 1 + 2 and {row[2] for row in flagged} == {f"{confidence.FLAG_THRESHOLD:.3g}"}  # its default
+    assert len(flagged) == 1 + 2 and {row[2] for row in flagged} == {"50"}
 
 
 def test_accuracy_curve_averages_objects():

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from effgrot_jax import conventions, onboard, predict, rotations
+from effgrot_jax import conventions, onboard, predict, predictor, rotations
 
 pytest.importorskip("pyrender")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
@@ -23,6 +23,8 @@ def mug(tmp_path_factory):
 
 def _predict_errors(object_dir, photos_dir, R_true, tmp_path, convention="opencv"):
     out = tmp_path / f"poses_{convention}.jsonl"
+    # predict flags at the object's own threshold, which configure sets without losing the object.
+    predictor.main(["configure", str(object_dir), str(object_dir), "--flag-threshold", "50"])
     predict.main(
         [
             "--object",
@@ -41,7 +43,8 @@ def _predict_errors(object_dir, photos_dir, R_true, tmp_path, convention="opencv
     )
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     assert [line["image"].rsplit("/", 1)[1] for line in lines] == [f"{v:03d}.png" for v in range(len(R_true))]
-    threshold = onboard.load_object(object_dir).predictor.flag_threshold  # the model's own
+    threshold = onboard.load_object(object_dir).predictor.flag_threshold
+    assert threshold == 50.0
     for line in lines:
         assert line["convention"] == convention and line["time_ms"] > 0
         assert {"score", "value", "threshold", "trusted"} <= set(line["confidence"])

@@ -6,7 +6,7 @@
 - :func:`attention_entropy`: entropy of the last layer's attention over the references,
   divided by ``log K`` (0: one reference, 1: uniform).
 - :func:`attention_spread_deg`: the attention-weighted mean angle from the prediction to the
-  references: small when the references the query attends to agree with its answer.
+  references' viewpoints: small when the references the query attends to agree with its answer.
 - :func:`inplane_disagreement_deg`: how far the predictions for in-plane-rotated copies of the
   query, rolled back, lie from the prediction for the query itself.
 
@@ -57,9 +57,11 @@ def attention_entropy(attention) -> np.ndarray:
 
 def viewpoints(ref_rotations) -> np.ndarray:
     """(K,) int: for each reference (K, 3, 3), the first reference sharing its camera axis. In-plane
-    rolled copies of a view (inplane.py) are one viewpoint; so are estimates.reference_spacing_deg's."""
+    rolled copies of a view (inplane.py) are one viewpoint, as in estimates.reference_spacing_deg."""
     axes = np.asarray(ref_rotations, np.float64)[:, 2, :]  # each camera's viewing axis in object coordinates
-    return np.argmax(axes @ axes.T > 1.0 - 1e-6, axis=1)  # within about 0.1 deg
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    same = (axes @ axes.T > 1.0 - 1e-6) | np.eye(len(axes), dtype=bool)  # within about 0.1 deg; each is its own
+    return np.argmax(same, axis=1)
 
 
 def attention_spread_deg(predicted, attention, ref_rotations) -> np.ndarray:

@@ -508,7 +508,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
 def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
     """``(1 - weight) * first + weight * second``, parameter by parameter (a weight-space average of
     two fine-tunes of one model); both must share net, encoder and latent statistics. Keeps
-    ``second``'s config, step, estimate, segmenter and in-plane policy."""
+    ``second``'s config, step, estimate, segmenter, in-plane policy and flag threshold."""
     if not 0.0 <= weight <= 1.0:
         raise ValueError(f"`weight` must be in [0, 1], got {weight}")
     if first.net != second.net or first.crop_size != second.crop_size:
@@ -555,7 +555,11 @@ def main(argv=None) -> None:
     attach.add_argument(
         "--no-recentre", action="store_true", help="remove backgrounds but leave the crops where they are"
     )
-    configure = sub.add_parser("configure", help="write MODEL with another estimate and/or in-plane policy")
+    configure = sub.add_parser(
+        "configure",
+        help="write MODEL with another estimate, in-plane policy and/or flag threshold "
+        "(an onboarded object's folder keeps its references as they were onboarded)",
+    )
     configure.add_argument("model", help="predictor folder, workdir or checkpoint")
     configure.add_argument("out", help="output folder (may be MODEL)")
     configure.add_argument("--estimate", choices=estimates.ESTIMATES, help="default: MODEL's")
@@ -571,13 +575,14 @@ def main(argv=None) -> None:
             f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"
         )
     elif args.command == "configure":
-        configured = load(args.model)
+        configured, onboarded = load_onboarded(args.model)  # an onboarded object's folder keeps its object
         configured = configured.with_estimate(args.estimate or configured.estimate)
         configured = configured.with_inplane_aug(configured.inplane_policy(args.inplane_aug))
-        configured = configured.with_flag_threshold(args.flag_threshold or configured.flag_threshold)
+        flag = configured.flag_threshold if args.flag_threshold is None else args.flag_threshold
+        configured = configured.with_flag_threshold(flag)
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug}"
-            f" and flag threshold {configured.flag_threshold:g} -> {configured.save(args.out)}"
+            f" and flag threshold {configured.flag_threshold:g} -> {configured.save(args.out, onboarded)}"
         )
     else:
         averaged = average(load(args.first), load(args.second), args.weight)
