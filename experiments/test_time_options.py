@@ -1,15 +1,18 @@
-"""Two test-time options that need no training, on issue 8's conditions: do they help a trained model?
+"""Three test-time options that need no training, on issue 8's conditions: do they help a trained model?
 
 - ``multi-crop``: the query also cut with the box zoomed by 1.1 and 0.9 and shifted by 3 pixels
   each way (``CROPS``, border reflected), the seven predictions averaged (the chordal mean: the
   rotation nearest their sum), against the detector's box error;
+- ``multi-roll``: the query also rolled in-plane by each of ``ROLLS_DEG`` (``inplane.rotate_inplane``),
+  each prediction rolled back and the five averaged (chordal mean), against camera roll;
 - ``snap``: the prediction replaced by the reference nearest in latent space among those within
   ``SNAP_DEG`` of it (kept where none is), against the model's imprecision where references are dense.
 
     python experiments/test_time_options.py --checkpoint src/effgrot_jax/pretrained/general --max-objects 15
 
-Beside them the model alone and the latent nearest neighbour. Conditions and test sets as
-``generalisation.py`` (``--only`` picks them).
+Beside them the model alone and the latent nearest neighbour. References are onboarded as the model
+onboards them (its estimate and in-plane policy), so the model rows are generalisation.py's. Conditions and
+test sets as ``generalisation.py`` (``--only`` picks them).
 """
 
 from __future__ import annotations
@@ -23,12 +26,13 @@ import cv2
 import generalisation
 import numpy as np
 
-from effgrot_jax import baselines, encoders, protocol, rotations
+from effgrot_jax import baselines, confidence, encoders, inplane, protocol, rotations
 
 NAME = "test_time_options"
 CROPS = ((1.0, 0, 0), (1.1, 0, 0), (0.9, 0, 0), (1.0, 3, 0), (1.0, -3, 0), (1.0, 0, 3), (1.0, 0, -3))  # zoom, dx, dy
+ROLLS_DEG = (-20.0, -10.0, 10.0, 20.0)
 SNAP_DEG = 45.0
-METHODS = ("model", "multi-crop", "snap", "latent NN")
+METHODS = ("model", "multi-crop", "multi-roll", "snap", "latent NN")
 DEFAULT_ONLY = "procedural, tabletop, photos; dev meshes, tabletop, black"
 
 
@@ -58,31 +62,44 @@ def snap(predicted, ref_latents, ref_rotations, query_latents, stats) -> np.ndar
     return np.where(near.any(1)[:, None, None], ref_rotations[choice.argmin(1)], predicted)
 
 
-def object_accuracies(trained, obj, refs) -> dict:
-    """{K: {method: Acc@15}} of one ObjectViews, every other view a query (the protocol's split)."""
+def object_estimates(trained, obj, refs) -> dict:
+    """{K: (every method's rotations {method: (Q, 3, 3)}, the true rotations (Q, 3, 3))} of one
+    ObjectViews, every other view a query (the protocol's split)."""
     queries = obj.images if obj.query_images is None else obj.query_images
     pool_latents = trained.encode(obj.images)
     queries = encoders.resize_square(queries, trained.crop_size)
     crop_latents = [trained.encode(recrop(queries, *crop)) for crop in CROPS]
+    roll_latents = [trained.encode(inplane.rotate_inplane(queries, obj.rotations, a)[0]) for a in ROLLS_DEG]
     out = {}
     for k in refs:
         ref_idx, query_idx = protocol.split_references(obj.rotations, k)
-        ref_latents, ref_rotations = pool_latents[ref_idx], np.asarray(obj.rotations[ref_idx], np.float32)
+        ref_latents, ref_rotations = protocol.reference_latents(trained, obj, pool_latents, ref_idx)
         onboarded = trained.onboard_latents(ref_latents, ref_rotations)
         per_crop = np.stack([trained.predict_latents(onboarded, latents[query_idx]) for latents in crop_latents])
+        per_roll = confidence.unroll(
+            [trained.predict_latents(onboarded, latents[query_idx]) for latents in roll_latents], ROLLS_DEG
+        )
         query_latents = crop_latents[0][query_idx]
         stats = trained.latent_stats
         estimates = {
             "model": per_crop[0],
             "multi-crop": chordal_mean(per_crop),
+            "multi-roll": chordal_mean(np.stack([per_crop[0], *per_roll])),
             "snap": snap(per_crop[0], ref_latents, ref_rotations, query_latents, stats),
             "latent NN": baselines.latent_nearest_neighbour(
                 ref_latents, ref_rotations, query_latents, stats["mean"], stats["std"]
             )[0],
         }
-        truth = obj.rotations[query_idx]
-        out[k] = {m: float(np.mean(common.angle_deg(r, truth) < 15) * 100) for m, r in estimates.items()}
+        out[k] = (estimates, obj.rotations[query_idx])
     return out
+
+
+def object_accuracies(trained, obj, refs) -> dict:
+    """{K: {method: Acc@15}} of one ObjectViews (:func:`object_estimates`)."""
+    return {
+        k: {m: float(np.mean(common.angle_deg(r, truth) < 15) * 100) for m, r in estimates.items()}
+        for k, (estimates, truth) in object_estimates(trained, obj, refs).items()
+    }
 
 
 def main(argv: list[str]) -> dict:
@@ -114,10 +131,11 @@ def main(argv: list[str]) -> dict:
     body = (
         f"Checkpoint `{args.checkpoint}`; photo rows as in generalisation.py (test photos, queries "
         f"jittered by up to 10%). multi-crop: the chordal mean over {len(CROPS)} recrops of each query; "
-        f"snap: the latent-nearest reference within {SNAP_DEG:.0f} deg of the prediction.\n\n"
-        + common.markdown_table(header, rows)
+        f"multi-roll: the chordal mean over the query and its in-plane rolls by "
+        f"{', '.join(f'{a:g}' for a in ROLLS_DEG)} deg, rolled back; snap: the latent-nearest reference within "
+        f"{SNAP_DEG:.0f} deg of the prediction.\n\n" + common.markdown_table(header, rows)
     )
-    title = "Test-time options: query multi-crop averaging and snapping to a reference"
+    title = "Test-time options: query multi-crop and multi-roll averaging, snapping to a reference"
     common.write_section(args.results, NAME, title, body, common.command_line(NAME, argv))
     print(body)
     return {"rows": rows}

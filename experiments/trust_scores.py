@@ -7,6 +7,10 @@ in-plane-rotated copies of the query.
     python experiments/trust_scores.py --checkpoint src/effgrot_jax/pretrained/cpu \
         --data ~/.cache/effgrot_jax/data/procedural_test --max-objects 20 [--inplane] [--cache DIR]
 
+``--data`` takes several folders, comma-separated: the thresholds are then chosen on the calibration
+objects of all of them pooled (how ``pretrained/general``'s flag threshold was chosen, over the
+tabletop and whole-sphere test sets) and reported per folder and pooled.
+
 The references are onboarded as the model onboards them: by its estimate, and rolled in-plane where
 its policy (or ``--inplane-aug``) rolls them, so the scores are those ``python -m effgrot_jax.predict``
 flags by.
@@ -15,7 +19,7 @@ Conditions per object: ``fpsK``, K FPS references over all views, every other vi
 evaluation protocol), for each K in ``--refs``; ``holeK`` (``--hole K``, 0 to skip): K FPS
 references among the views seen from outside an azimuth wedge of ``HOLE_DEG`` degrees, so the
 wedge's queries lie outside the references' coverage (the paper's Figure 4 D failure). The
-threshold of each score is chosen on the first ``--calibration-objects`` objects, pooled over
+threshold of each score is chosen on the first ``--calibration-objects`` objects of each folder, pooled over
 the conditions (the one maximising caught share minus wrongly-flagged share), and reported on the
 others: the share of queries with error > 30 degrees it flags (caught) and the share of the others
 it flags too (good flagged), with the threshold-free AUROC beside. The model's own flag
@@ -42,7 +46,7 @@ SCORES = {
     "reference_gap": "angle to the nearest reference / reference spacing",
     "nearest_ref_deg": "angle to the nearest reference (deg)",
     "attention_entropy": "attention entropy / log K",
-    "attention_spread_deg": "attention-weighted angle to the references (deg)",
+    "attention_spread_deg": "attention-weighted angle to the referenced viewpoints (deg)",
     "inplane_disagreement_deg": f"in-plane disagreement (deg, rolls {', '.join(f'{a:g}' for a in ROLL_ANGLES_DEG)})",
 }
 
@@ -93,7 +97,8 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool, 
 def cached_object_scores(
     cache, trained, obj, refs: list[int], hole: int, with_inplane: bool, inplane_aug: str | None = None
 ) -> dict:
-    """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` is given."""
+    """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` (a folder per
+    data folder) is given."""
     settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if with_inplane else "")
     settings += f"_{trained.estimate}_refs-{trained.inplane_policy(inplane_aug)}_v{CACHE_VERSION}"
     path = None if cache is None else Path(cache) / f"{obj.name}_{settings}.npz"
@@ -146,34 +151,42 @@ def pooled(per_object: dict, names, label=None) -> dict:
     return {key: np.concatenate([e[key] for e in entries]) for key in entries[0]}
 
 
-def report(per_object: dict, calibration: list[str], held_out: list[str], flag_threshold: float) -> tuple[str, dict]:
+def report(per_object: dict, calibration: list[str], held_out: dict, flag_threshold: float) -> tuple[str, dict]:
+    """The table and the thresholds chosen on the ``calibration`` objects, rated on ``held_out``
+    ({data folder name: object keys}; with several folders, each is rated and all of them pooled)."""
     calib = pooled(per_object, calibration)
     if not (calib["error"] > BAD_DEG).any():
         raise ValueError(f"the calibration objects have no query with error > {BAD_DEG:g} deg: use more objects")
     names = [s for s in SCORES if s in calib]
     thresholds = {s: choose_threshold(calib[s], calib["error"] > BAD_DEG) for s in names}
-    labels = list(per_object[held_out[0]])
+    first = next(iter(held_out.values()))[0]
+    labels = list(per_object[first])
+    groups = dict(held_out)
+    if len(held_out) > 1:
+        groups["all data"] = [key for keys in held_out.values() for key in keys]
     rated = [(s, SCORES[s], thresholds[s]) for s in names]
     # What python -m effgrot_jax.predict flags by, beside the threshold these objects would choose.
     rated += [(confidence.FLAG_SCORE, f"{SCORES[confidence.FLAG_SCORE]}, the model's flag", flag_threshold)]
     rows = []
     for s, title, threshold in rated:
-        for label in [None, *labels]:
-            data = pooled(per_object, held_out, label)
-            bad = data["error"] > BAD_DEG
-            caught, wrong = flag_rates(data[s], bad, threshold)
-            rows.append(
-                [
-                    title,
-                    label or "all",
-                    f"{threshold:.3g}",
-                    int(bad.sum()),
-                    len(bad),
-                    caught,
-                    wrong,
-                    f"{auroc(data[s], bad):.3f}",
-                ]
-            )
+        for group, keys in groups.items():
+            for label in [None, *labels] if group in held_out else [None]:
+                data = pooled(per_object, keys, label)
+                bad = data["error"] > BAD_DEG
+                caught, wrong = flag_rates(data[s], bad, threshold)
+                condition = label or "all"
+                rows.append(
+                    [
+                        title,
+                        condition if len(held_out) == 1 else f"{group}: {condition}",
+                        f"{threshold:.3g}",
+                        int(bad.sum()),
+                        len(bad),
+                        caught,
+                        wrong,
+                        f"{auroc(data[s], bad):.3f}",
+                    ]
+                )
     header = [
         "score",
         "condition",
@@ -187,6 +200,15 @@ def report(per_object: dict, calibration: list[str], held_out: list[str], flag_t
     return common.markdown_table(header, rows), thresholds
 
 
+def data_folders(data: str) -> list[Path]:
+    """The comma-separated ``--data`` folders; their names must differ (they key objects and caches)."""
+    folders = [Path(d).expanduser() for d in data.split(",") if d]
+    names = [f.name for f in folders]
+    if not folders or len(set(names)) != len(names):
+        raise ValueError(f"`--data` needs one or more folders with distinct names, got {data!r}")
+    return folders
+
+
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     common.add_checkpoint_args(parser)
@@ -197,38 +219,53 @@ def main(argv: list[str]) -> dict:
         "--calibration-objects",
         type=int,
         default=None,
-        help="objects the thresholds are chosen on (default: the first half)",
+        help="objects of each --data folder the thresholds are chosen on (default: the first half)",
     )
-    parser.add_argument("--cache", default=None, help="folder keeping each object's scores, reused by a rerun")
+    parser.add_argument(
+        "--cache",
+        default=None,
+        help="folder keeping each object's scores (a subfolder per --data folder), reused by a rerun",
+    )
     inplane.add_policy_argument(parser)
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
+    folders = data_folders(args.data)
     trained = common.load_checkpoint(args.checkpoint)
-    objects = common.load_test_objects(args.data, args.split, trained.crop_size, args.max_objects)
-    n_calib = len(objects) // 2 if args.calibration_objects is None else args.calibration_objects
-    if not 1 <= n_calib < len(objects):
-        raise ValueError(f"`--calibration-objects` must be between 1 and {len(objects) - 1}, got {n_calib}")
-    per_object = {}
-    for number, obj in enumerate(objects):
-        per_object[obj.name] = cached_object_scores(
-            args.cache, trained, obj, refs, args.hole, args.inplane, args.inplane_aug
-        )
-        print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
-    names = [obj.name for obj in objects]
-    table, thresholds = report(per_object, names[:n_calib], names[n_calib:], trained.flag_threshold)
+    per_object, calibration, held_out = {}, [], {}
+    for folder in folders:
+        objects = common.load_test_objects(str(folder), args.split, trained.crop_size, args.max_objects)
+        n_calib = len(objects) // 2 if args.calibration_objects is None else args.calibration_objects
+        if not 1 <= n_calib < len(objects):
+            raise ValueError(
+                f"`--calibration-objects` must be between 1 and {len(objects) - 1} for {folder}, got {n_calib}"
+            )
+        cache = None if args.cache is None else Path(args.cache) / folder.name
+        keys = []
+        for number, obj in enumerate(objects):
+            key = obj.name if len(folders) == 1 else f"{folder.name}/{obj.name}"
+            per_object[key] = cached_object_scores(cache, trained, obj, refs, args.hole, args.inplane, args.inplane_aug)
+            keys.append(key)
+            print(f"  [{number + 1}/{len(objects)}] {folder.name}/{obj.name}", file=sys.stderr, flush=True)
+        calibration += keys[:n_calib]
+        held_out[folder.name] = keys[n_calib:]
+    table, thresholds = report(per_object, calibration, held_out, trained.flag_threshold)
+    n_held = sum(map(len, held_out.values()))
+    data_names = ", ".join(f"`{f.name}`" for f in folders)
     body = (
         f"Checkpoint `{args.checkpoint}` (step {trained.step}, estimate `{trained.estimate}`, in-plane policy "
-        f"`{trained.inplane_policy(args.inplane_aug)}`); `{args.data}` split `{args.split}`: thresholds chosen "
-        f"on the first {n_calib} objects (pooled over the conditions), reported on the other {len(names) - n_calib}. "
+        f"`{trained.inplane_policy(args.inplane_aug)}`); {data_names} split `{args.split}`: thresholds chosen "
+        f"on the first {len(calibration)} objects ({'the first half' if args.calibration_objects is None else args.calibration_objects} "
+        f"of each folder, pooled over folders and conditions), reported on the other {n_held}. "
         f"A query is bad when its error exceeds {BAD_DEG:g} degrees and flagged when its score exceeds the "
         f"threshold. Conditions: `fpsK` K FPS references over all views; `holeK` K FPS references from outside a "
         f"{HOLE_DEG:g}-degree azimuth wedge (queries everywhere).\n\n{table}"
     )
-    section = f"{NAME}_{Path(args.checkpoint).name}_{Path(args.data).name}" + ("_inplane" if args.inplane else "")
+    data_label = "+".join(f.name for f in folders)
+    section = f"{NAME}_{Path(args.checkpoint).name}_{data_label}" + ("_inplane" if args.inplane else "")
     common.write_section(
         args.results,
         section,
-        f"Which score flags errors above 30 degrees ({Path(args.checkpoint).name}, {Path(args.data).name})",
+        f"Which score flags errors above 30 degrees ({Path(args.checkpoint).name}, {data_label.replace('+', ', ')})",
         body,
         common.command_line(NAME, argv),
     )

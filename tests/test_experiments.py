@@ -20,7 +20,7 @@ from conftest import write_renders
 
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint, predictor, rotations
+from effgrot_jax import checkpoint, predictor, protocol, rotations
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -213,8 +213,8 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     args = ["--checkpoint", str(flagged_model), "--data", str(workspace["test"]), "--refs", "4,8", "--hole", "0"]
     args += ["--cache", str(tmp_path / "cache"), *outputs(workspace)]
     never, always = (script("trust_scores").main([*args, "--inplane-aug", p]) for p in ("never", "always"))
-    assert len(list((tmp_path / "cache").glob("*_refs-never_*.npz"))) == 2
-    assert len(list((tmp_path / "cache").glob("*_refs-always_*.npz"))) == 2
+    assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-never_*.npz"))) == 2
+    assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-always_*.npz"))) == 2
     name = next(iter(never["per_object"]))
     plain, rolled = never["per_object"][name]["fps4"], always["per_object"][name]["fps4"]
     chex.assert_equal_shape([plain["error"], rolled["error"], rolled["attention_spread_deg"]])
@@ -226,6 +226,27 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     ((header, *rows),) = common.parse_markdown_tables(section)
     flagged = [row for row in rows if row[0].endswith("the model's flag")]
     assert len(flagged) == 1 + 2 and {row[2] for row in flagged} == {"50"}
+
+
+def test_trust_scores_pool_the_calibration_objects_of_several_folders(workspace, trained, tmp_path):
+    twin = tmp_path / "twin"  # the same objects under another folder name
+    twin.symlink_to(workspace["test"], target_is_directory=True)
+    args = ["--checkpoint", str(trained), "--refs", "4,8", "--hole", "0", "--cache", str(tmp_path / "cache")]
+    args += ["--calibration-objects", "1", *outputs(workspace)]
+    single = script("trust_scores").main([*args, "--data", str(workspace["test"])])
+    both = script("trust_scores").main([*args, "--data", f"{workspace['test']},{twin}"])
+    assert {key.split("/")[0] for key in both["per_object"]} == {workspace["test"].name, "twin"}
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == sorted([workspace["test"].name, "twin"])
+    # Twice the same calibration objects choose the same thresholds as once.
+    assert both["thresholds"] == pytest.approx(single["thresholds"])
+    section = common.read_section(workspace["results"], f"trust_scores_{trained.name}_{workspace['test'].name}+twin")
+    ((header, *rows),) = common.parse_markdown_tables(section)
+    flagged = [row[1] for row in rows if row[0].endswith("the model's flag")]
+    assert flagged == [f"{workspace['test'].name}: {c}" for c in ("all", "fps4", "fps8")] + [
+        f"twin: {c}" for c in ("all", "fps4", "fps8")
+    ] + ["all data: all"]
+    with pytest.raises(ValueError, match="distinct names"):
+        script("trust_scores").main([*args, "--data", f"{workspace['test']},{workspace['test']}"])
 
 
 def test_accuracy_curve_averages_objects():
@@ -511,7 +532,9 @@ def test_generalisation_photo_split_picks_the_photos_behind_the_views(workspace)
     )
 
 
-def test_test_time_options_average_crops_snap_to_references_and_write_their_table(workspace, trained, tmp_path):
+def test_test_time_options_average_crops_and_rolls_snap_to_references_and_write_their_table(
+    workspace, trained, tmp_path
+):
     options = script("test_time_options")
     R = np.asarray(rotations.random_rotations(jax.random.key(0), (5,)))
     np.testing.assert_allclose(options.chordal_mean(np.stack([R, R, R])), R, atol=1e-5)
@@ -529,12 +552,21 @@ def test_test_time_options_average_crops_snap_to_references_and_write_their_tabl
     root = tmp_path / "data"
     root.mkdir()
     (root / "procedural_test").symlink_to(workspace["test"])
+    rolling = tmp_path / "rolling"  # references onboarded with their in-plane rolls
+    predictor.main(["configure", str(trained), str(rolling), "--inplane-aug", "always"])
     only = "procedural, tabletop, black"
-    args = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4,8", "--only", only]
+    args = ["--checkpoint", str(rolling), "--data-root", str(root), "--refs", "4,8", "--only", only]
     rows = options.main([*args, *outputs(workspace)])["rows"]
     assert [row[2] for row in rows] == list(options.METHODS)
     (table,) = section_tables(workspace, "test_time_options")
     assert len(table) == 1 + len(options.METHODS)
+    # The model's predictions are the protocol's: the references onboarded as the model onboards them.
+    rolling_model = common.load_checkpoint(rolling)
+    (obj,) = common.load_test_objects(str(workspace["test"]), "test", rolling_model.crop_size, 1)
+    estimates, truth = options.object_estimates(rolling_model, obj, [4])[4]
+    protocol_said = protocol.object_predictions(rolling_model, obj, 4)
+    np.testing.assert_allclose(estimates["model"], protocol_said["model"], atol=1e-5)
+    np.testing.assert_allclose(truth, protocol_said["query_rotations"], atol=1e-6)
 
 
 def test_validation_check_validates_every_model_on_one_set_of_detector_views(workspace, trained):
