@@ -206,6 +206,9 @@ def data_folders(data: str) -> list[Path]:
     names = [f.name for f in folders]
     if not folders or len(set(names)) != len(names):
         raise ValueError(f"`--data` needs one or more folders with distinct names, got {data!r}")
+    missing = [str(f) for f in folders if not f.is_dir()]
+    if missing:
+        raise ValueError(f"`--data` folder(s) {', '.join(missing)} do not exist")
     return folders
 
 
@@ -231,14 +234,17 @@ def main(argv: list[str]) -> dict:
     refs = common.parse_counts(args.refs, "--refs")
     folders = data_folders(args.data)
     trained = common.load_checkpoint(args.checkpoint)
-    per_object, calibration, held_out = {}, [], {}
-    for folder in folders:
-        objects = common.load_test_objects(str(folder), args.split, trained.crop_size, args.max_objects)
-        n_calib = len(objects) // 2 if args.calibration_objects is None else args.calibration_objects
-        if not 1 <= n_calib < len(objects):
+    # Every folder is loaded and checked before any object is scored.
+    loaded = [common.load_test_objects(str(f), args.split, trained.crop_size, args.max_objects) for f in folders]
+    n_calib = {}
+    for folder, objects in zip(folders, loaded):
+        n_calib[folder] = len(objects) // 2 if args.calibration_objects is None else args.calibration_objects
+        if not 1 <= n_calib[folder] < len(objects):
             raise ValueError(
-                f"`--calibration-objects` must be between 1 and {len(objects) - 1} for {folder}, got {n_calib}"
+                f"`--calibration-objects` must be between 1 and {len(objects) - 1} for {folder}, got {n_calib[folder]}"
             )
+    per_object, calibration, held_out = {}, [], {}
+    for folder, objects in zip(folders, loaded):
         cache = None if args.cache is None else Path(args.cache) / folder.name
         keys = []
         for number, obj in enumerate(objects):
@@ -246,8 +252,8 @@ def main(argv: list[str]) -> dict:
             per_object[key] = cached_object_scores(cache, trained, obj, refs, args.hole, args.inplane, args.inplane_aug)
             keys.append(key)
             print(f"  [{number + 1}/{len(objects)}] {folder.name}/{obj.name}", file=sys.stderr, flush=True)
-        calibration += keys[:n_calib]
-        held_out[folder.name] = keys[n_calib:]
+        calibration += keys[: n_calib[folder]]
+        held_out[folder.name] = keys[n_calib[folder] :]
     table, thresholds = report(per_object, calibration, held_out, trained.flag_threshold)
     n_held = sum(map(len, held_out.values()))
     data_names = ", ".join(f"`{f.name}`" for f in folders)

@@ -247,6 +247,8 @@ def test_trust_scores_pool_the_calibration_objects_of_several_folders(workspace,
     ] + ["all data: all"]
     with pytest.raises(ValueError, match="distinct names"):
         script("trust_scores").main([*args, "--data", f"{workspace['test']},{workspace['test']}"])
+    with pytest.raises(ValueError, match="do not exist"):
+        script("trust_scores").main([*args, "--data", f"{workspace['test']},{tmp_path / 'nowhere'}"])
 
 
 def test_accuracy_curve_averages_objects():
