@@ -248,10 +248,10 @@ def main(argv: list[str]) -> dict:
         cache = None if args.cache is None else Path(args.cache) / folder.name
         keys = []
         for number, obj in enumerate(objects):
-            key = obj.name if len(folders) == 1 else f"{folder.name}/{obj.name}"
+            key = f"{folder.name}/{obj.name}"
             per_object[key] = cached_object_scores(cache, trained, obj, refs, args.hole, args.inplane, args.inplane_aug)
             keys.append(key)
-            print(f"  [{number + 1}/{len(objects)}] {folder.name}/{obj.name}", file=sys.stderr, flush=True)
+            print(f"  [{number + 1}/{len(objects)}] {key}", file=sys.stderr, flush=True)
         calibration += keys[: n_calib[folder]]
         held_out[folder.name] = keys[n_calib[folder] :]
     table, thresholds = report(per_object, calibration, held_out, trained.flag_threshold)
