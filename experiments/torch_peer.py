@@ -137,7 +137,9 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    rows = benchmark.measure([benchmark.Setting(*s) for s in settings(args.refs, args.queries)], args.repeats)
+    rows = benchmark.measure(
+        [benchmark.Setting(*s) for s in settings(args.refs, args.queries)], args.repeats, progress=True
+    )
     print("\n".join(json.dumps(row) for row in rows) if args.json else benchmark.format_table(rows), flush=True)
 
 

@@ -39,6 +39,15 @@ def test_interleaved_timing_goes_round_robin():
         benchmark.interleaved_ms(calls, repeats=1, warmup=0, rounds=2)
 
 
+def test_interleaved_timing_reports_each_round_on_stderr_when_asked(capsys):
+    calls = [lambda: None]
+    benchmark.interleaved_ms(calls, repeats=3, warmup=0, rounds=3)
+    assert capsys.readouterr().err == ""
+    benchmark.interleaved_ms(calls, repeats=3, warmup=0, rounds=3, progress=True)
+    lines = capsys.readouterr().err.splitlines()
+    assert [line.split(" of ")[0] for line in lines] == [f"timing: round {r}/3" for r in (1, 2, 3)]
+
+
 def test_table_has_one_line_per_implementation_and_a_column_per_query_count():
     row = {
         "implementation": "A",

@@ -73,17 +73,27 @@ def _int_list(text: str) -> list[int]:
     return values
 
 
-def interleaved_ms(calls: list[Callable[[], object]], repeats: int, warmup: int, rounds: int) -> list[np.ndarray]:
+def interleaved_ms(
+    calls: list[Callable[[], object]], repeats: int, warmup: int, rounds: int, progress: bool = False
+) -> list[np.ndarray]:
     """Milliseconds of each of ``calls`` (``repeats`` timed calls each, rounded up to whole rounds),
     after ``warmup`` calls each, timed round-robin: ``rounds`` rounds of ``repeats / rounds`` calls of
-    every function in turn."""
+    every function in turn. ``progress``: a line on stderr as warm-up ends and as each round starts."""
     if rounds < 1 or repeats < rounds:
         raise ValueError(f"need repeats >= rounds >= 1, got repeats={repeats}, rounds={rounds}")
+    start_time = time.perf_counter()
     for call in calls:
         for _ in range(warmup):
             call()
     times = [[] for _ in calls]
-    for _ in range(rounds):
+    for number in range(rounds):
+        if progress:
+            print(
+                f"timing: round {number + 1}/{rounds} of {len(calls)} calls "
+                f"({time.perf_counter() - start_time:.0f} s since warm-up began)",
+                file=sys.stderr,
+                flush=True,
+            )
         for call, spent in zip(calls, times):
             for _ in range(math.ceil(repeats / rounds)):
                 start = time.perf_counter()
@@ -211,12 +221,15 @@ def peer_settings(refs: list[int], queries: list[int]) -> list[Setting]:
     return [Setting(row, call, encode) for row, call, encode in torch_peer.settings(refs, queries)]
 
 
-def measure(settings: list[Setting], repeats: int = 20, warmup: int = 3, rounds: int = 4) -> list[dict]:
+def measure(
+    settings: list[Setting], repeats: int = 20, warmup: int = 3, rounds: int = 4, progress: bool = False
+) -> list[dict]:
     """Times ``settings`` (and their encoders) interleaved; one result row per setting."""
     if repeats < 20:
         raise ValueError(f"`repeats` must be >= 20 for a stable median, got {repeats}")
     load_before = os.getloadavg()[0]
-    times = interleaved_ms([s.call for s in settings] + [s.encode for s in settings], repeats, warmup, rounds)
+    calls = [s.call for s in settings] + [s.encode for s in settings]
+    times = interleaved_ms(calls, repeats, warmup, rounds, progress)
     rows = []
     for setting, total, encode in zip(settings, times[: len(settings)], times[len(settings) :]):
         q = setting.row["queries"]
@@ -252,6 +265,7 @@ def run(
     rounds: int = 4,
     xla_variants: bool = False,
     bf16_variants: bool = False,
+    progress: bool = False,
 ) -> list[dict]:
     """Result rows, ours first (per refs, per queries), then the shipped model's, then the peer's.
     ``net`` defaults to ViT-S (12 blocks, d=384, 6 heads). ``xla_variants``: ours also compiled with
@@ -282,7 +296,7 @@ def run(
         settings += shipped_settings(refs, queries)
     if peer:
         settings += peer_settings(refs, queries)
-    return measure(settings, repeats, warmup, rounds)
+    return measure(settings, repeats, warmup, rounds, progress)
 
 
 def format_table(rows: list[dict]) -> str:
@@ -365,6 +379,7 @@ def main(argv=None) -> None:
         rounds=args.rounds,
         xla_variants=args.xla_variants,
         bf16_variants=args.bf16_variants,
+        progress=True,
     )
     print("\n".join(json.dumps(row) for row in rows) if args.json else format_table(rows), flush=True)
 
