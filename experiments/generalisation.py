@@ -123,6 +123,12 @@ def add_test_set_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--estimate", default=None, choices=estimates.ESTIMATES, help="override the model's estimate (estimates.py)"
     )
+    parser.add_argument(
+        "--adapt-steps",
+        type=int,
+        default=None,
+        help="override the model's test-time adaptation: steps on each object's references (adapt.py; 0: none)",
+    )
 
 
 def select_conditions(only: str | None) -> list[Condition]:
@@ -152,6 +158,8 @@ def main(argv: list[str]) -> dict:
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
     predictor = common.load_checkpoint(args.checkpoint, args.estimate)
+    if args.adapt_steps is not None:
+        predictor = predictor.with_adapt_steps(args.adapt_steps)
     conditions = select_conditions(args.only)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions}
 
@@ -169,7 +177,8 @@ def main(argv: list[str]) -> dict:
         "train": "training split of `effgrot_jax.photos` (the photos training saw),",
     }[args.photo_split]
     body = (
-        f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
+        f"test-time adaptation: {predictor.adapt_steps} steps, adapt.py); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
         f"behind references and queries; queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
@@ -180,6 +189,8 @@ def main(argv: list[str]) -> dict:
         section, title = f"{section}_inplane_{policy}", title + f", in-plane augmentation {policy!r} at test time"
     if args.estimate is not None:  # an explicit estimate, like a policy, writes its own section
         section, title = f"{section}_estimate_{args.estimate}", title + f", estimate {args.estimate!r}"
+    if args.adapt_steps is not None:
+        section, title = f"{section}_adapt_{args.adapt_steps}", title + f", {args.adapt_steps} adaptation steps"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

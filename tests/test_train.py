@@ -16,7 +16,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from effgrot_jax import confidence, configs, latent_cache, model, predictor, protocol, rotations, segmenter, train
+from effgrot_jax import (
+    confidence,
+    configs,
+    latent_cache,
+    model,
+    objective,
+    predictor,
+    protocol,
+    rotations,
+    segmenter,
+    train,
+)
 from effgrot_jax.configs import tiny
 from effgrot_jax.datasets import renders
 
@@ -68,7 +79,7 @@ def test_augmentation_changes_labels_but_keeps_relative_rotations():
     refs = rotations.random_rotations(jax.random.key(1), (3, 5))
     queries = rotations.random_rotations(jax.random.key(2), (3, 4))
     keys = jax.random.split(key, 3)
-    new_refs, new_queries = jax.jit(jax.vmap(train.augment_rotations))(keys, refs, queries)
+    new_refs, new_queries = jax.jit(jax.vmap(objective.augment_rotations))(keys, refs, queries)
     chex.assert_shape(new_refs, (3, 5, 3, 3))
     before = jnp.concatenate([refs, queries], axis=1)
     after = jnp.concatenate([new_refs, new_queries], axis=1)
@@ -90,14 +101,14 @@ def test_retrieval_loss_rewards_scores_that_pick_the_nearest_reference():
     refs = rotations.random_rotations(jax.random.key(3), (16,))
     queries = rotations.random_rotations(jax.random.key(4), (10,))
     angles = rotations.geodesic_angle_deg(queries[:, None], refs[None])
-    nearest, nearest_acc = train.retrieval_loss(-angles / 5.0, refs, queries, target_deg=5.0)
+    nearest, nearest_acc = objective.retrieval_loss(-angles / 5.0, refs, queries, target_deg=5.0)
     oracle_acc = float(jnp.mean(angles.min(-1) < 15.0) * 100.0)
     assert float(nearest_acc) == pytest.approx(oracle_acc)
     # Scores equal to the target's logits: the loss is the targets' entropy, its minimum.
     targets = jax.nn.softmax(-angles / 5.0, axis=-1)
     entropy = -jnp.mean(jnp.sum(targets * jnp.log(targets.clip(1e-30)), -1))
     assert float(nearest) == pytest.approx(float(entropy), abs=1e-4)
-    farthest, _ = train.retrieval_loss(angles / 5.0, refs, queries, target_deg=5.0)
+    farthest, _ = objective.retrieval_loss(angles / 5.0, refs, queries, target_deg=5.0)
     assert float(farthest) > float(nearest) + 5.0
 
 
@@ -109,11 +120,11 @@ def test_object_loss_adds_the_weighted_retrieval_loss_and_trains_the_head():
     ref_R, query_R = rotations.random_rotations(keys[2], (6,)), rotations.random_rotations(keys[3], (3,))
     args = (ref_latents, ref_R, query_latents, query_R)
     settings = tiny.get_config().train.retrieval
-    loss, metrics = train.object_loss(net, variables, *args, retrieval=settings)
+    loss, metrics = objective.object_loss(net, variables, *args, retrieval=settings)
     assert set(metrics) == {"train_acc15", "retrieval_acc15", "retrieval_loss"}
-    plain, _ = train.object_loss(net, variables, *args, retrieval={**settings, "weight": 0.0})
+    plain, _ = objective.object_loss(net, variables, *args, retrieval={**settings, "weight": 0.0})
     assert float(loss) == pytest.approx(float(plain) + settings.weight * float(metrics["retrieval_loss"]), rel=1e-5)
-    grads = jax.grad(lambda p: train.object_loss(net, {**variables, "params": p}, *args, retrieval=settings)[0])(
+    grads = jax.grad(lambda p: objective.object_loss(net, {**variables, "params": p}, *args, retrieval=settings)[0])(
         variables["params"]
     )
     assert float(jnp.abs(grads["retrieval_proj"]["kernel"]).max()) > 0

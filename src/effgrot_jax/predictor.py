@@ -11,6 +11,7 @@ CLIs) goes through it.
     R_best = predictor.retrieve(obj, scores)            # the top-scored reference's rotation (Q, 3, 3)
     predictor.estimate                                  # how predict combines regression and retrieval (estimates.py)
     predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
+    predictor.adapt_steps                               # onboard fine-tunes the net on the references (adapt.py)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
@@ -25,14 +26,14 @@ cameras (``crop_camera.cut_views``: perspective crops, labels ``R_ray^T R`` in, 
 On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped model and for an
 onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
 ``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values, latents and
-reference rotations), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
+reference rotations, and an adapted object's net parameters under ``params/``), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
-``segmenter``, ``inplane_aug``, ``flag_threshold``), each written atomically, ``predictor.json`` last.
+``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
-    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T   # any of them
+    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from flax import traverse_util
 from safetensors.numpy import load_file
 
 from effgrot_jax import (
+    adapt,
     baselines,
     checkpoint,
     confidence,
@@ -69,17 +71,20 @@ from effgrot_jax.files import write_bytes_atomic, write_safetensors_atomic
 FORMAT = "effgrot-predictor"
 FORMAT_VERSION = 2
 METADATA, VARIABLES, REFERENCES = "predictor.json", "variables.safetensors", "references.safetensors"
+ADAPTED = "params"  # prefix of an adapted object's net parameters in REFERENCES
 BATCH_SIZE = 64  # images encoded (and queries predicted) per call: bounds activation memory
 
 
 class Onboarded(NamedTuple):
     """One object's onboarded references: ``references`` the net's cached pytree, ``rotations`` (K, 3, 3),
     ``latents`` (K, h, w, C) their encoder latents (the latent scores of a net without a retrieval head,
-    estimates.py; None in objects saved before they were kept)."""
+    estimates.py; None in objects saved before they were kept); ``params``: the net's parameters
+    adapted to this object (adapt.py), which ``predict`` uses instead of the model's; None: not adapted."""
 
     references: model.References
     rotations: np.ndarray
     latents: jax.Array | None = None
+    params: dict | None = None
 
     @property
     def num_references(self) -> int:
@@ -127,7 +132,9 @@ class Predictor:
     before the encoder sees it (:mod:`effgrot_jax.segmenter`). ``inplane_aug``: the policy by which
     :meth:`onboard` adds in-plane rolled copies of the references (:data:`inplane.POLICIES`).
     ``flag_threshold``: above it, ``confidence.FLAG_SCORE`` marks a prediction not to be trusted (``predict``'s
-    flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``."""
+    flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``.
+    ``adapt_steps``: above zero, :meth:`onboard` fine-tunes the net that many steps on the object's
+    references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters."""
 
     def __init__(
         self,
@@ -141,8 +148,10 @@ class Predictor:
         segmenter: seg_lib.Segmenter | None = None,
         inplane_aug: str = "never",
         flag_threshold: float = confidence.FLAG_THRESHOLD,
+        adapt_steps: int = 0,
     ):
         estimates.check_estimate(estimate)
+        adapt.check_config(adapt.AdaptConfig(steps=adapt_steps))
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -158,7 +167,7 @@ class Predictor:
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
-        self.inplane_aug, self.flag_threshold = inplane_aug, float(flag_threshold)
+        self.inplane_aug, self.flag_threshold, self.adapt_steps = inplane_aug, float(flag_threshold), int(adapt_steps)
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
 
@@ -174,6 +183,7 @@ class Predictor:
             segmenter=self.segmenter,
             inplane_aug=self.inplane_aug,
             flag_threshold=self.flag_threshold,
+            adapt_steps=self.adapt_steps,
         )
         return Predictor(**{**fields, **changes})
 
@@ -188,6 +198,14 @@ class Predictor:
     def with_flag_threshold(self, threshold: float) -> Predictor:
         """The same model, flagging predictions whose ``confidence.FLAG_SCORE`` exceeds ``threshold``."""
         return self._replace(flag_threshold=threshold)
+
+    def with_adapt_steps(self, steps: int) -> Predictor:
+        """The same model, fine-tuning its net ``steps`` steps on each object it onboards (0: never)."""
+        return self._replace(adapt_steps=steps)
+
+    def adapted_variables(self, onboarded: Onboarded) -> dict:
+        """The variables that predict with ``onboarded``: the model's, with its adapted parameters if any."""
+        return self.variables if onboarded.params is None else {**self.variables, "params": onboarded.params}
 
     def inplane_policy(self, policy: str | None = None) -> str:
         """``policy``, or this model's :attr:`inplane_aug` where it is None."""
@@ -269,13 +287,19 @@ class Predictor:
         return self._encode(self._prepare(images, "images"))
 
     def onboard_latents(self, latents, ref_rotations) -> Onboarded:
-        """References from latents (K, h, w, C) and rotations (K, 3, 3)."""
+        """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
+        net is first fine-tuned on them (adapt.py)."""
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
-        references = model.onboard(self.net, self.variables, latents, ref_rotations)
-        return Onboarded(references, ref_rotations, jnp.asarray(latents, jnp.float32))
+        params = None
+        if self.adapt_steps:
+            config = adapt.AdaptConfig(steps=self.adapt_steps)
+            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config)[0]
+        onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
+        references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
+        return onboarded._replace(references=references)
 
     def onboard(self, images, ref_rotations, inplane_aug: str | None = None) -> Onboarded:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3).
@@ -315,8 +339,9 @@ class Predictor:
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)] [, scores (Q, K)]."""
         self._check_onboarded(onboarded, return_scores)
         flags = (return_attention, return_scores, self.estimate)
+        variables = self.adapted_variables(onboarded)
         return map_in_chunks(
-            lambda chunk: _estimated(self.net, self.variables, onboarded, chunk, *flags),
+            lambda chunk: _estimated(self.net, variables, onboarded, chunk, *flags),
             latents,
             BATCH_SIZE,
             pad=self._pads_queries(),
@@ -331,7 +356,12 @@ class Predictor:
         self._check_onboarded(onboarded, return_scores)
         images = self._prepare(images, "images")
         predict = functools.partial(
-            _predict_images, self.net, self._image_encoder.apply, self._image_encoder.params, self.variables, onboarded
+            _predict_images,
+            self.net,
+            self._image_encoder.apply,
+            self._image_encoder.params,
+            self.adapted_variables(onboarded),
+            onboarded,
         )
         return map_in_chunks(
             lambda chunk: predict(chunk, return_attention, return_scores, self.estimate),
@@ -377,6 +407,8 @@ class Predictor:
                 "rotations": onboarded.rotations,
                 "latents": onboarded.latents,
             }
+            if onboarded.params is not None:
+                arrays.update(traverse_util.flatten_dict({ADAPTED: onboarded.params}, sep="/"))
             write_safetensors_atomic(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
             "format": FORMAT,
@@ -395,6 +427,7 @@ class Predictor:
             "segmenter": self.segmenter is not None,
             "inplane_aug": self.inplane_aug,
             "flag_threshold": self.flag_threshold,
+            "adapt_steps": self.adapt_steps,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -492,8 +525,9 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     seg = seg_lib.load(path) if meta.get("segmenter") else None  # written since the segmenter; before it, none
     policy = meta.get("inplane_aug", "never")  # written since session 11; before it, never
     flag = meta.get("flag_threshold", confidence.FLAG_THRESHOLD)  # written since session 13; before it, the constant
+    steps = meta.get("adapt_steps", 0)  # written since session 15; before it, no adaptation
     predictor = Predictor(
-        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag_threshold=flag
+        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag, steps
     )
     if meta["num_references"] is None:
         return predictor, None
@@ -502,7 +536,9 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
         tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"), retrieval=arrays.get("retrieval")
     )
     latents = arrays.get("latents")  # written since session 11
-    return predictor, Onboarded(references, np.asarray(arrays["rotations"]), latents)
+    adapted = {k: v for k, v in arrays.items() if k.startswith(ADAPTED + "/")}
+    params = traverse_util.unflatten_dict(adapted, sep="/")[ADAPTED] if adapted else None
+    return predictor, Onboarded(references, np.asarray(arrays["rotations"]), latents, params)
 
 
 def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
@@ -565,6 +601,9 @@ def main(argv=None) -> None:
     configure.add_argument("--estimate", choices=estimates.ESTIMATES, help="default: MODEL's")
     configure.add_argument("--inplane-aug", choices=inplane.POLICIES, help="default: MODEL's")
     configure.add_argument("--flag-threshold", type=float, help="predict's trust flag (experiments/trust_scores.py)")
+    configure.add_argument(
+        "--adapt-steps", type=int, help="onboard fine-tunes the net this many steps on the references (0: never)"
+    )
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -580,9 +619,13 @@ def main(argv=None) -> None:
         configured = configured.with_inplane_aug(configured.inplane_policy(args.inplane_aug))
         flag = configured.flag_threshold if args.flag_threshold is None else args.flag_threshold
         configured = configured.with_flag_threshold(flag)
+        configured = configured.with_adapt_steps(
+            configured.adapt_steps if args.adapt_steps is None else args.adapt_steps
+        )
         print(
-            f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug}"
-            f" and flag threshold {configured.flag_threshold:g} -> {configured.save(args.out, onboarded)}"
+            f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
+            f" flag threshold {configured.flag_threshold:g} and {configured.adapt_steps} adaptation steps"
+            f" -> {configured.save(args.out, onboarded)}"
         )
     else:
         averaged = average(load(args.first), load(args.second), args.weight)

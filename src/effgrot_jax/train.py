@@ -35,10 +35,10 @@ from effgrot_jax import (
     input_pipeline,
     latent_cache,
     model,
+    objective,
     photos,
     predictor,
     protocol,
-    rotations,
     segmenter,
 )
 from effgrot_jax.datasets import renders
@@ -81,42 +81,6 @@ def init_state(net, optimizer, key: jax.Array, latent_shape, latent_stats) -> Tr
     return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), stats, jax.random.key_data(step_key))
 
 
-def augment_rotations(key: jax.Array, ref_rotations: jax.Array, query_rotations: jax.Array):
-    """One object's rotations (K, 3, 3), (Q, 3, 3), all right-multiplied by one random R_o (paper eq. 8).
-
-    R' = R R_o changes every label but keeps every relative rotation R_i^T R_j.
-    """
-    r_o = rotations.random_rotations(key)
-    return ref_rotations @ r_o, query_rotations @ r_o
-
-
-def retrieval_loss(scores, ref_rotations, query_rotations, target_deg: float):
-    """Cross-entropy of retrieval scores (Q, K) against soft targets ``softmax(-angle / target_deg)``
-    over the references' angles to each query's rotation; also Acc@15 of the top-scored reference."""
-    angles = rotations.geodesic_angle_deg(query_rotations[:, None], ref_rotations[None])  # (Q, K)
-    targets = jax.nn.softmax(-angles / target_deg, axis=-1)
-    loss = -jnp.mean(jnp.sum(targets * jax.nn.log_softmax(scores, axis=-1), axis=-1))
-    chosen = jnp.take_along_axis(angles, jnp.argmax(scores, axis=-1)[:, None], axis=-1)[:, 0]
-    return loss, jnp.mean(chosen < 15.0) * 100.0
-
-
-def object_loss(net, variables, ref_latents, ref_rotations, query_latents, query_rotations, retrieval=None):
-    """L2 on 6D for one object (sum over the 6 dims, mean over queries), plus ``retrieval.weight``
-    times :func:`retrieval_loss` for a net with a retrieval head. Returns the loss and metrics:
-    ``train_acc15`` of its queries (and ``retrieval_loss``, ``retrieval_acc15``)."""
-    pred, scores = model.forward(net, variables, ref_latents, ref_rotations, query_latents)
-    loss = jnp.mean(jnp.sum(jnp.square(pred - rotations.matrix_to_rot6d(query_rotations)), axis=-1))
-    errors = rotations.geodesic_angle_deg(rotations.rot6d_to_matrix(pred), query_rotations)
-    metrics = {"train_acc15": jnp.mean(errors < 15.0) * 100.0}
-    if scores is not None:
-        aux, metrics["retrieval_acc15"] = retrieval_loss(
-            scores, ref_rotations, query_rotations, retrieval["target_deg"]
-        )
-        metrics["retrieval_loss"] = aux
-        loss = loss + retrieval["weight"] * aux
-    return loss, metrics
-
-
 def train_step(
     state: TrainState,
     batch: dict,
@@ -136,11 +100,11 @@ def train_step(
     """
     ref_rot, query_rot = batch["ref_rotations"], batch["query_rotations"]
     if rotation_augmentation:
-        ref_rot, query_rot = jax.vmap(augment_rotations)(object_keys, ref_rot, query_rot)
+        ref_rot, query_rot = jax.vmap(objective.augment_rotations)(object_keys, ref_rot, query_rot)
 
     def loss_fn(params):
         variables = {"params": params, "latent_stats": state.latent_stats}
-        per_object = functools.partial(object_loss, net, variables, retrieval=retrieval)
+        per_object = functools.partial(objective.object_loss, net, variables, retrieval=retrieval)
         losses, metrics = jax.vmap(per_object)(batch["ref_latents"], ref_rot, batch["query_latents"], query_rot)
         return jax.lax.pmean(jnp.mean(losses), AXIS), jax.lax.pmean(jax.tree.map(jnp.mean, metrics), AXIS)
 

@@ -45,7 +45,7 @@ def get_config() -> ml_collections.ConfigDict:
             num_refs=(64,),
             rotation_augmentation=True,
             # A net with a retrieval head adds `weight` x the cross-entropy of its scores against
-            # softmax(-angle / target_deg) over the references (train.retrieval_loss).
+            # softmax(-angle / target_deg) over the references (objective.retrieval_loss).
             retrieval=ml_collections.ConfigDict(dict(weight=0.1, target_deg=5.0)),
         )
     )

@@ -1,0 +1,86 @@
+"""Test-time adaptation (adapt.py): the net fine-tuned on one object's references at onboarding."""
+
+import chex
+import jax
+import numpy as np
+import pytest
+from test_predictor import _encoder, _images, _predictor
+
+from effgrot_jax import adapt, inplane, rotations
+from effgrot_jax.predictor import load_onboarded
+
+
+def _rotations(n, seed=1):
+    return np.asarray(rotations.random_rotations(jax.random.key(seed), (n,)))
+
+
+def test_rolled_copies_of_a_view_form_one_group():
+    views = _rotations(4)
+    _, rolled = inplane.augment_inplane(np.zeros((4, 8, 8, 3), np.uint8), views)
+    groups = adapt.viewpoint_groups(rolled)
+    assert groups.shape == (4, len(inplane.INPLANE_ANGLES_DEG))
+    assert sorted(groups.reshape(-1).tolist()) == list(range(len(rolled)))
+    axes = rolled[:, 2, :]
+    for row in groups:  # one camera axis per group, a different one per group
+        np.testing.assert_allclose(axes[row], np.broadcast_to(axes[row[0]], axes[row].shape), atol=1e-5)
+    assert len({tuple(np.round(axes[row[0]], 4)) for row in groups}) == 4
+    chex.assert_shape(adapt.viewpoint_groups(views), (4, 1))
+
+
+def test_adaptation_lowers_the_held_out_loss_and_is_deterministic():
+    predictor = _predictor()
+    latents = predictor.encode(_images(12))
+    ref_R = _rotations(12)
+    config = adapt.AdaptConfig(steps=40, learning_rate=3e-3, seed=0)
+    params, losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config)
+    again, same_losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config)
+    chex.assert_trees_all_equal(params, again)
+    np.testing.assert_array_equal(losses, same_losses)
+    chex.assert_shape(losses, (40,))
+    assert losses[-5:].mean() < 0.9 * losses[:5].mean()  # random images: only relative rotations can be learnt
+    chex.assert_trees_all_equal_structs(params, predictor.variables["params"])
+    other, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config._replace(seed=1))
+    assert not np.allclose(np.asarray(other["head_fc2"]["kernel"]), np.asarray(params["head_fc2"]["kernel"]))
+
+
+def test_an_adapted_object_predicts_with_its_own_parameters_and_survives_save_and_load(tmp_path):
+    plain = _predictor()
+    adapting = plain.with_adapt_steps(5)
+    images, ref_R, queries = _images(8), _rotations(8), _images(3, seed=4)
+    assert plain.onboard(images, ref_R).params is None
+    obj = adapting.onboard(images, ref_R)
+    assert obj.params is not None
+    assert not np.allclose(adapting.predict(obj, queries), plain.predict(plain.onboard(images, ref_R), queries))
+    adapting.save(tmp_path / "obj", obj)
+    loaded, loaded_obj = load_onboarded(tmp_path / "obj", _encoder())
+    assert loaded.adapt_steps == 5
+    chex.assert_trees_all_equal(loaded_obj.params, jax.tree.map(np.asarray, obj.params))
+    np.testing.assert_allclose(loaded.predict(loaded_obj, queries), adapting.predict(obj, queries), atol=1e-6)
+    chex.assert_trees_all_equal(loaded.variables["params"], jax.tree.map(np.asarray, plain.variables["params"]))
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(steps=-1), "steps"),
+        (dict(learning_rate=0.0), "learning_rate"),
+        (dict(splits=0), "splits"),
+        (dict(held_out=1.0), "held_out"),
+    ],
+)
+def test_bad_settings_raise_before_any_step(change, message):
+    with pytest.raises(ValueError, match=message):
+        adapt.check_config(adapt.AdaptConfig()._replace(**change))
+
+
+def test_a_predictor_refuses_a_negative_number_of_steps():
+    with pytest.raises(ValueError, match="steps"):
+        _predictor().with_adapt_steps(-2)
+
+
+def test_one_viewpoint_cannot_be_held_out_from_itself():
+    predictor = _predictor()
+    _, rolled = inplane.augment_inplane(np.zeros((1, 8, 8, 3), np.uint8), _rotations(1))
+    latents = predictor.encode(_images(len(rolled)))
+    with pytest.raises(ValueError, match="2 viewpoints"):
+        adapt.adapt_params(predictor.net, predictor.variables, latents, rolled, adapt.AdaptConfig(steps=1))
