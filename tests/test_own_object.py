@@ -104,3 +104,20 @@ def test_onboard_from_colmap_model_then_predict(mug, tmp_path):
 def test_predict_refuses_a_missing_image_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit, match="no such image"):
         predict.main(["--object", str(tmp_path), "--image", str(tmp_path / "nope.png")])
+
+
+def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tmp_path):
+    with pytest.raises(SystemExit, match="steps"):
+        onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--adapt-steps", "-1"])
+    assert not (tmp_path / "bad").exists()
+    object_dir = onboard.main(
+        ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "12", "--adapt-steps", "2"]
+    )
+    loaded = onboard.load_object(object_dir)
+    assert loaded.predictor.adapt_steps == 2 and loaded.onboarded.params is not None
+    shipped = predictor.load(onboard.DEFAULT_MODEL).variables["params"]
+    assert not np.allclose(loaded.onboarded.params["head_fc2"]["kernel"], shipped["head_fc2"]["kernel"])
+    predictor.main(["configure", str(object_dir), str(object_dir), "--flag-threshold", "50"])
+    again = onboard.load_object(object_dir)
+    for key in ("head_fc2", "latent_proj"):
+        np.testing.assert_array_equal(again.onboarded.params[key]["kernel"], loaded.onboarded.params[key]["kernel"])

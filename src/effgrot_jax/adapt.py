@@ -33,7 +33,7 @@ class AdaptConfig(NamedTuple):
     the others; ``seed`` draws the splits and the rotation augmentation."""
 
     steps: int = 100
-    learning_rate: float = 1e-5
+    learning_rate: float = 3e-5
     splits: int = 4
     held_out: float = 0.25
     seed: int = 0

@@ -4,6 +4,7 @@
     python -m effgrot_jax.onboard --photos scene_or_model_or_table --out mug [--format bop|colmap|table]
         [--obj-id N] [--images DIR] [--masks DIR] [--table-convention opencv] [--refs 64]
     ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json; pretrained/cpu: never)
+    ... [--adapt-steps 100]                 # fine-tune the net on these references first (adapt.py; default: the model's)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
 ``--refs`` viewpoints chosen by farthest-point sampling among 50 candidates per reference, drawn
@@ -17,7 +18,9 @@ references' cached keys/values and rotations, the encoder fingerprint) plus ``ob
 ``opencv``) and ``reference_crops/NNNN.png`` (what the references look like, for ``--show``). Where
 the in-plane policy (``effgrot_jax.inplane``) rolls the references, the rolled copies are
 references and crops too. Mesh references are rendered upright, so ``auto`` leaves them as they
-are; ``--inplane-aug always`` is for queries that will be seen with camera roll.
+are; ``--inplane-aug always`` is for queries that will be seen with camera roll. With
+``--adapt-steps N`` the net is fine-tuned N steps on the references (``effgrot_jax.adapt``) and the
+folder keeps the adapted parameters with the references.
 Read it back with :func:`load_object`; ``effgrot_jax.predict`` takes it as ``--object``.
 """
 
@@ -164,6 +167,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder (default: the shipped one)")
     parser.add_argument("--refs", type=int, default=64, help="number of references (mesh: rendered; photos: at most)")
     inplane.add_policy_argument(parser)  # e.g. "always" for upright references and queries seen with camera roll
+    parser.add_argument(
+        "--adapt-steps",
+        type=int,
+        default=None,
+        help="fine-tune the net this many steps on the references (adapt.py; 0: none; default: the model's)",
+    )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
     mesh.add_argument(
@@ -184,6 +193,7 @@ def run(args: argparse.Namespace) -> Path:
         raise ValueError(f"`--refs` must be at least 2, got {args.refs}")
     model = predictor.load(args.model)
     model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
+    model = model if args.adapt_steps is None else model.with_adapt_steps(args.adapt_steps)
     if args.mesh is not None:
         if not Path(args.mesh).is_file():
             raise ValueError(f"`--mesh` {args.mesh} does not exist")
