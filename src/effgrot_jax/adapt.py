@@ -5,8 +5,10 @@ Each step holds out a share of them, predicts the held-out ones from the rest wi
 objective (:func:`objective.object_loss`, every rotation right-multiplied by one random rotation as
 in training, :func:`objective.augment_rotations`), and takes an AdamW step. The encoder (and a
 segmenter) stay frozen; only the net's parameters move, so the result is one set of parameters per
-object. In-plane rolled copies of a view (inplane.py) are held out together with it
-(:func:`confidence.viewpoints`), so no view is predicted from its own rolled copy.
+object. In-plane rolled copies of a view (inplane.py) are one viewpoint (:func:`confidence.viewpoints`):
+by default adaptation sees one copy of each (5x fewer tokens per step where the references are
+rolled), and with ``all_copies`` every copy, held out together, so no view is predicted from its own
+rolled copy.
 
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, adapt.AdaptConfig(steps=100))
 
@@ -30,13 +32,15 @@ from effgrot_jax import confidence, objective
 class AdaptConfig(NamedTuple):
     """``steps`` AdamW steps at ``learning_rate`` (gradients clipped to norm 1); each step averages
     ``splits`` random splits of the viewpoints, ``held_out`` of them (at least one) predicted from
-    the others; ``seed`` draws the splits and the rotation augmentation."""
+    the others; ``seed`` draws the splits and the rotation augmentation; ``all_copies``: adapt on every
+    in-plane rolled copy of a viewpoint, not only the first."""
 
     steps: int = 100
     learning_rate: float = 3e-5
     splits: int = 4
     held_out: float = 0.25
     seed: int = 0
+    all_copies: bool = False
 
 
 def check_config(config: AdaptConfig) -> None:
@@ -93,6 +97,7 @@ def adapt_params(net, variables: dict, ref_latents, ref_rotations, config: Adapt
     ref_rotations = np.asarray(ref_rotations, np.float32)
     check_config(config)
     groups = viewpoint_groups(ref_rotations)
+    groups = groups if config.all_copies else groups[:, :1]
     if config.steps and groups.shape[0] < 2:
         raise ValueError(
             f"adaptation holds out viewpoints: it needs references of at least 2 viewpoints, got {groups.shape[0]}"
