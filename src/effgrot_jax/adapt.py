@@ -12,7 +12,7 @@ rolled copy.
 
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, adapt.AdaptConfig(steps=100))
 
-Measured on unseen objects in experiments/RESULTS.md ("Test-time adaptation"); ``Predictor.onboard``
+Measured on unseen objects in experiments/RESULTS.md ("Session 15: test-time adaptation"); ``Predictor.onboard``
 applies it where the model's ``adapt_steps`` is above zero.
 """
 
