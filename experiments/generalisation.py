@@ -7,7 +7,10 @@ detector's boxes. Model beside the nearest-reference oracle and the latent neare
 
 Test sets are rendered on first use into ``--data-root`` (the commands are in TEST_SETS); the
 dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of RESULTS.md and,
-with ``--readme``, the same table into README.md.
+with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition is
+saved at once; ``--resume`` reuses them, so a killed run goes on where it stopped:
+
+    python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from typing import NamedTuple
 import common
 import numpy as np
 
-from effgrot_jax import augment, estimates, inplane, photos, protocol
+from effgrot_jax import augment, estimates, files, inplane, photos, protocol
 
 NAME = "generalisation"
 DEFAULT_ROOT = photos.cache_root() / "data"
@@ -136,6 +139,38 @@ def select_conditions(only: str | None) -> list[Condition]:
     return [c for c in CONDITIONS if only is None or any(s.strip() in c.label for s in only.split(";"))]
 
 
+def run_settings(args, predictor, refs: list[int]) -> dict:
+    """What a condition's results depend on besides its test set: a resumed run must match them."""
+    return {
+        "checkpoint": str(Path(args.checkpoint).resolve()),
+        "estimate": predictor.estimate,
+        "inplane_aug": predictor.inplane_policy(args.inplane_aug),
+        "adapt_steps": predictor.adapt_steps,
+        "data_root": str(Path(args.data_root).expanduser().resolve()),
+        "refs": refs,
+        "max_objects": args.max_objects,
+        "query_jitter": args.query_jitter,
+        "seed": args.seed,
+        "photo_split": args.photo_split,
+    }
+
+
+def resumed_results(args, settings: dict) -> dict:
+    """``{label: results}`` of the conditions ``--out-json`` holds, with ``--resume``; raises where
+    that file was written with other settings."""
+    if args.resume and not args.out_json:
+        raise ValueError("`--resume` reuses the results of `--out-json`: give it")
+    if not (args.resume and Path(args.out_json).exists()):
+        return {}
+    saved = json.loads(Path(args.out_json).read_text())
+    if saved.get("settings") != settings:
+        changed = sorted(k for k in settings if saved.get("settings", {}).get(k) != settings[k])
+        raise ValueError(
+            f"`--out-json` {args.out_json} holds results of other settings ({', '.join(changed)}): not resumed"
+        )
+    return saved["conditions"]
+
+
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_test_set_args(parser)
@@ -151,7 +186,12 @@ def main(argv: list[str]) -> dict:
         "--only", default=None, help="semicolon-separated substrings: run only the conditions whose label contains one"
     )
     inplane.add_policy_argument(parser)  # an explicit policy or estimate writes its own section
-    parser.add_argument("--out-json", default=None, help="also write every condition's results.json here")
+    parser.add_argument(
+        "--out-json", default=None, help="also write every condition's results.json here, after each condition"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="reuse the conditions --out-json already holds for the same settings"
+    )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
@@ -161,15 +201,24 @@ def main(argv: list[str]) -> dict:
     if args.adapt_steps is not None:
         predictor = predictor.with_adapt_steps(args.adapt_steps)
     conditions = select_conditions(args.only)
-    folders = {c.data: ensure_test_set(root, c.data) for c in conditions}
+    settings = run_settings(args, predictor, refs)
+    done = resumed_results(args, settings)
+    folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
 
     results = {}
     for condition in conditions:
         print(f"== {condition.label}", file=sys.stderr)
+        if condition.label in done:
+            results[condition.label] = done[condition.label]
+            print(f"reused from {args.out_json}", file=sys.stderr)
+            continue
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
         objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
         results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
+        if args.out_json:
+            done[condition.label] = results[condition.label]
+            files.write_text_atomic(args.out_json, json.dumps({"settings": settings, "conditions": done}, indent=1))
 
     policy = predictor.inplane_policy(args.inplane_aug)
     photo_words = {
@@ -194,8 +243,6 @@ def main(argv: list[str]) -> dict:
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)
-    if args.out_json:
-        Path(args.out_json).write_text(json.dumps(results, indent=1))
     return results
 
 

@@ -510,6 +510,30 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     assert len(other) == 2
 
 
+def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_settings(
+    workspace, trained, tmp_path, monkeypatch
+):
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "procedural_test").symlink_to(workspace["test"])
+    out = tmp_path / "general.json"
+    args = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", "--out-json", str(out)]
+    args += ["--only", "procedural, tabletop, black", "--resume", *outputs(workspace)]
+    first = script("generalisation").main(args)
+    saved = json.loads(out.read_text())
+    assert saved["conditions"] == first and saved["settings"]["refs"] == [4]
+
+    def no_evaluation(*_, **__):
+        raise AssertionError("a saved condition was evaluated again")
+
+    monkeypatch.setattr(script("generalisation").protocol, "evaluate_objects", no_evaluation)
+    assert script("generalisation").main(args) == first
+    with pytest.raises(ValueError, match=r"other settings \(seed\)"):
+        script("generalisation").main([*args, "--seed", "1"])
+    with pytest.raises(ValueError, match="give it"):
+        script("generalisation").main([a for a in args if a not in ("--out-json", str(out))])
+
+
 def test_generalisation_table_adds_a_column_for_a_retrieval_head():
     generalisation = script("generalisation")
     entry = lambda acc: {"acc15": acc, "acc5": 1.0, "median_err": 9.0}  # noqa: E731
