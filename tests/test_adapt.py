@@ -78,21 +78,21 @@ def test_a_predictor_refuses_a_negative_number_of_steps():
         _predictor().with_adapt_steps(-2)
 
 
-def test_rolled_references_adapt_on_one_copy_per_viewpoint_unless_all_copies_are_asked_for():
+def test_rolled_references_adapt_on_every_copy_unless_only_the_first_is_asked_for():
     predictor = _predictor()
     images, views = _images(6), _rotations(6)
     rolled_images, rolled = inplane.augment_inplane(images, views)
     first = adapt.viewpoint_groups(rolled)[:, 0]
     config = adapt.AdaptConfig(steps=3)
-    on_rolled, _ = adapt.adapt_params(
-        predictor.net, predictor.variables, predictor.encode(rolled_images), rolled, config
-    )
+    assert config.all_copies
+    rolled_latents = predictor.encode(rolled_images)
     latents = predictor.encode(rolled_images[first])
     on_first, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, rolled[first], config)
-    chex.assert_trees_all_close(on_rolled, on_first, atol=1e-6)
-    every, _ = adapt.adapt_params(
-        predictor.net, predictor.variables, predictor.encode(rolled_images), rolled, config._replace(all_copies=True)
+    first_copies, _ = adapt.adapt_params(
+        predictor.net, predictor.variables, rolled_latents, rolled, config._replace(all_copies=False)
     )
+    chex.assert_trees_all_close(first_copies, on_first, atol=1e-6)
+    every, _ = adapt.adapt_params(predictor.net, predictor.variables, rolled_latents, rolled, config)
     assert not np.allclose(every["head_fc2"]["kernel"], on_first["head_fc2"]["kernel"])
 
 
@@ -103,5 +103,5 @@ def test_one_viewpoint_cannot_be_held_out_from_itself():
     with pytest.raises(ValueError, match="2 viewpoints"):
         adapt.adapt_params(predictor.net, predictor.variables, latents, rolled, adapt.AdaptConfig(steps=1))
     with pytest.raises(ValueError, match="2 viewpoints"):
-        config = adapt.AdaptConfig(steps=1, all_copies=True)
+        config = adapt.AdaptConfig(steps=1, all_copies=False)
         adapt.adapt_params(predictor.net, predictor.variables, latents, rolled, config)

@@ -20,7 +20,7 @@ from conftest import write_renders
 
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint, predictor, protocol, rotations
+from effgrot_jax import checkpoint, inplane, predictor, protocol, rotations
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -532,6 +532,26 @@ def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_se
         script("generalisation").main([*args, "--seed", "1"])
     with pytest.raises(ValueError, match="give it"):
         script("generalisation").main([a for a in args if a not in ("--out-json", str(out))])
+
+
+def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, trained):
+    args = ["--checkpoint", str(trained), "--refs", "4", "--repeats", "1", *outputs(workspace)]
+    with pytest.raises(ValueError, match="adapts 0 steps"):
+        script("onboard_cost").main(args)
+    rows = script("onboard_cost").main([*args, "--adapt-steps", "2"])
+    assert [row[:3] for row in rows] == [[layout, 4, 4] for layout in script("onboard_cost").LAYOUTS]
+    assert all(float(seconds) > 0 for row in rows for seconds in row[3:])
+    ((header, *table),) = section_tables(workspace, "onboard_cost")
+    assert header[-1] == "s, 2 adaptation steps" and len(table) == 2
+
+
+def test_onboard_cost_rotations_are_upright_only_on_the_tabletop():
+    onboard_cost = script("onboard_cost")
+    tabletop, sphere = (
+        onboard_cost.reference_rotations(16, *layout, seed=0) for layout in onboard_cost.LAYOUTS.values()
+    )
+    chex.assert_shape(sphere, (16, 3, 3))
+    assert inplane.roll_spread_deg(tabletop) < 1e-3 < inplane.UPRIGHT_DEG < inplane.roll_spread_deg(sphere)
 
 
 def test_generalisation_table_adds_a_column_for_a_retrieval_head():

@@ -6,9 +6,10 @@ objective (:func:`objective.object_loss`, every rotation right-multiplied by one
 in training, :func:`objective.augment_rotations`), and takes an AdamW step. The encoder (and a
 segmenter) stay frozen; only the net's parameters move, so the result is one set of parameters per
 object. In-plane rolled copies of a view (inplane.py) are one viewpoint (:func:`confidence.viewpoints`):
-by default adaptation sees one copy of each (5x fewer tokens per step where the references are
-rolled), and with ``all_copies`` every copy, held out together, so no view is predicted from its own
-rolled copy.
+adaptation sees every copy, the copies of a held-out view held out together, so no view is predicted
+from its own rolled copy; the net then adapts on the same reference set it predicts from. Without
+``all_copies`` it sees the first copy of each only (5x fewer tokens per step, and measured worse:
+RESULTS.md, "Session 16").
 
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, adapt.AdaptConfig(steps=100))
 
@@ -33,14 +34,14 @@ class AdaptConfig(NamedTuple):
     """``steps`` AdamW steps at ``learning_rate`` (gradients clipped to norm 1); each step averages
     ``splits`` random splits of the viewpoints, ``held_out`` of them (at least one) predicted from
     the others; ``seed`` draws the splits and the rotation augmentation; ``all_copies``: adapt on every
-    in-plane rolled copy of a viewpoint, not only the first."""
+    in-plane rolled copy of a viewpoint (False: on the first only)."""
 
     steps: int = 100
     learning_rate: float = 3e-5
     splits: int = 4
     held_out: float = 0.25
     seed: int = 0
-    all_copies: bool = False
+    all_copies: bool = True
 
 
 def check_config(config: AdaptConfig) -> None:

@@ -138,7 +138,8 @@ def jax_settings(
     for num_refs in refs:
         ref_rotations = rotations.random_rotations(jax.random.fold_in(jax.random.key(1), num_refs), (num_refs,))
         # Exactly num_refs references: random rotations roll, and a model's "auto" policy would add rolled copies.
-        onboarded = bundle.onboard(
+        # Adaptation (adapt.py) changes the net's values, not what a query costs: skipped here.
+        onboarded = bundle.with_adapt_steps(0).onboard(
             rng.random((num_refs, CROP, CROP, 3), np.float32), ref_rotations, inplane_aug="never"
         )
         for num_queries in queries:

@@ -1,0 +1,93 @@
+"""Onboarding cost: seconds to onboard K references, without and with test-time adaptation (adapt.py).
+
+    python experiments/onboard_cost.py --checkpoint src/effgrot_jax/pretrained/general --refs 16,32,64
+
+Two layouts of K references, each through ``Predictor.onboard`` as a user calls it (the model's
+in-plane policy and segmenter included): a tabletop capture (upright cameras, elevations 0-60 deg),
+and views over the whole sphere with camera roll up to +-30 deg, which the ``auto`` policy rolls
+into 5K references. Images are random (the cost does not depend on them). Each time is the median of
+``--repeats`` onboardings after one to compile. Queries cost the same either way (benchmark.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import time
+
+import common
+import numpy as np
+
+from data_gen import api as data_gen_api
+from effgrot_jax import rotations
+
+NAME = "onboard_cost"
+LAYOUTS = {"tabletop, upright": ((0.0, 60.0), 0.0), "whole sphere, roll +-30": ((-90.0, 90.0), 30.0)}
+
+
+def reference_rotations(k: int, elevation_deg: tuple[float, float], roll_deg: float, seed: int) -> np.ndarray:
+    """(K, 3, 3) cameras at random azimuths and elevations in ``elevation_deg``, rolled up to +-``roll_deg``."""
+    rng = np.random.default_rng(seed)
+    R, _ = data_gen_api.look_at_views(rng.uniform(0, 360, k), rng.uniform(*elevation_deg, k))
+    roll = np.deg2rad(rng.uniform(-roll_deg, roll_deg, k))
+    return np.asarray(rotations.inplane_rotation(roll) @ R, np.float32)
+
+
+def median_seconds(call, repeats: int) -> float:
+    call()  # compiles
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def main(argv: list[str]) -> list[list]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", required=True, help="shipped model folder, training workdir or checkpoint")
+    parser.add_argument("--refs", default="16,32,64", help="reference counts")
+    parser.add_argument("--adapt-steps", type=int, default=None, help="adaptation steps (default: the model's)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed onboardings per setting (median)")
+    common.add_output_args(parser)
+    args = parser.parse_args(argv)
+    refs = common.parse_counts(args.refs, "--refs")
+    if args.repeats < 1:
+        raise ValueError(f"`--repeats` must be >= 1, got {args.repeats}")
+    predictor = common.load_checkpoint(args.checkpoint)
+    steps = predictor.adapt_steps if args.adapt_steps is None else args.adapt_steps
+    if steps < 1:
+        raise ValueError(f"the model adapts 0 steps: give `--adapt-steps N` (N >= 1) to compare, got {steps}")
+    plain, adapted = predictor.with_adapt_steps(0), predictor.with_adapt_steps(steps)
+    rng = np.random.default_rng(0)
+    rows = []
+    for layout, (elevation_deg, roll_deg) in LAYOUTS.items():
+        for k in refs:
+            ref_rotations = reference_rotations(k, elevation_deg, roll_deg, seed=k)
+            images = rng.random((k, predictor.crop_size, predictor.crop_size, 3), np.float32)
+            onboarded = len(plain.reference_views(images, ref_rotations)[1])
+            seconds = [
+                median_seconds(functools.partial(p.onboard, images, ref_rotations), args.repeats)
+                for p in (plain, adapted)
+            ]
+            rows.append([layout, k, onboarded, f"{seconds[0]:.2f}", f"{seconds[1]:.2f}"])
+            print(rows[-1], flush=True)
+    header = ["references", "K", "onboarded (with rolled copies)", "s, no adaptation", f"s, {steps} adaptation steps"]
+    body = (
+        f"Checkpoint `{args.checkpoint}` (in-plane policy {predictor.inplane_aug}), on {os.cpu_count()} CPU cores,"
+        f" median of {args.repeats} onboardings after one to compile, random images.\n\n"
+        + common.markdown_table(header, rows)
+    )
+    common.write_section(
+        args.results,
+        NAME,
+        "Onboarding cost, without and with test-time adaptation",
+        body,
+        common.command_line(NAME, argv),
+    )
+    return rows
+
+
+if __name__ == "__main__":
+    common.run_main(main)
