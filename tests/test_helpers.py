@@ -45,3 +45,10 @@ def test_write_atomic_replaces_whole_files_and_cleans_up_on_failure(tmp_path):
         write_atomic(path, fails)
     assert path.read_text() == "second"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+
+
+def test_write_atomic_gives_the_permissions_of_a_plain_write(tmp_path):
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    atomic = write_text_atomic(tmp_path / "atomic.txt", "x")
+    assert atomic.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777

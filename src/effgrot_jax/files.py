@@ -11,9 +11,16 @@ import numpy as np
 from safetensors.numpy import save
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # reading the umask means setting it: put it straight back
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path, write: Callable[[Path], None]) -> Path:
     """Calls ``write(tmp)`` on a temporary path beside ``path``, then renames it to ``path``.
 
+    The file gets the permissions a plain ``open(path, "w")`` would give (mkstemp's are owner-only).
     The temporary file is removed if ``write`` raises. Returns ``path``.
     """
     path = Path(path)
@@ -21,6 +28,7 @@ def write_atomic(path, write: Callable[[Path], None]) -> Path:
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
