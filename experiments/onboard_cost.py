@@ -14,13 +14,12 @@ from __future__ import annotations
 import argparse
 import functools
 import os
-import time
 
 import common
 import numpy as np
 
 from data_gen import api as data_gen_api
-from effgrot_jax import rotations
+from effgrot_jax import benchmark, rotations
 
 NAME = "onboard_cost"
 LAYOUTS = {"tabletop, upright": ((0.0, 60.0), 0.0), "whole sphere, roll +-30": ((-90.0, 90.0), 30.0)}
@@ -32,16 +31,6 @@ def reference_rotations(k: int, elevation_deg: tuple[float, float], roll_deg: fl
     R, _ = data_gen_api.look_at_views(rng.uniform(0, 360, k), rng.uniform(*elevation_deg, k))
     roll = np.deg2rad(rng.uniform(-roll_deg, roll_deg, k))
     return np.asarray(rotations.inplane_rotation(roll) @ R, np.float32)
-
-
-def median_seconds(call, repeats: int) -> float:
-    call()  # compiles
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def main(argv: list[str]) -> list[list]:
@@ -67,10 +56,8 @@ def main(argv: list[str]) -> list[list]:
             ref_rotations = reference_rotations(k, elevation_deg, roll_deg, seed=k)
             images = rng.random((k, predictor.crop_size, predictor.crop_size, 3), np.float32)
             onboarded = len(plain.reference_views(images, ref_rotations)[1])
-            seconds = [
-                median_seconds(functools.partial(p.onboard, images, ref_rotations), args.repeats)
-                for p in (plain, adapted)
-            ]
+            calls = [functools.partial(p.onboard, images, ref_rotations) for p in (plain, adapted)]
+            seconds = [np.median(ms) / 1e3 for ms in benchmark.interleaved_ms(calls, args.repeats, 1, 1)]
             rows.append([layout, k, onboarded, f"{seconds[0]:.2f}", f"{seconds[1]:.2f}"])
             print(rows[-1], flush=True)
     header = ["references", "K", "onboarded (with rolled copies)", "s, no adaptation", f"s, {steps} adaptation steps"]
