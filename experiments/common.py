@@ -308,12 +308,9 @@ def render_at(geometry, azimuth_deg, elevation_deg, crop_size: int, rng: np.rand
 # ----------------------------------------------------------------------------- predictions
 
 
-def predict_latents(
-    trained, ref_latents, ref_rotations, query_latents, jittered_latents=None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from latents
-    (``jittered_latents``: the references' jittered views' for adaptation, ``Predictor.onboard_latents``)."""
-    onboarded = trained.onboard_latents(ref_latents, np.asarray(ref_rotations, np.float32), jittered_latents)
+def predict_latents(trained, ref_latents, ref_rotations, query_latents) -> tuple[np.ndarray, np.ndarray]:
+    """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from latents."""
+    onboarded = trained.onboard_latents(ref_latents, np.asarray(ref_rotations, np.float32))
     return trained.predict_latents(onboarded, query_latents, return_attention=True)
 
 

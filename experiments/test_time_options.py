@@ -73,8 +73,8 @@ def object_estimates(trained, obj, refs) -> dict:
     out = {}
     for k in refs:
         ref_idx, query_idx = protocol.split_references(obj.rotations, k)
-        ref_latents, ref_rotations, jittered = protocol.reference_latents(trained, obj, pool_latents, ref_idx)
-        onboarded = trained.onboard_latents(ref_latents, ref_rotations, jittered)
+        ref_latents, ref_rotations = protocol.reference_latents(trained, obj, pool_latents, ref_idx)
+        onboarded = trained.onboard_latents(ref_latents, ref_rotations)
         per_crop = np.stack([trained.predict_latents(onboarded, latents[query_idx]) for latents in crop_latents])
         per_roll = confidence.unroll(
             [trained.predict_latents(onboarded, latents[query_idx]) for latents in roll_latents], ROLLS_DEG

@@ -79,15 +79,15 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool, 
     )
     out = {}
     for label, (ref_idx, query_idx) in conditions(obj.rotations, refs, hole).items():
-        ref_latents, ref_rotations, jittered = protocol.reference_latents(trained, obj, latents, ref_idx, inplane_aug)
+        ref_latents, ref_rotations = protocol.reference_latents(trained, obj, latents, ref_idx, inplane_aug)
         args = (trained, ref_latents, ref_rotations)
-        predicted, attention = common.predict_latents(*args, latents[query_idx], jittered)
+        predicted, attention = common.predict_latents(*args, latents[query_idx])
         out[label] = {
             "error": common.angle_deg(predicted, obj.rotations[query_idx]),
             **confidence.scores(predicted, attention, ref_rotations),
         }
         if with_inplane:
-            rolled_predictions = np.stack([common.predict_latents(*args, r[query_idx], jittered)[0] for r in rolled])
+            rolled_predictions = np.stack([common.predict_latents(*args, r[query_idx])[0] for r in rolled])
             out[label]["inplane_disagreement_deg"] = confidence.inplane_disagreement_deg(
                 predicted, rolled_predictions, ROLL_ANGLES_DEG
             )

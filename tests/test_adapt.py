@@ -66,8 +66,6 @@ def test_an_adapted_object_predicts_with_its_own_parameters_and_survives_save_an
         (dict(learning_rate=0.0), "learning_rate"),
         (dict(splits=0), "splits"),
         (dict(held_out=1.0), "held_out"),
-        (dict(query_jitter=-0.1), "query_jitter"),
-        (dict(query_variants=0), "query_variants"),
     ],
 )
 def test_bad_settings_raise_before_any_step(change, message):
@@ -107,39 +105,3 @@ def test_one_viewpoint_cannot_be_held_out_from_itself():
     with pytest.raises(ValueError, match="2 viewpoints"):
         config = adapt.AdaptConfig(steps=1, all_copies=False)
         adapt.adapt_params(predictor.net, predictor.variables, latents, rolled, config)
-
-
-def test_jittered_queries_change_adaptation_only_through_their_latents():
-    predictor = _predictor()
-    images, ref_R = _images(8), _rotations(8)
-    latents = predictor.encode(images)
-    config = adapt.AdaptConfig(steps=3, query_jitter=0.1)
-    plain, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config)
-    same, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, latents[None])
-    chex.assert_trees_all_close(same, plain, atol=1e-6)  # views like the references: adapting as without
-    views = adapt.jittered_views(images, config)
-    chex.assert_shape(views, (config.query_variants, *images.shape))
-    jittered = predictor.jittered_latents(images)
-    assert jittered is None  # the predictor itself does not jitter
-    jittered = np.stack([predictor.encode(v) for v in views])
-    moved, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, jittered)
-    assert not np.allclose(moved["head_fc2"]["kernel"], plain["head_fc2"]["kernel"])
-    with pytest.raises(ValueError, match="jittered_latents"):
-        adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, jittered[:, :4])
-
-
-def test_a_jittering_predictor_onboards_with_its_jittered_views_and_keeps_the_setting(tmp_path):
-    images, ref_R, queries = _images(8), _rotations(8), _images(3, seed=4)
-    jittering = _predictor().with_adapt_steps(3, query_jitter=0.1)
-    assert jittering.jitters_adaptation and not jittering.with_adapt_steps(0).jitters_adaptation
-    jittered = jittering.jittered_latents(images)
-    chex.assert_shape(jittered, (jittering.adapt_config.query_variants, *jittering.encode(images).shape))
-    obj = jittering.onboard(images, ref_R)
-    unjittered = jittering.with_adapt_steps(3, query_jitter=0.0)
-    assert not np.allclose(
-        jittering.predict(obj, queries), unjittered.predict(unjittered.onboard(images, ref_R), queries)
-    )
-    jittering.save(tmp_path / "model")
-    assert load_onboarded(tmp_path / "model", _encoder())[0].adapt_query_jitter == 0.1
-    with pytest.raises(ValueError, match="query_jitter"):
-        _predictor().with_adapt_steps(3, query_jitter=0.7)

@@ -124,18 +124,3 @@ def test_clutter_needs_its_views_and_new_fields_keep_old_cache_keys():
     digest = hashlib.sha1(json.dumps(first_fields, sort_keys=True).encode()).hexdigest()[:10]
     assert plain == f"mix{digest}2"
     assert plain != latent_cache.background_key("mix", 2, mix=augment.BackgroundMix(photo=0, photo_colour_prob=0.5))
-
-
-def test_rebox_jitters_like_jitter_crops_and_mirrors_what_lies_beyond_the_crop():
-    images, masks = _disc_views(n=16)
-    background = images.copy()
-    background[~masks] = (30, 90, 160)  # a crop with no black anywhere
-    reboxed = augment.rebox(background, np.random.default_rng(3), shift=0.1, scale=0.2)
-    chex.assert_shape(reboxed, background.shape)
-    assert reboxed.dtype == np.uint8
-    assert (reboxed.max(axis=-1) > 0).all()  # mirrored at the edge, never a black border
-    _, jittered_masks = augment.jitter_crops(images, masks.astype(np.float32), np.random.default_rng(3), 0.1, 0.2)
-    red = (reboxed[..., 0] > 150) & (reboxed[..., 2] < 100)  # the same boxes as jitter_crops draws
-    assert np.mean(red == (jittered_masks > 0.5)) > 0.97
-    still = augment.rebox(background.astype(np.float32) / 255, np.random.default_rng(0), shift=0.0, scale=0.0)
-    np.testing.assert_allclose(still, background / 255, atol=1e-6)

@@ -9,9 +9,7 @@ object. In-plane rolled copies of a view (inplane.py) are one viewpoint (:func:`
 adaptation sees every copy, the copies of a held-out view held out together, so no view is predicted
 from its own rolled copy; the net then adapts on the same reference set it predicts from. Without
 ``all_copies`` it sees the first copy of each only (5x fewer tokens per step, and measured worse:
-RESULTS.md, "Session 16"). Queries come from a detector's box, references often from a cleaner one:
-with ``query_jitter``, a held-out view is predicted from a re-crop of it with a jittered box
-(:func:`jittered_views`, encoded by the caller) or from the crop itself, each equally often.
+RESULTS.md, "Session 16").
 
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, adapt.AdaptConfig(steps=100))
 
@@ -29,16 +27,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from effgrot_jax import augment, confidence, objective
+from effgrot_jax import confidence, objective
 
 
 class AdaptConfig(NamedTuple):
     """``steps`` AdamW steps at ``learning_rate`` (gradients clipped to norm 1); each step averages
     ``splits`` random splits of the viewpoints, ``held_out`` of them (at least one) predicted from
     the others; ``seed`` draws the splits and the rotation augmentation; ``all_copies``: adapt on every
-    in-plane rolled copy of a viewpoint (False: on the first only); ``query_jitter`` above 0: the held-out
-    views are also shown as ``query_variants`` re-crops with a box shifted and scaled by up to that share
-    (augment.rebox), as a detector's box would give them, each step drawing one of them or the crop as it is."""
+    in-plane rolled copy of a viewpoint (False: on the first only)."""
 
     steps: int = 100
     learning_rate: float = 3e-5
@@ -46,8 +42,6 @@ class AdaptConfig(NamedTuple):
     held_out: float = 0.25
     seed: int = 0
     all_copies: bool = True
-    query_jitter: float = 0.0
-    query_variants: int = 2
 
 
 def check_config(config: AdaptConfig) -> None:
@@ -60,20 +54,6 @@ def check_config(config: AdaptConfig) -> None:
         raise ValueError(f"adaptation `splits` must be >= 1, got {config.splits}")
     if not 0 < config.held_out < 1:
         raise ValueError(f"adaptation `held_out` must be in (0, 1), got {config.held_out}")
-    if not 0 <= config.query_jitter <= 0.5:
-        raise ValueError(f"adaptation `query_jitter` must be in [0, 0.5], got {config.query_jitter}")
-    if config.query_variants < 1:
-        raise ValueError(f"adaptation `query_variants` must be >= 1, got {config.query_variants}")
-
-
-def jittered_views(images: np.ndarray, config: AdaptConfig) -> np.ndarray:
-    """(V, K, S, S, 3): ``V = config.query_variants`` re-crops of the reference crops (K, S, S, 3) with
-    boxes jittered by ``config.query_jitter`` (> 0). Deterministic in ``config.seed``."""
-    if not config.query_jitter:
-        raise ValueError("adapt.jittered_views: `query_jitter` is 0, there is nothing to jitter")
-    rng = np.random.default_rng([config.seed, 1])
-    jitter = config.query_jitter
-    return np.stack([augment.rebox(images, rng, jitter, jitter) for _ in range(config.query_variants)])
 
 
 def viewpoint_groups(ref_rotations) -> np.ndarray:
@@ -92,21 +72,17 @@ def make_optimizer(learning_rate: float) -> optax.GradientTransformation:
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _step(
-    net, learning_rate, held_groups, splits, params, opt_state, variables, query_latents, ref_rotations, groups, key
+    net, learning_rate, held_groups, splits, params, opt_state, variables, ref_latents, ref_rotations, groups, key
 ):
-    """One AdamW step on the mean loss of ``splits`` random splits; ``groups`` (G, s) as viewpoint_groups,
-    ``query_latents`` (1 + V, K, h, w, C): the references' own latents, then their jittered views'."""
+    """One AdamW step on the mean loss of ``splits`` random splits; ``groups`` (G, s) as viewpoint_groups."""
 
     def split_loss(params, key):
         order_key, rotation_key = jax.random.split(key)
-        variant_key = jax.random.fold_in(key, 1)  # apart from the split, so unjittered steps draw as before
         order = groups[jax.random.permutation(order_key, groups.shape[0])]
         held, kept = order[:held_groups].reshape(-1), order[held_groups:].reshape(-1)
         refs, queries = objective.augment_rotations(rotation_key, ref_rotations[kept], ref_rotations[held])
-        variant = jax.random.randint(variant_key, held.shape, 0, query_latents.shape[0])
         tuned = {**variables, "params": params}
-        held_latents = query_latents[variant, held]
-        return objective.object_loss(net, tuned, query_latents[0, kept], refs, held_latents, queries)[0]
+        return objective.object_loss(net, tuned, ref_latents[kept], refs, ref_latents[held], queries)[0]
 
     keys = jax.random.split(key, splits)
     loss, grads = jax.value_and_grad(lambda p: jnp.mean(jax.vmap(lambda k: split_loss(p, k))(keys)))(params)
@@ -114,14 +90,10 @@ def _step(
     return optax.apply_updates(params, updates), opt_state, loss
 
 
-def adapt_params(
-    net, variables: dict, ref_latents, ref_rotations, config: AdaptConfig | None = None, jittered_latents=None
-):
+def adapt_params(net, variables: dict, ref_latents, ref_rotations, config: AdaptConfig | None = None):
     """The net's parameters after ``config.steps`` steps on one object's references: latents
-    (K, h, w, C) and rotations (K, 3, 3). ``jittered_latents`` (V, K, h, w, C): the latents of
-    :func:`jittered_views`; a held-out view is predicted from one of them or from its own latents.
-    Returns ``(params, losses (steps,) numpy)``; ``variables`` is left as it is. Deterministic for a
-    given ``config.seed``; ``config`` None: :class:`AdaptConfig`'s defaults."""
+    (K, h, w, C) and rotations (K, 3, 3). Returns ``(params, losses (steps,) numpy)``; ``variables``
+    is left as it is. Deterministic for a given ``config.seed``; ``config`` None: :class:`AdaptConfig`'s defaults."""
     config = AdaptConfig() if config is None else config
     ref_rotations = np.asarray(ref_rotations, np.float32)
     check_config(config)
@@ -135,14 +107,7 @@ def adapt_params(
     held_groups = min(held_groups, groups.shape[0] - 1)
     params = variables["params"]
     opt_state = make_optimizer(config.learning_rate).init(params)
-    latents = jnp.asarray(ref_latents, jnp.float32)[None]
-    if jittered_latents is not None:
-        if np.ndim(jittered_latents) != 5 or np.shape(jittered_latents)[1:] != latents.shape[1:]:
-            raise ValueError(
-                f"`jittered_latents` must have shape (V, *{latents.shape[1:]}), got {np.shape(jittered_latents)}"
-            )
-        latents = jnp.concatenate([latents, jnp.asarray(jittered_latents, jnp.float32)])
-    rots, groups = jnp.asarray(ref_rotations), jnp.asarray(groups)
+    latents, rots, groups = jnp.asarray(ref_latents, jnp.float32), jnp.asarray(ref_rotations), jnp.asarray(groups)
     key, losses = jax.random.key(config.seed), []
     for step in range(config.steps):
         params, opt_state, loss = _step(

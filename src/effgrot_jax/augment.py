@@ -53,17 +53,6 @@ class Corruption:
 NONE = Corruption(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
 
 
-def _jittered_box(rng: np.random.Generator, size: int, shift: float, scale: float) -> np.ndarray:
-    """(2, 3) inverse affine of one jittered box: output pixel p shows input pixel centre + factor * (p - centre) + (dx, dy)."""
-    centre = (size - 1) / 2.0
-    factor = rng.uniform(1.0 - scale, 1.0 + scale)
-    dx, dy = rng.uniform(-shift, shift, 2) * size
-    return np.array([[factor, 0.0, centre * (1 - factor) + dx], [0.0, factor, centre * (1 - factor) + dy]])
-
-
-_INVERSE_LINEAR = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-
-
 def jitter_crops(
     images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, shift: float, scale: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -73,26 +62,17 @@ def jitter_crops(
     composited afterwards fills it.
     """
     size = images.shape[1]
+    centre = (size - 1) / 2.0
     out_images, out_masks = np.empty_like(images), np.empty_like(masks)
     for v in range(len(images)):
-        affine = _jittered_box(rng, size, shift, scale)
-        out_images[v] = cv2.warpAffine(images[v], affine, (size, size), flags=_INVERSE_LINEAR, borderValue=0)
-        out_masks[v] = cv2.warpAffine(masks[v], affine, (size, size), flags=_INVERSE_LINEAR, borderValue=0)
+        factor = rng.uniform(1.0 - scale, 1.0 + scale)
+        dx, dy = rng.uniform(-shift, shift, 2) * size
+        # output pixel p shows input pixel centre + factor * (p - centre) + (dx, dy)
+        affine = np.array([[factor, 0.0, centre * (1 - factor) + dx], [0.0, factor, centre * (1 - factor) + dy]])
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        out_images[v] = cv2.warpAffine(images[v], affine, (size, size), flags=flags, borderValue=0)
+        out_masks[v] = cv2.warpAffine(masks[v], affine, (size, size), flags=flags, borderValue=0)
     return out_images, out_masks
-
-
-def rebox(images: np.ndarray, rng: np.random.Generator, shift: float, scale: float) -> np.ndarray:
-    """Crops (N, S, S, 3) of any dtype re-cropped with a box shifted and scaled by up to ``shift`` and
-    ``scale`` (as :func:`jitter_crops`), for crops without masks: what the box sees beyond the crop is
-    the crop mirrored at its edge, a stand-in for the surroundings a real detector box would take in."""
-    size = images.shape[1]
-    out = np.empty_like(images)
-    for n in range(len(images)):
-        affine = _jittered_box(rng, size, shift, scale)
-        out[n] = cv2.warpAffine(
-            images[n], affine, (size, size), flags=_INVERSE_LINEAR, borderMode=cv2.BORDER_REFLECT_101
-        )
-    return out
 
 
 def add_occluder(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:

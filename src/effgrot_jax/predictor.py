@@ -134,9 +134,7 @@ class Predictor:
     ``flag_threshold``: above it, ``confidence.FLAG_SCORE`` marks a prediction not to be trusted (``predict``'s
     flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``.
     ``adapt_steps``: above zero, :meth:`onboard` fine-tunes the net that many steps on the object's
-    references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters.
-    ``adapt_query_jitter``: above zero, adaptation also predicts each held-out reference from re-crops of it
-    with a box shifted and scaled by up to that share (``adapt.AdaptConfig.query_jitter``)."""
+    references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters."""
 
     def __init__(
         self,
@@ -151,10 +149,9 @@ class Predictor:
         inplane_aug: str = "never",
         flag_threshold: float = confidence.FLAG_THRESHOLD,
         adapt_steps: int = 0,
-        adapt_query_jitter: float = 0.0,
     ):
         estimates.check_estimate(estimate)
-        adapt.check_config(adapt.AdaptConfig(steps=adapt_steps, query_jitter=adapt_query_jitter))
+        adapt.check_config(adapt.AdaptConfig(steps=adapt_steps))
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -171,7 +168,6 @@ class Predictor:
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
         self.inplane_aug, self.flag_threshold, self.adapt_steps = inplane_aug, float(flag_threshold), int(adapt_steps)
-        self.adapt_query_jitter = float(adapt_query_jitter)
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
 
@@ -188,7 +184,6 @@ class Predictor:
             inplane_aug=self.inplane_aug,
             flag_threshold=self.flag_threshold,
             adapt_steps=self.adapt_steps,
-            adapt_query_jitter=self.adapt_query_jitter,
         )
         return Predictor(**{**fields, **changes})
 
@@ -204,16 +199,9 @@ class Predictor:
         """The same model, flagging predictions whose ``confidence.FLAG_SCORE`` exceeds ``threshold``."""
         return self._replace(flag_threshold=threshold)
 
-    def with_adapt_steps(self, steps: int, query_jitter: float | None = None) -> Predictor:
-        """The same model, fine-tuning its net ``steps`` steps on each object it onboards (0: never),
-        with held-out references also re-cropped by up to ``query_jitter`` (None: this model's)."""
-        jitter = self.adapt_query_jitter if query_jitter is None else query_jitter
-        return self._replace(adapt_steps=steps, adapt_query_jitter=jitter)
-
-    @property
-    def adapt_config(self) -> adapt.AdaptConfig:
-        """How :meth:`onboard` adapts the net (``steps`` 0: it does not)."""
-        return adapt.AdaptConfig(steps=self.adapt_steps, query_jitter=self.adapt_query_jitter)
+    def with_adapt_steps(self, steps: int) -> Predictor:
+        """The same model, fine-tuning its net ``steps`` steps on each object it onboards (0: never)."""
+        return self._replace(adapt_steps=steps)
 
     def adapted_variables(self, onboarded: Onboarded) -> dict:
         """The variables that predict with ``onboarded``: the model's, with its adapted parameters if any."""
@@ -298,19 +286,17 @@ class Predictor:
         """Latents (N, h, w, C) float32 of images (N, H, W, 3), uint8 or float in [0, 1]."""
         return self._encode(self._prepare(images, "images"))
 
-    def onboard_latents(self, latents, ref_rotations, jittered_latents=None) -> Onboarded:
+    def onboard_latents(self, latents, ref_rotations) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
-        net is first fine-tuned on them (adapt.py), with ``jittered_latents`` (V, K, h, w, C) of
-        ``adapt.jittered_views`` of the references where given."""
+        net is first fine-tuned on them (adapt.py)."""
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
         params = None
         if self.adapt_steps:
-            params = adapt.adapt_params(
-                self.net, self.variables, latents, ref_rotations, self.adapt_config, jittered_latents
-            )[0]
+            config = adapt.AdaptConfig(steps=self.adapt_steps)
+            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config)[0]
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
@@ -327,21 +313,7 @@ class Predictor:
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         images, ref_rotations = self.reference_views(images, ref_rotations, inplane_aug)
-        return self.onboard_latents(self._encode(images), ref_rotations, self.jittered_latents(images))
-
-    @property
-    def jitters_adaptation(self) -> bool:
-        """Whether :meth:`onboard` adapts with jittered re-crops of the references (adapt.jittered_views)."""
-        return bool(self.adapt_steps and self.adapt_query_jitter)
-
-    def jittered_latents(self, images) -> np.ndarray | None:
-        """Latents (V, K, h, w, C) of ``adapt.jittered_views`` of reference images (K, H, W, 3), which
-        :meth:`onboard_latents` adapts with; None where the model does not (:attr:`jitters_adaptation`)."""
-        if not self.jitters_adaptation:
-            return None
-        views = adapt.jittered_views(self._prepare(images, "images"), self.adapt_config)
-        latents = self._encode(views.reshape(-1, *views.shape[2:]))
-        return latents.reshape(views.shape[:2] + latents.shape[1:])
+        return self.onboard_latents(self._encode(images), ref_rotations)
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):
@@ -456,7 +428,6 @@ class Predictor:
             "inplane_aug": self.inplane_aug,
             "flag_threshold": self.flag_threshold,
             "adapt_steps": self.adapt_steps,
-            "adapt_query_jitter": self.adapt_query_jitter,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -555,9 +526,8 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     policy = meta.get("inplane_aug", "never")  # written since session 11; before it, never
     flag = meta.get("flag_threshold", confidence.FLAG_THRESHOLD)  # written since session 13; before it, the constant
     steps = meta.get("adapt_steps", 0)  # written since session 15; before it, no adaptation
-    jitter = meta.get("adapt_query_jitter", 0.0)  # written since session 17; before it, none
     predictor = Predictor(
-        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag, steps, jitter
+        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag, steps
     )
     if meta["num_references"] is None:
         return predictor, None
@@ -634,11 +604,6 @@ def main(argv=None) -> None:
     configure.add_argument(
         "--adapt-steps", type=int, help="onboard fine-tunes the net this many steps on the references (0: never)"
     )
-    configure.add_argument(
-        "--adapt-query-jitter",
-        type=float,
-        help="adaptation also predicts held-out references from re-crops jittered by up to this share (0: none)",
-    )
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -655,12 +620,11 @@ def main(argv=None) -> None:
         flag = configured.flag_threshold if args.flag_threshold is None else args.flag_threshold
         configured = configured.with_flag_threshold(flag)
         configured = configured.with_adapt_steps(
-            configured.adapt_steps if args.adapt_steps is None else args.adapt_steps, args.adapt_query_jitter
+            configured.adapt_steps if args.adapt_steps is None else args.adapt_steps
         )
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
             f" flag threshold {configured.flag_threshold:g} and {configured.adapt_steps} adaptation steps"
-            f" (query jitter {configured.adapt_query_jitter:g})"
             f" -> {configured.save(args.out, onboarded)}"
         )
     else:

@@ -30,7 +30,7 @@ distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without sy
 the plain error.
 
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
-``encode``, ``jittered_latents``, ``onboard_latents``, ``predict_latents``, ``latent_stats``, ``encoder_name``) and records.
+``encode``, ``onboard_latents``, ``predict_latents``, ``latent_stats``, ``encoder_name``) and records.
 """
 
 from __future__ import annotations
@@ -161,21 +161,16 @@ def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug: str | None = None):
-    """Latents (K', h, w, C), rotations (K', 3, 3) float32 and jittered latents (V, K', h, w, C) or
-    None of the references ``ref_idx`` of a view pool (``ObjectViews``, its latents (V, h, w, C)), as
-    the predictor onboards them: the pool's own latents, or where ``inplane_aug`` (None: the
-    predictor's policy) rolls them, the rolled views'; the jittered ones where the predictor adapts
-    with jittered queries (:meth:`~effgrot_jax.predictor.Predictor.jittered_latents`)."""
+    """Latents (K', h, w, C) and rotations (K', 3, 3) float32 of the references ``ref_idx`` of a view
+    pool (``ObjectViews``, its latents (V, h, w, C)), as the predictor onboards them: the pool's own
+    latents, or where ``inplane_aug`` (None: the predictor's policy) rolls them, the rolled views'."""
     ref_rotations = np.asarray(pool.rotations[ref_idx], np.float32)
-    rolls = predictor.rolls_references(ref_rotations, inplane_aug)
-    if (rolls or predictor.jitters_adaptation) and pool.images is None:
-        needs = "in-plane rolled references" if rolls else "adaptation with jittered queries"
-        raise ValueError(f"object {pool.name!r}: {needs} need its images, and it has latents only")
-    if not rolls:
-        ref_images = None if pool.images is None else pool.images[ref_idx]
-        return pool_latents[ref_idx], ref_rotations, predictor.jittered_latents(ref_images)
+    if not predictor.rolls_references(ref_rotations, inplane_aug):
+        return pool_latents[ref_idx], ref_rotations
+    if pool.images is None:
+        raise ValueError(f"object {pool.name!r}: in-plane rolled references need its images, and it has latents only")
     ref_images, ref_rotations = predictor.reference_views(pool.images[ref_idx], ref_rotations, inplane_aug)
-    return predictor.encode(ref_images), ref_rotations, predictor.jittered_latents(ref_images)
+    return predictor.encode(ref_images), ref_rotations
 
 
 def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, latents=None) -> dict:
@@ -196,10 +191,10 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
     else:
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
-    ref_latents, ref_rotations, jittered = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
+    ref_latents, ref_rotations = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
     query_rotations = np.asarray(query_rotations, np.float32)
     stats = predictor.latent_stats
-    onboarded = predictor.onboard_latents(ref_latents, ref_rotations, jittered)
+    onboarded = predictor.onboard_latents(ref_latents, ref_rotations)
     out = {
         "ref_rotations": ref_rotations,
         "query_rotations": query_rotations,
