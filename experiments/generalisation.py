@@ -132,6 +132,21 @@ def add_test_set_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="override the model's test-time adaptation: steps on each object's references (adapt.py; 0: none)",
     )
+    parser.add_argument(
+        "--adapt-learning-rate",
+        type=float,
+        default=None,
+        help="override the rate of those steps (default: the model's)",
+    )
+
+
+def load_predictor(args):
+    """The ``--checkpoint``'s predictor with the ``--estimate`` and adaptation overrides of :func:`add_test_set_args`."""
+    loaded = common.load_checkpoint(args.checkpoint, args.estimate)
+    if args.adapt_steps is None and args.adapt_learning_rate is None:
+        return loaded
+    steps = loaded.adapt_steps if args.adapt_steps is None else args.adapt_steps
+    return loaded.with_adapt_steps(steps, args.adapt_learning_rate)
 
 
 def select_conditions(only: str | None) -> list[Condition]:
@@ -146,6 +161,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         "estimate": predictor.estimate,
         "inplane_aug": predictor.inplane_policy(args.inplane_aug),
         "adapt_steps": predictor.adapt_steps,
+        "adapt_learning_rate": predictor.adapt_learning_rate,
         "data_root": str(Path(args.data_root).expanduser().resolve()),
         "refs": refs,
         "max_objects": args.max_objects,
@@ -197,9 +213,7 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
-    predictor = common.load_checkpoint(args.checkpoint, args.estimate)
-    if args.adapt_steps is not None:
-        predictor = predictor.with_adapt_steps(args.adapt_steps)
+    predictor = load_predictor(args)
     conditions = select_conditions(args.only)
     settings = run_settings(args, predictor, refs)
     done = resumed_results(args, settings)
@@ -227,7 +241,7 @@ def main(argv: list[str]) -> dict:
     }[args.photo_split]
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
-        f"test-time adaptation: {predictor.adapt_steps} steps, adapt.py); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
         f"behind references and queries; queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
@@ -240,6 +254,9 @@ def main(argv: list[str]) -> dict:
         section, title = f"{section}_estimate_{args.estimate}", title + f", estimate {args.estimate!r}"
     if args.adapt_steps is not None:
         section, title = f"{section}_adapt_{args.adapt_steps}", title + f", {args.adapt_steps} adaptation steps"
+    if args.adapt_learning_rate is not None:
+        rate = f"{args.adapt_learning_rate:g}"
+        section, title = f"{section}_adapt_rate_{rate}", title + f", adaptation at rate {rate}"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

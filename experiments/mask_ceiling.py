@@ -51,7 +51,7 @@ def main(argv: list[str]) -> dict:
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
-    predictor = common.load_checkpoint(args.checkpoint, args.estimate)
+    predictor = generalisation.load_predictor(args)
     if predictor.segmenter is not None:
         raise ValueError(
             f"`--checkpoint` {args.checkpoint} has a segmenter; give one without (attach-segmenter ... none)"

@@ -110,7 +110,7 @@ def main(argv: list[str]) -> dict:
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
-    trained = common.load_checkpoint(args.checkpoint, args.estimate)
+    trained = generalisation.load_predictor(args)
     conditions = generalisation.select_conditions(args.only)
     if not conditions:
         raise ValueError(f"`--only` {args.only!r} matches no condition of generalisation.py")

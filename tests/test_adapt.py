@@ -105,3 +105,21 @@ def test_one_viewpoint_cannot_be_held_out_from_itself():
     with pytest.raises(ValueError, match="2 viewpoints"):
         config = adapt.AdaptConfig(steps=1, all_copies=False)
         adapt.adapt_params(predictor.net, predictor.variables, latents, rolled, config)
+
+
+def test_the_adaptation_rate_is_a_setting_of_the_model_that_it_saves(tmp_path):
+    plain = _predictor()
+    images, ref_R = _images(8), _rotations(8)
+    fast, slow = plain.with_adapt_steps(3, learning_rate=1e-3), plain.with_adapt_steps(3)
+    assert slow.adapt_learning_rate == adapt.AdaptConfig().learning_rate
+    assert fast.with_adapt_steps(5).adapt_learning_rate == 1e-3
+    config = adapt.AdaptConfig(steps=3, learning_rate=1e-3)
+    direct, _ = adapt.adapt_params(plain.net, plain.variables, plain.encode(images), ref_R, config)
+    fast_params = fast.onboard(images, ref_R).params
+    chex.assert_trees_all_close(fast_params, direct, atol=1e-6)
+    slow_params = slow.onboard(images, ref_R).params
+    assert not np.allclose(slow_params["head_fc2"]["kernel"], fast_params["head_fc2"]["kernel"])
+    fast.save(tmp_path / "model")
+    assert load_onboarded(tmp_path / "model", _encoder())[0].adapt_learning_rate == 1e-3
+    with pytest.raises(ValueError, match="learning_rate"):
+        plain.with_adapt_steps(3, learning_rate=0.0)

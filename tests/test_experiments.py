@@ -530,6 +530,8 @@ def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_se
     assert script("generalisation").main(args) == first
     with pytest.raises(ValueError, match=r"other settings \(seed\)"):
         script("generalisation").main([*args, "--seed", "1"])
+    with pytest.raises(ValueError, match=r"other settings \(adapt_learning_rate\)"):
+        script("generalisation").main([*args, "--adapt-learning-rate", "1e-4"])
     with pytest.raises(ValueError, match="give it"):
         script("generalisation").main([a for a in args if a not in ("--out-json", str(out))])
 

@@ -134,7 +134,8 @@ class Predictor:
     ``flag_threshold``: above it, ``confidence.FLAG_SCORE`` marks a prediction not to be trusted (``predict``'s
     flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``.
     ``adapt_steps``: above zero, :meth:`onboard` fine-tunes the net that many steps on the object's
-    references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters."""
+    references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters;
+    ``adapt_learning_rate``: the rate of those steps."""
 
     def __init__(
         self,
@@ -149,9 +150,10 @@ class Predictor:
         inplane_aug: str = "never",
         flag_threshold: float = confidence.FLAG_THRESHOLD,
         adapt_steps: int = 0,
+        adapt_learning_rate: float = adapt.AdaptConfig().learning_rate,
     ):
         estimates.check_estimate(estimate)
-        adapt.check_config(adapt.AdaptConfig(steps=adapt_steps))
+        adapt.check_config(adapt.AdaptConfig(steps=adapt_steps, learning_rate=adapt_learning_rate))
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -168,6 +170,7 @@ class Predictor:
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
         self.inplane_aug, self.flag_threshold, self.adapt_steps = inplane_aug, float(flag_threshold), int(adapt_steps)
+        self.adapt_learning_rate = float(adapt_learning_rate)
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
 
@@ -184,6 +187,7 @@ class Predictor:
             inplane_aug=self.inplane_aug,
             flag_threshold=self.flag_threshold,
             adapt_steps=self.adapt_steps,
+            adapt_learning_rate=self.adapt_learning_rate,
         )
         return Predictor(**{**fields, **changes})
 
@@ -199,9 +203,11 @@ class Predictor:
         """The same model, flagging predictions whose ``confidence.FLAG_SCORE`` exceeds ``threshold``."""
         return self._replace(flag_threshold=threshold)
 
-    def with_adapt_steps(self, steps: int) -> Predictor:
-        """The same model, fine-tuning its net ``steps`` steps on each object it onboards (0: never)."""
-        return self._replace(adapt_steps=steps)
+    def with_adapt_steps(self, steps: int, learning_rate: float | None = None) -> Predictor:
+        """The same model, fine-tuning its net ``steps`` steps on each object it onboards (0: never),
+        at ``learning_rate`` (None: this model's)."""
+        rate = self.adapt_learning_rate if learning_rate is None else learning_rate
+        return self._replace(adapt_steps=steps, adapt_learning_rate=rate)
 
     def adapted_variables(self, onboarded: Onboarded) -> dict:
         """The variables that predict with ``onboarded``: the model's, with its adapted parameters if any."""
@@ -295,7 +301,7 @@ class Predictor:
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
         params = None
         if self.adapt_steps:
-            config = adapt.AdaptConfig(steps=self.adapt_steps)
+            config = adapt.AdaptConfig(steps=self.adapt_steps, learning_rate=self.adapt_learning_rate)
             params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config)[0]
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
@@ -428,6 +434,7 @@ class Predictor:
             "inplane_aug": self.inplane_aug,
             "flag_threshold": self.flag_threshold,
             "adapt_steps": self.adapt_steps,
+            "adapt_learning_rate": self.adapt_learning_rate,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -526,8 +533,9 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     policy = meta.get("inplane_aug", "never")  # written since session 11; before it, never
     flag = meta.get("flag_threshold", confidence.FLAG_THRESHOLD)  # written since session 13; before it, the constant
     steps = meta.get("adapt_steps", 0)  # written since session 15; before it, no adaptation
+    rate = meta.get("adapt_learning_rate", adapt.AdaptConfig().learning_rate)  # written since session 17
     predictor = Predictor(
-        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag, steps
+        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag, steps, rate
     )
     if meta["num_references"] is None:
         return predictor, None
@@ -604,6 +612,7 @@ def main(argv=None) -> None:
     configure.add_argument(
         "--adapt-steps", type=int, help="onboard fine-tunes the net this many steps on the references (0: never)"
     )
+    configure.add_argument("--adapt-learning-rate", type=float, help="the rate of those steps (default: MODEL's)")
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -620,11 +629,12 @@ def main(argv=None) -> None:
         flag = configured.flag_threshold if args.flag_threshold is None else args.flag_threshold
         configured = configured.with_flag_threshold(flag)
         configured = configured.with_adapt_steps(
-            configured.adapt_steps if args.adapt_steps is None else args.adapt_steps
+            configured.adapt_steps if args.adapt_steps is None else args.adapt_steps, args.adapt_learning_rate
         )
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
             f" flag threshold {configured.flag_threshold:g} and {configured.adapt_steps} adaptation steps"
+            f" at rate {configured.adapt_learning_rate:g}"
             f" -> {configured.save(args.out, onboarded)}"
         )
     else:
