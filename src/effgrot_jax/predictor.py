@@ -29,11 +29,11 @@ onboarded object: ``variables.safetensors`` (params and latent_stats, flattened 
 reference rotations, and an adapted object's net parameters under ``params/``), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
-``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``), each written atomically, ``predictor.json`` last.
+``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
-    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N
+    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N --adapt-learning-rate R
 """
 
 from __future__ import annotations
