@@ -135,7 +135,7 @@ class Predictor:
     flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``.
     ``adapt_steps``: above zero, :meth:`onboard` fine-tunes the net that many steps on the object's
     references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters;
-    ``adapt_learning_rate``: the rate of those steps."""
+    ``adapt_learning_rate``: the rate of those steps; both are read from :attr:`adapt_config` (adapt.AdaptConfig)."""
 
     def __init__(
         self,
@@ -153,7 +153,8 @@ class Predictor:
         adapt_learning_rate: float = adapt.AdaptConfig().learning_rate,
     ):
         estimates.check_estimate(estimate)
-        adapt.check_config(adapt.AdaptConfig(steps=adapt_steps, learning_rate=adapt_learning_rate))
+        adapt_config = adapt.AdaptConfig(steps=adapt_steps, learning_rate=adapt_learning_rate)
+        adapt.check_config(adapt_config)
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -169,8 +170,8 @@ class Predictor:
             )
         self.net, self.variables, self.encoder, self.crop_size = net, variables, encoder, crop_size
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
-        self.inplane_aug, self.flag_threshold, self.adapt_steps = inplane_aug, float(flag_threshold), int(adapt_steps)
-        self.adapt_learning_rate = float(adapt_learning_rate)
+        self.inplane_aug, self.flag_threshold = inplane_aug, float(flag_threshold)
+        self.adapt_config = adapt_config._replace(steps=int(adapt_steps), learning_rate=float(adapt_learning_rate))
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
 
@@ -208,6 +209,14 @@ class Predictor:
         at ``learning_rate`` (None: this model's)."""
         rate = self.adapt_learning_rate if learning_rate is None else learning_rate
         return self._replace(adapt_steps=steps, adapt_learning_rate=rate)
+
+    @property
+    def adapt_steps(self) -> int:
+        return self.adapt_config.steps
+
+    @property
+    def adapt_learning_rate(self) -> float:
+        return self.adapt_config.learning_rate
 
     def adapted_variables(self, onboarded: Onboarded) -> dict:
         """The variables that predict with ``onboarded``: the model's, with its adapted parameters if any."""
@@ -301,8 +310,7 @@ class Predictor:
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
         params = None
         if self.adapt_steps:
-            config = adapt.AdaptConfig(steps=self.adapt_steps, learning_rate=self.adapt_learning_rate)
-            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config)[0]
+            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, self.adapt_config)[0]
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
