@@ -7,8 +7,9 @@ detector's boxes. Model beside the nearest-reference oracle and the latent neare
 
 Test sets are rendered on first use into ``--data-root`` (the commands are in TEST_SETS); the
 dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of RESULTS.md and,
-with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition is
-saved at once; ``--resume`` reuses them, so a killed run goes on where it stopped:
+with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition, and
+every finished object of the condition under way, is saved at once; ``--resume`` reuses them, so a
+killed run goes on where it stopped (at the object):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
 """
@@ -171,20 +172,47 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
     }
 
 
-def resumed_results(args, settings: dict) -> dict:
-    """``{label: results}`` of the conditions ``--out-json`` holds, with ``--resume``; raises where
-    that file was written with other settings."""
+def resumed_results(args, settings: dict) -> tuple[dict, dict]:
+    """What ``--out-json`` holds, with ``--resume``: ``{label: results}`` of the finished conditions,
+    and ``{label: per-query errors}`` (:func:`protocol.per_query_errors`) of the finished objects of
+    the one under way. Raises where that file was written with other settings."""
     if args.resume and not args.out_json:
         raise ValueError("`--resume` reuses the results of `--out-json`: give it")
     if not (args.resume and Path(args.out_json).exists()):
-        return {}
+        return {}, {}
     saved = json.loads(Path(args.out_json).read_text())
     if saved.get("settings") != settings:
         changed = sorted(k for k in settings if saved.get("settings", {}).get(k) != settings[k])
         raise ValueError(
             f"`--out-json` {args.out_json} holds results of other settings ({', '.join(changed)}): not resumed"
         )
-    return saved["conditions"]
+    unfinished = {
+        label: {int(k): _arrays(e) for k, e in by_k.items()} for label, by_k in saved.get("unfinished", {}).items()
+    }
+    return saved["conditions"], unfinished
+
+
+def _lists(tree: dict) -> dict:
+    return {key: _lists(v) if isinstance(v, dict) else np.asarray(v).tolist() for key, v in tree.items()}
+
+
+def _arrays(tree: dict) -> dict:
+    return {key: _arrays(v) if isinstance(v, dict) else np.asarray(v, np.float64) for key, v in tree.items()}
+
+
+def condition_errors(predictor, objects, refs: list[int], inplane_aug, errors: dict, save) -> dict:
+    """:func:`protocol.per_query_errors` of ``objects``, object by object: those ``errors`` already
+    holds are kept, and ``save(errors)`` runs after each new one."""
+    errors = {k: dict(errors.get(k, {})) for k in refs}
+    for number, obj in enumerate(objects):
+        name = protocol.pool_and_queries(obj)[0]
+        if all(name in errors[k] for k in refs):
+            continue
+        for k, by_object in protocol.per_query_errors(predictor, [obj], refs, inplane_aug).items():
+            errors[k].update(by_object)
+        save(errors)
+        print(f"  [{number + 1}/{len(objects)}] {name}", file=sys.stderr, flush=True)
+    return errors
 
 
 def main(argv: list[str]) -> dict:
@@ -216,7 +244,7 @@ def main(argv: list[str]) -> dict:
     predictor = load_predictor(args)
     conditions = select_conditions(args.only)
     settings = run_settings(args, predictor, refs)
-    done = resumed_results(args, settings)
+    done, unfinished = resumed_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
 
     results = {}
@@ -228,7 +256,15 @@ def main(argv: list[str]) -> dict:
             continue
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
         objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
-        results[condition.label] = protocol.evaluate_objects(predictor, objects, refs, inplane_aug=args.inplane_aug)
+
+        def save(errors, label=condition.label):
+            if args.out_json:
+                partial = {label: {str(k): _lists(e) for k, e in errors.items()}}
+                record = {"settings": settings, "conditions": done, "unfinished": partial}
+                files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
+
+        errors = condition_errors(predictor, objects, refs, args.inplane_aug, unfinished.get(condition.label, {}), save)
+        results[condition.label] = protocol.results_of_errors(predictor, errors, args.inplane_aug)
         print(table(results, refs), file=sys.stderr)
         if args.out_json:
             done[condition.label] = results[condition.label]

@@ -510,15 +510,20 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     assert len(other) == 2
 
 
-def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_settings(
-    workspace, trained, tmp_path, monkeypatch
-):
+def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str], Path]:
+    """generalisation.py's arguments for the tabletop black condition with ``--out-json`` and ``--resume``."""
     root = tmp_path / "data"
     root.mkdir()
     (root / "procedural_test").symlink_to(workspace["test"])
     out = tmp_path / "general.json"
-    args = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", "--out-json", str(out)]
-    args += ["--only", "procedural, tabletop, black", "--resume", *outputs(workspace)]
+    args = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", refs, "--out-json", str(out)]
+    return [*args, "--only", "procedural, tabletop, black", "--resume", *outputs(workspace)], out
+
+
+def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_settings(
+    workspace, trained, tmp_path, monkeypatch
+):
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4")
     first = script("generalisation").main(args)
     saved = json.loads(out.read_text())
     assert saved["conditions"] == first and saved["settings"]["refs"] == [4]
@@ -526,7 +531,7 @@ def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_se
     def no_evaluation(*_, **__):
         raise AssertionError("a saved condition was evaluated again")
 
-    monkeypatch.setattr(script("generalisation").protocol, "evaluate_objects", no_evaluation)
+    monkeypatch.setattr(script("generalisation").protocol, "per_query_errors", no_evaluation)
     assert script("generalisation").main(args) == first
     with pytest.raises(ValueError, match=r"other settings \(seed\)"):
         script("generalisation").main([*args, "--seed", "1"])
@@ -534,6 +539,37 @@ def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_se
         script("generalisation").main([*args, "--adapt-learning-rate", "1e-4"])
     with pytest.raises(ValueError, match="give it"):
         script("generalisation").main([a for a in args if a not in ("--out-json", str(out))])
+
+
+def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, trained, tmp_path, monkeypatch):
+    generalisation = script("generalisation")
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4,8")
+    whole = generalisation.main([a for a in args if a != "--resume"])
+    out.unlink()
+    evaluate, evaluated = generalisation.protocol.per_query_errors, []
+
+    def killed_after_one(predictor, objects, *rest, **kwargs):
+        if evaluated:
+            raise KeyboardInterrupt
+        evaluated.append(objects[0].name)
+        return evaluate(predictor, objects, *rest, **kwargs)
+
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        generalisation.main(args)
+    saved = json.loads(out.read_text())
+    assert saved["conditions"] == {} and list(saved["unfinished"]["procedural, tabletop, black"]["4"]) == evaluated
+
+    def counted(predictor, objects, *rest, **kwargs):
+        evaluated.append(objects[0].name)
+        return evaluate(predictor, objects, *rest, **kwargs)
+
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", counted)
+    assert generalisation.main(args) == whole
+    assert len(evaluated) == whole["procedural, tabletop, black"]["objects"] > 1 and len(set(evaluated)) == len(
+        evaluated
+    )
+    assert "unfinished" not in json.loads(out.read_text())
 
 
 def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, trained):

@@ -269,11 +269,18 @@ def evaluate_objects(
     predictor, objects, refs_list, inplane_aug: str | None = None, progress: bool = False, latents=None
 ) -> dict:
     """``{"encoder", "inplane_aug", "objects", "refs"}`` as in results.json (see ``effgrot_jax.evaluate``)."""
-    errors = per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents)
+    return results_of_errors(
+        predictor, per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents), inplane_aug
+    )
+
+
+def results_of_errors(predictor, errors: dict, inplane_aug: str | None = None) -> dict:
+    """:func:`evaluate_objects`'s output from the :func:`per_query_errors` of its objects (gathered
+    object by object, e.g. by a run that resumes)."""
     return {
         "encoder": predictor.encoder_name,
         "inplane_aug": predictor.inplane_policy(inplane_aug),
-        "objects": len(objects),
+        "objects": len(next(iter(errors.values()))),
         "refs": summarize(errors),
     }
 
