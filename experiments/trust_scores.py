@@ -40,7 +40,7 @@ from effgrot_jax import confidence, inplane, protocol, rotations, viz
 NAME = "trust_scores"
 BAD_DEG = 30.0
 HOLE_DEG = 90.0
-CACHE_VERSION = 4  # bump when the scores computed per object change
+CACHE_VERSION = 5  # bump when the scores computed per object change
 ROLL_ANGLES_DEG = (-20.0, -10.0, 10.0, 20.0)
 SCORES = {
     "reference_gap": "angle to the nearest reference / reference spacing",
@@ -94,13 +94,20 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool, 
     return out
 
 
+def adaptation_key(trained) -> str:
+    """The test-time adaptation the scores were computed with, for the cache's file names."""
+    return f"adapt{trained.adapt_steps}-{trained.adapt_learning_rate:g}" if trained.adapt_steps else "adapt0"
+
+
 def cached_object_scores(
     cache, trained, obj, refs: list[int], hole: int, with_inplane: bool, inplane_aug: str | None = None
 ) -> dict:
     """:func:`object_scores`, kept in ``cache/<object>_<settings>.npz`` when ``cache`` (a folder per
     data folder) is given."""
     settings = f"K{'-'.join(map(str, refs))}_hole{hole}" + ("_inplane" if with_inplane else "")
-    settings += f"_{trained.estimate}_refs-{trained.inplane_policy(inplane_aug)}_v{CACHE_VERSION}"
+    settings += (
+        f"_{trained.estimate}_refs-{trained.inplane_policy(inplane_aug)}_{adaptation_key(trained)}_v{CACHE_VERSION}"
+    )
     path = None if cache is None else Path(cache) / f"{obj.name}_{settings}.npz"
     if path is not None and path.is_file():
         with np.load(path) as stored:

@@ -214,13 +214,18 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     args += ["--cache", str(tmp_path / "cache"), *outputs(workspace)]
     never, always = (script("trust_scores").main([*args, "--inplane-aug", p]) for p in ("never", "always"))
     assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-never_*.npz"))) == 2
-    assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-always_*.npz"))) == 2
+    assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-always_adapt0_*.npz"))) == 2
     name = next(iter(never["per_object"]))
     plain, rolled = never["per_object"][name]["fps4"], always["per_object"][name]["fps4"]
     chex.assert_equal_shape([plain["error"], rolled["error"], rolled["attention_spread_deg"]])
     assert not np.allclose(plain["attention_entropy"], rolled["attention_entropy"])  # over 20 references, not 4
     again = script("trust_scores").main([*args, "--inplane-aug", "always"])  # read back from the cache
     np.testing.assert_array_equal(again["per_object"][name]["fps4"]["error"], rolled["error"])
+    # an adapting model's scores are its own, not read back from the unadapted ones
+    adapting = tmp_path / "adapting"
+    predictor.main(["configure", str(flagged_model), str(adapting), "--adapt-steps", "1"])
+    script("trust_scores").main([*args, "--inplane-aug", "never", "--checkpoint", str(adapting)])
+    assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-never_adapt1-3e-05_*.npz"))) == 2
     section = common.read_section(workspace["results"], "trust_scores_flagged_test")
     assert "in-plane policy `always`" in section
     ((header, *rows),) = common.parse_markdown_tables(section)
