@@ -205,13 +205,12 @@ def condition_errors(predictor, objects, refs: list[int], inplane_aug, errors: d
     holds are kept, and ``save(errors)`` runs after each new one."""
     errors = {k: dict(errors.get(k, {})) for k in refs}
     for number, obj in enumerate(objects):
-        name = protocol.pool_and_queries(obj)[0]
-        if all(name in errors[k] for k in refs):
+        if all(obj.name in errors[k] for k in refs):
             continue
         for k, by_object in protocol.per_query_errors(predictor, [obj], refs, inplane_aug).items():
             errors[k].update(by_object)
         save(errors)
-        print(f"  [{number + 1}/{len(objects)}] {name}", file=sys.stderr, flush=True)
+        print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
     return errors
 
 
@@ -259,8 +258,7 @@ def main(argv: list[str]) -> dict:
 
         def save(errors, label=condition.label):
             if args.out_json:
-                partial = {label: {str(k): _lists(e) for k, e in errors.items()}}
-                record = {"settings": settings, "conditions": done, "unfinished": partial}
+                record = {"settings": settings, "conditions": done, "unfinished": {label: _lists(errors)}}
                 files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
         errors = condition_errors(predictor, objects, refs, args.inplane_aug, unfinished.get(condition.label, {}), save)

@@ -571,9 +571,8 @@ def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, tr
 
     monkeypatch.setattr(generalisation.protocol, "per_query_errors", counted)
     assert generalisation.main(args) == whole
-    assert len(evaluated) == whole["procedural, tabletop, black"]["objects"] > 1 and len(set(evaluated)) == len(
-        evaluated
-    )
+    assert len(evaluated) == whole["procedural, tabletop, black"]["objects"] > 1
+    assert len(set(evaluated)) == len(evaluated)
     assert "unfinished" not in json.loads(out.read_text())
 
 
