@@ -112,6 +112,7 @@ def test_real_results_file_has_every_section():
         "fig_threshold",
         "generalisation",
         "mask_ceiling",
+        "segmenter_iou",
     ):
         assert (EXPERIMENTS / f"{name}.py").is_file()
         common.read_section(EXPERIMENTS / "RESULTS.md", name)
@@ -692,3 +693,35 @@ def test_mask_ceiling_puts_views_on_black_and_centres_them(workspace, trained, t
     assert len(results) == 2 * len(mask_ceiling.TEST_SETS)
     (table,) = section_tables(workspace, "mask_ceiling")
     assert len(table) == 1 + len(results)
+
+
+def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set(workspace, trained, tmp_path):
+    segmenter_iou = script("segmenter_iou")
+    truth = np.zeros((1, 4, 4), np.float32)
+    truth[0, :2, :2] = 1.0  # a 4-pixel object
+    probabilities = np.zeros((1, 4, 4), np.float32)
+    probabilities[0, 0, :3] = 0.9  # finds 2 of its pixels, keeps 1 background pixel
+    errors = segmenter_iou.mask_errors(probabilities, truth)
+    np.testing.assert_allclose([errors["iou"], errors["missed"], errors["kept"]], [2 / 5, 2 / 4, 1 / 4])
+
+    from effgrot_jax import segmenter
+
+    without = tmp_path / "without"
+    predictor.load(trained).save(without)
+    with pytest.raises(ValueError, match="has no segmenter"):
+        segmenter_iou.main(["--checkpoint", str(without)])
+    widths = (4, 8)
+    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
+    model = tmp_path / "with"
+    predictor.load(trained).with_segmenter(seg).save(model)
+    root = tmp_path / "data"
+    root.mkdir()
+    for name in segmenter_iou.TEST_SETS:
+        (root / name).symlink_to(workspace["test"])
+    results = segmenter_iou.main(["--checkpoint", str(model), "--data-root", str(root), *outputs(workspace)])
+    assert len(results) == 2 * len(segmenter_iou.TEST_SETS)
+    for result in results.values():
+        assert len(result["per_object"]) == 2
+        assert 0.0 <= result["mean"]["iou"] <= 1.0 and result["mean"]["missed"] >= 0.0
+    (table,) = section_tables(workspace, "segmenter_iou")
+    assert [row[1] for row in table[1:]] == ["black", "photos"] * len(segmenter_iou.TEST_SETS)

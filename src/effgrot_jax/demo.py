@@ -3,9 +3,10 @@
     python -m effgrot_jax.demo [--checkpoint DIR] [--out demo_out] [--objects 4] [--views 100]
 
 1. Renders a few procedural objects with data_gen (test split only, a seed no training set uses).
-2. Loads the trained model: ``--checkpoint``, else the one shipped in
-   ``effgrot_jax/pretrained/cpu/``; with neither, renders a small training set and trains a
-   small model (``demo_train_config``) for ``--train-steps`` steps (a few minutes on a CPU).
+2. Loads the trained model: ``--checkpoint``, else the default shipped in
+   ``effgrot_jax/pretrained/general/`` (``predictor.DEFAULT_MODEL``); with neither, renders a
+   small training set and trains a small model (``demo_train_config``) for ``--train-steps``
+   steps (a few minutes on a CPU).
 3. Evaluates (``effgrot_jax.protocol``: FPS references, the other views are queries), prints the
    accuracy table with the oracle and the latent nearest neighbour beside the model, and writes
    ``OUT/results.json`` and ``OUT/viewing_sphere.png`` (references, ground truth and predictions
