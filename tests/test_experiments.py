@@ -20,7 +20,7 @@ from conftest import write_renders
 
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint, inplane, predictor, protocol, rotations
+from effgrot_jax import checkpoint, inplane, predictor, protocol, rotations, segmenter
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -704,8 +704,6 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     errors = segmenter_iou.mask_errors(probabilities, truth)
     np.testing.assert_allclose([errors["iou"], errors["missed"], errors["kept"]], [2 / 5, 2 / 4, 1 / 4])
 
-    from effgrot_jax import segmenter
-
     without = tmp_path / "without"
     predictor.load(trained).save(without)
     with pytest.raises(ValueError, match="has no segmenter"):
@@ -723,5 +721,8 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     for result in results.values():
         assert len(result["per_object"]) == 2
         assert 0.0 <= result["mean"]["iou"] <= 1.0 and result["mean"]["missed"] >= 0.0
+    first = common.load_test_objects(str(workspace["test"]), "test", 32, 1)[0]
+    on_black = results[f"{segmenter_iou.TEST_SETS[0]}, black"]["per_object"][first.name]
+    assert on_black == segmenter_iou.object_errors(seg, first.images, first.masks)
     (table,) = section_tables(workspace, "segmenter_iou")
     assert [row[1] for row in table[1:]] == ["black", "photos"] * len(segmenter_iou.TEST_SETS)
