@@ -17,10 +17,9 @@ from pathlib import Path
 
 import common
 import generalisation
-import jax.numpy as jnp
 import numpy as np
 
-from effgrot_jax import segmenter, train_segmenter
+from effgrot_jax import train_segmenter
 
 NAME = "segmenter_iou"
 TEST_SETS = ("procedural_test", "procedural_sphere_test", generalisation.DEV_MESHES)
@@ -37,12 +36,6 @@ def mask_errors(probabilities: np.ndarray, masks: np.ndarray) -> dict:
         "missed": float((~predicted & truth).sum() / area),
         "kept": float((predicted & ~truth).sum() / area),
     }
-
-
-def object_errors(seg: segmenter.Segmenter, images: np.ndarray, masks: np.ndarray) -> dict:
-    """uint8 views (V, S, S, 3) and their masks -> :func:`mask_errors` of ``seg``'s foreground."""
-    probabilities = segmenter.foreground(seg.widths, seg.variables, jnp.asarray(images, jnp.float32) / 255.0)
-    return mask_errors(np.asarray(probabilities), masks)
 
 
 def main(argv: list[str]) -> dict:
@@ -64,7 +57,7 @@ def main(argv: list[str]) -> dict:
         on_photos = generalisation.condition_objects(objects, True, 0.0, args.seed)
         print(f"== {name}", file=sys.stderr)
         for background, shown in (("black", objects), ("photos", on_photos)):
-            per_object = {o.name: object_errors(predictor.segmenter, s.images, o.masks) for o, s in zip(objects, shown)}
+            per_object = {o.name: mask_errors(predictor.foreground(s.images), o.masks) for o, s in zip(objects, shown)}
             mean = {key: float(np.mean([e[key] for e in per_object.values()])) for key in ("iou", "missed", "kept")}
             worst = min(per_object, key=lambda n: per_object[n]["iou"])
             results[f"{name}, {background}"] = {"mean": mean, "per_object": per_object}

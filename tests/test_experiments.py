@@ -723,6 +723,6 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
         assert 0.0 <= result["mean"]["iou"] <= 1.0 and result["mean"]["missed"] >= 0.0
     first = common.load_test_objects(str(workspace["test"]), "test", 32, 1)[0]
     on_black = results[f"{segmenter_iou.TEST_SETS[0]}, black"]["per_object"][first.name]
-    assert on_black == segmenter_iou.object_errors(seg, first.images, first.masks)
+    assert on_black == segmenter_iou.mask_errors(predictor.load(model).foreground(first.images), first.masks)
     (table,) = section_tables(workspace, "segmenter_iou")
     assert [row[1] for row in table[1:]] == ["black", "photos"] * len(segmenter_iou.TEST_SETS)
