@@ -112,6 +112,36 @@ def test_remix_colours_permutes_channels_and_keeps_the_pixels():
         assert sorted(tuple(o[0, 0])) == sorted(tuple(image[0, 0]))
 
 
+def test_grey_objects_greys_some_views_keeps_black_and_draws_nothing_at_zero():
+    rng = np.random.default_rng(0)
+    images = np.zeros((40, 16, 16, 3), np.uint8)
+    images[:, 4:12, 4:12] = rng.integers(0, 256, (40, 8, 8, 3), np.uint8)
+    out = augment.grey_objects(images, np.random.default_rng(1), 0.5)
+    grey = np.all(out[..., 0] == out[..., 1], axis=(1, 2)) & np.all(out[..., 1] == out[..., 2], axis=(1, 2))
+    assert 5 < grey.sum() < 35
+    assert np.array_equal(out[~grey], images[~grey])
+    assert np.all(out[grey][:, :4] == 0)  # black stays black
+    level = images[grey][:, 4:12, 4:12].astype(np.float32).mean(-1)
+    gain = out[grey][:, 4:12, 4:12, 0].astype(np.float32).sum((1, 2)) / level.sum((1, 2))
+    assert np.all((gain > 0.75) & (gain < 1.65))  # shaded grey, brightness kept within the drawn gain
+    untouched = np.random.default_rng(2)
+    assert augment.grey_objects(images, untouched, 0.0) is images
+    assert untouched.random() == np.random.default_rng(2).random()
+    with pytest.raises(ValueError, match="prob"):
+        augment.grey_objects(images, rng, 1.5)
+
+
+def test_photo_grey_prob_greys_photo_crops():
+    mix = augment.BackgroundMix(black=0, plain=0, builtin=0, photo=1, photo_grey_prob=1.0)
+    out = mix.source()(np.random.default_rng(0), 4, 32)
+    assert np.all(out[..., 0] == out[..., 1]) and np.all(out[..., 1] == out[..., 2])
+    assert out.std() > 5  # still a photo
+    coloured = augment.BackgroundMix(black=0, plain=0, builtin=0, photo=1).source()(np.random.default_rng(0), 4, 32)
+    assert not np.all(coloured[..., 0] == coloured[..., 1])
+    with pytest.raises(ValueError, match="photo_grey_prob"):
+        augment.BackgroundMix(photo_grey_prob=-0.1).source()
+
+
 def test_clutter_needs_its_views_and_new_fields_keep_old_cache_keys():
     with pytest.raises(ValueError, match="clutter_views"):
         augment.BackgroundMix(clutter=1.0).source()
@@ -124,3 +154,4 @@ def test_clutter_needs_its_views_and_new_fields_keep_old_cache_keys():
     digest = hashlib.sha1(json.dumps(first_fields, sort_keys=True).encode()).hexdigest()[:10]
     assert plain == f"mix{digest}2"
     assert plain != latent_cache.background_key("mix", 2, mix=augment.BackgroundMix(photo=0, photo_colour_prob=0.5))
+    assert plain != latent_cache.background_key("mix", 2, mix=augment.BackgroundMix(photo=0, photo_grey_prob=0.5))

@@ -191,13 +191,33 @@ def paste_clutter(
     return out
 
 
+def to_grey(image: np.ndarray, gain: float = 1.0) -> np.ndarray:
+    """A uint8 (..., 3) image as grey: its channel mean times ``gain``, clipped, in all three channels."""
+    grey = (image.astype(np.float32).mean(axis=-1, keepdims=True) * gain).round().clip(0, 255)
+    return np.repeat(grey, 3, axis=-1).astype(np.uint8)
+
+
 def remix_colours(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A photo crop (S, S, 3) uint8 with its colour channels permuted, sometimes turned grey: new
     colourings of the few training photos."""
     out = image[..., rng.permutation(3)]
     if rng.random() < 0.25:
-        out = np.repeat(out.mean(axis=-1, keepdims=True), 3, axis=-1).round().astype(np.uint8)
+        out = to_grey(out)
     return np.ascontiguousarray(out)
+
+
+def grey_objects(images: np.ndarray, rng: np.random.Generator, prob: float) -> np.ndarray:
+    """Rendered views uint8 (V, S, S, 3) on black, each at chance ``prob`` turned a shaded grey (its
+    channel mean times 0.8-1.6), as untextured real meshes render; the procedural objects are
+    rarely grey. No draw at ``prob`` 0, so runs without it reproduce."""
+    if not 0 <= prob <= 1:
+        raise ValueError(f"grey_objects: `prob` must be in [0, 1], got {prob}")
+    if prob == 0:
+        return images
+    out = images.copy()
+    for v in np.flatnonzero(rng.random(len(images)) < prob):
+        out[v] = to_grey(images[v], rng.uniform(0.8, 1.6))
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,6 +229,8 @@ class BackgroundMix:
     :mod:`effgrot_jax.photos`, by default ``train``. ``clutter_views``: a data_gen
     folder whose views (all objects, all views) are the clutter; needed when ``clutter > 0``.
     ``photo_colour_prob``: chance that a photo crop's colours are remixed (:func:`remix_colours`).
+    ``photo_grey_prob``: chance that a photo crop is then turned grey (grey photos behind grey
+    untextured objects are where a segmenter trained without them fails).
     """
 
     black: float = 0.15
@@ -219,6 +241,7 @@ class BackgroundMix:
     clutter: float = 0.0
     clutter_views: str | None = None
     photo_colour_prob: float = 0.0
+    photo_grey_prob: float = 0.0
 
     def photo_folder(self) -> Path:
         return photos.folder(self.photos if self.photos is not None else "train")
@@ -234,9 +257,11 @@ class BackgroundMix:
 
     def source(self) -> BackgroundSource:
         weights = np.array([self.black, self.plain, self.builtin, self.photo, self.clutter], np.float64)
-        if np.any(weights < 0) or weights.sum() <= 0 or not 0 <= self.photo_colour_prob <= 1:
+        probabilities_ok = 0 <= self.photo_colour_prob <= 1 and 0 <= self.photo_grey_prob <= 1
+        if np.any(weights < 0) or weights.sum() <= 0 or not probabilities_ok:
             raise ValueError(
-                f"BackgroundMix weights must be >= 0 with a positive sum and 0 <= photo_colour_prob <= 1, got {self}"
+                "BackgroundMix weights must be >= 0 with a positive sum and 0 <= photo_colour_prob, "
+                f"photo_grey_prob <= 1, got {self}"
             )
         pool = bg.load_backgrounds(self.photo_folder()) if self.photo > 0 else []
         clutter_images, clutter_masks = self._clutter_pool() if self.clutter > 0 else (None, None)
@@ -255,7 +280,9 @@ class BackgroundMix:
                 crop = bg.random_crops(rng, pool, 1, size)[0]
                 # no draw at probability 0, so caches made before this option reproduce
                 remix = self.photo_colour_prob > 0 and rng.random() < self.photo_colour_prob
-                return remix_colours(crop, rng) if remix else crop
+                crop = remix_colours(crop, rng) if remix else crop
+                grey = self.photo_grey_prob > 0 and rng.random() < self.photo_grey_prob
+                return to_grey(crop) if grey else crop
             base = draw_one(rng, int(rng.choice(4, p=base_probabilities)), size)
             return paste_clutter(base, clutter_images, clutter_masks, rng, int(rng.integers(1, 4)))
 

@@ -4,7 +4,8 @@ configs/segmenter.py --config.data.path DIR[,DIR...] --workdir runs/segmenter``.
 Every step draws ``batch_size`` stored views (masks from their alpha), composites them on
 ``background_mix`` backgrounds and applies ``corruption`` (augment.py), on the CPU with a numpy
 Generator seeded by (seed, step): the same command gives the same curve, and a rerun resumes
-from the latest checkpoint. Loss: per-pixel binary cross-entropy plus soft Dice. The trained
+from the latest checkpoint. Loss: per-pixel binary cross-entropy plus soft Dice. ``init`` (a folder with a
+saved segmenter, e.g. a model folder) starts from that segmenter instead of a random one. The trained
 segmenter is written to ``WORKDIR/segmenter`` (segmenter.save); ``predictor attach-segmenter``
 puts it into a model folder.
 """
@@ -56,10 +57,14 @@ def load_views(parts, crop_size: int) -> Views:
     return Views(np.concatenate(images), np.concatenate(masks))
 
 
-def batch(views: Views, rng: np.random.Generator, size: int, corruption, source) -> tuple[np.ndarray, np.ndarray]:
-    """``size`` random views as a detector crops them: images (B, S, S, 3) float [0, 1], masks (B, S, S)."""
+def batch(
+    views: Views, rng: np.random.Generator, size: int, corruption, source, grey_object_prob: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """``size`` random views as a detector crops them, each object first turned grey at chance
+    ``grey_object_prob``: images (B, S, S, 3) float [0, 1], masks (B, S, S)."""
     index = rng.integers(len(views.images), size=size)
-    images, masks = augment.corrupt_views_and_masks(views.images[index], views.masks[index], rng, corruption, source)
+    objects = augment.grey_objects(views.images[index], rng, grey_object_prob)
+    images, masks = augment.corrupt_views_and_masks(objects, views.masks[index], rng, corruption, source)
     return images.astype(np.float32) / 255.0, masks
 
 
@@ -91,6 +96,9 @@ def train_and_evaluate(config, workdir) -> Path:
         raise ValueError(f"`data.val_objects` must be >= 1 (held out for validation), got {config.data.val_objects}")
     widths = tuple(config.widths)
     segmenter.check_widths(widths, config.data.crop_size)
+    start_from = segmenter.load(Path(config.init).expanduser()) if config.init else None
+    if start_from is not None and tuple(start_from.widths) != widths:
+        raise ValueError(f"`init` {config.init} has widths {tuple(start_from.widths)}, the config's are {widths}")
     corruption = augment.Corruption(**config.data.corruption.to_dict())
     source = augment.BackgroundMix(**config.data.background_mix.to_dict()).source()
     datasets = [renders.open_renders(Path(f).expanduser()) for f in folders]
@@ -109,7 +117,10 @@ def train_and_evaluate(config, workdir) -> Path:
         0.0, config.train.lr, config.train.warmup_steps, config.train.num_steps, config.train.end_lr
     )
     optimizer = optax.adamw(schedule, weight_decay=1e-4)
-    variables = segmenter.init_variables(jax.random.key(config.seed), widths, config.data.crop_size)
+    if start_from is None:
+        variables = segmenter.init_variables(jax.random.key(config.seed), widths, config.data.crop_size)
+    else:
+        variables = start_from.variables
     state = SegState(jnp.zeros((), jnp.int32), variables, optimizer.init(variables))
     mgr = checkpoint.manager(workdir, keep=2)
     start = checkpoint.latest_step(workdir)
@@ -129,7 +140,9 @@ def train_and_evaluate(config, workdir) -> Path:
             range(start, config.train.num_steps), initial=start, total=config.train.num_steps, desc="segmenter"
         ):
             rng = np.random.default_rng([config.seed, 0, step])
-            images, masks = batch(train_views, rng, config.train.batch_size, corruption, source)
+            images, masks = batch(
+                train_views, rng, config.train.batch_size, corruption, source, config.data.grey_object_prob
+            )
             state, loss = train_step(state, images, masks)
             losses.append(float(loss))
             done = step + 1

@@ -27,6 +27,7 @@ def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
     config.widths = (16, 32, 64, 64)
+    config.init = ""  # a folder holding a saved segmenter to start from; "" starts from scratch
     config.data = ml_collections.ConfigDict()
     config.data.path = ""
     config.data.crop_size = 64
@@ -34,6 +35,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.val_objects = 20
     config.data.background_mix = stage_3.data.background_mix
     config.data.corruption = stage_3.data.corruption
+    config.data.grey_object_prob = 0.0  # augment.grey_objects, before the backgrounds
     config.train = ml_collections.ConfigDict()
     config.train.num_steps = 2000
     config.train.batch_size = 32

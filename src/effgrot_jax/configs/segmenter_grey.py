@@ -1,0 +1,32 @@
+"""The shipped segmenter (segmenter_long.py's, in pretrained/general) fine-tuned with grey objects on
+grey photos, the rest as segmenter_long.py:
+
+    python -m effgrot_jax.train_segmenter --config configs/segmenter_grey.py \\
+        --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
+        --workdir ~/.cache/effgrot_jax/runs/segmenter_grey
+
+Why: on photos the shipped segmenter misses 11.8% of a dev mesh and 4.7% of a procedural object
+(experiments/segmenter_iou.py). The dev meshes render grey (mean channel spread 2 of 255 where the
+procedural test objects have 34-104), and the misses sit on grey parts in front of grey photos.
+Here 40% of the training objects are turned a shaded grey (``augment.grey_objects``) and 30% of
+the photo crops grey (``photo_grey_prob``), beside the 1 in 8 that ``photo_colour_prob`` already
+greys. Still procedural objects and training photos only.
+"""
+
+from pathlib import Path
+
+import ml_collections
+
+from effgrot_jax.configs import segmenter_long
+
+SHIPPED_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = segmenter_long.get_config()
+    config.init = SHIPPED_MODEL
+    config.train.num_steps = 3000
+    config.train.lr = 5e-4
+    config.data.grey_object_prob = 0.4
+    config.data.background_mix.photo_grey_prob = 0.3
+    return config
