@@ -68,6 +68,31 @@ def test_in_front_of_the_encoder_blacks_out_what_it_calls_background(seg):
     assert all_object.fingerprint != all_background.fingerprint
 
 
+def test_symmetries_average_the_flipped_and_turned_views(seg):
+    images = np.random.default_rng(3).random((2, 16, 16, 3), np.float32)
+    plain = lambda x: np.asarray(segmenter.foreground(WIDTHS, seg.variables, x))  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(segmenter.foreground(WIDTHS, seg.variables, images, 1)), plain(images))
+    flipped = plain(images[:, :, ::-1])[:, :, ::-1]
+    np.testing.assert_allclose(
+        segmenter.foreground(WIDTHS, seg.variables, images, 2), (plain(images) + flipped) / 2, rtol=1e-5, atol=1e-6
+    )
+    assert not np.allclose(flipped, plain(images), atol=1e-4)  # the segmenter alone is not symmetric
+    all_eight = lambda x: np.asarray(segmenter.foreground(WIDTHS, seg.variables, x, 8))  # noqa: E731
+    turned = np.rot90(images, 1, (1, 2)).copy()
+    np.testing.assert_allclose(all_eight(turned), np.rot90(all_eight(images), 1, (1, 2)), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(all_eight(images.transpose(0, 2, 1, 3)), all_eight(images).transpose(0, 2, 1), atol=1e-6)
+    with pytest.raises(ValueError, match="symmetries"):
+        segmenter.foreground(WIDTHS, seg.variables, images, 3)
+
+
+def test_symmetries_are_stored_and_change_the_fingerprint(tmp_path, seg):
+    segmenter.save(tmp_path / "s", seg._replace(symmetries=8))
+    assert segmenter.load(tmp_path / "s").symmetries == 8
+    encoder = make_stub_encoder()
+    one, eight = (segmenter.in_front_of(encoder, seg._replace(symmetries=n)).fingerprint for n in (1, 8))
+    assert one != eight  # at 1 the key is as before symmetries existed: loading the shipped models checks it
+
+
 def test_centre_foreground_moves_the_centroid_to_the_centre_and_leaves_empty_crops():
     images = np.zeros((3, 16, 16, 3), np.float32)
     images[0, 2:6, 3:9] = 1.0  # centroid (3.5, 5.5)

@@ -92,10 +92,12 @@ class Onboarded(NamedTuple):
 
 
 _combine = jax.jit(estimates.combine, static_argnums=0)
-_foreground = jax.jit(seg_lib.foreground, static_argnums=0)
+_foreground = jax.jit(seg_lib.foreground, static_argnums=(0, 3))
 _segmented = jax.jit(
-    lambda variables, images, widths, recentre: seg_lib.prepare(seg_lib.Segmenter(widths, variables, recentre), images),
-    static_argnums=(2, 3),
+    lambda variables, images, widths, recentre, symmetries: seg_lib.prepare(
+        seg_lib.Segmenter(widths, variables, recentre, symmetries), images
+    ),
+    static_argnums=(2, 3, 4),
 )
 
 
@@ -247,7 +249,9 @@ class Predictor:
             raise ValueError("Predictor.foreground: this model has no segmenter (see with_segmenter)")
         widths = tuple(self.segmenter.widths)
         return map_in_chunks(
-            lambda x: _foreground(widths, self.segmenter.variables, x), self._prepare(images, "images"), BATCH_SIZE
+            lambda x: _foreground(widths, self.segmenter.variables, x, self.segmenter.symmetries),
+            self._prepare(images, "images"),
+            BATCH_SIZE,
         )
 
     def encoder_input(self, images) -> np.ndarray:
@@ -258,7 +262,7 @@ class Predictor:
             return images
         seg = self.segmenter
         return map_in_chunks(
-            lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre), images, BATCH_SIZE
+            lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre, seg.symmetries), images, BATCH_SIZE
         )
 
     # ------------------------------------------------------------------ what the model expects
@@ -607,6 +611,13 @@ def main(argv=None) -> None:
     attach.add_argument(
         "--no-recentre", action="store_true", help="remove backgrounds but leave the crops where they are"
     )
+    attach.add_argument(
+        "--symmetries",
+        type=int,
+        default=1,
+        choices=seg_lib.SYMMETRIES,
+        help="average the foreground over this many flips and turns of each crop (that many times the segmenter's cost)",
+    )
     configure = sub.add_parser(
         "configure",
         help="write MODEL with another estimate, in-plane policy and/or flag threshold "
@@ -626,7 +637,8 @@ def main(argv=None) -> None:
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
     elif args.command == "attach-segmenter":
-        seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)._replace(recentre=not args.no_recentre)
+        settings = {"recentre": not args.no_recentre, "symmetries": args.symmetries}
+        seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)._replace(**settings)
         print(
             f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"
         )

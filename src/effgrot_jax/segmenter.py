@@ -46,6 +46,7 @@ class Segmenter(NamedTuple):
     widths: tuple[int, ...]  # channels per U-Net level
     variables: dict
     recentre: bool = True  # also move each crop so its foreground's centroid is centred
+    symmetries: int = 1  # average the foreground over this many of the square's symmetries (foreground)
 
 
 def _coordinates(batch: int, size: int) -> jax.Array:
@@ -109,9 +110,36 @@ def logits(widths: Sequence[int], variables: dict, images: jax.Array) -> jax.Arr
     return UNet(tuple(widths)).apply(variables, images)
 
 
-def foreground(widths: Sequence[int], variables: dict, images: jax.Array) -> jax.Array:
-    """images (B, S, S, 3) float in [0, 1] -> foreground probabilities (B, S, S)."""
-    return jax.nn.sigmoid(logits(widths, variables, images))
+SYMMETRIES = (1, 2, 4, 8)  # identity; + left-right flip; + up-down flip and half turn; + the transposed four
+
+
+def _transform(x: jax.Array, k: int) -> jax.Array:
+    """The k-th (0-7) symmetry of the square on axes 1 and 2: transpose if k & 4, then flips by k & 1, k & 2."""
+    x = jnp.swapaxes(x, 1, 2) if k & 4 else x
+    x = x[:, :, ::-1] if k & 1 else x
+    return x[:, ::-1] if k & 2 else x
+
+
+def _untransform(x: jax.Array, k: int) -> jax.Array:
+    x = x[:, ::-1] if k & 2 else x
+    x = x[:, :, ::-1] if k & 1 else x
+    return jnp.swapaxes(x, 1, 2) if k & 4 else x
+
+
+def check_symmetries(symmetries: int) -> None:
+    if symmetries not in SYMMETRIES:
+        raise ValueError(f"segmenter `symmetries` must be one of {SYMMETRIES}, got {symmetries}")
+
+
+def foreground(widths: Sequence[int], variables: dict, images: jax.Array, symmetries: int = 1) -> jax.Array:
+    """images (B, S, S, 3) float in [0, 1] -> foreground probabilities (B, S, S), averaged over the
+    first ``symmetries`` of the square's flips and turns (each view mapped back): the segmenter
+    sees the crop ``symmetries`` times, and its errors that are not symmetric average out."""
+    check_symmetries(symmetries)
+    batch = images.shape[0]
+    seen = jnp.concatenate([_transform(images, k) for k in range(symmetries)])
+    probabilities = jax.nn.sigmoid(logits(widths, variables, seen))
+    return sum(_untransform(probabilities[k * batch : (k + 1) * batch], k) for k in range(symmetries)) / symmetries
 
 
 def remove_background(widths: Sequence[int], variables: dict, images: jax.Array) -> jax.Array:
@@ -144,7 +172,7 @@ def centre_foreground(images: jax.Array, probabilities: jax.Array) -> jax.Array:
 
 def prepare(seg: Segmenter, images: jax.Array) -> jax.Array:
     """What the encoder gets: images (B, S, S, 3) in [0, 1] on black, centred if ``seg.recentre``."""
-    probabilities = foreground(tuple(seg.widths), seg.variables, images)
+    probabilities = foreground(tuple(seg.widths), seg.variables, images, seg.symmetries)
     on_black = images * probabilities[..., None]
     return centre_foreground(on_black, probabilities) if seg.recentre else on_black
 
@@ -155,7 +183,8 @@ def save(directory, seg: Segmenter) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     flat = traverse_util.flatten_dict(jax.device_get(seg.variables), sep="/")
     write_safetensors_atomic(directory / WEIGHTS, flat)
-    write_text_atomic(directory / METADATA, json.dumps({"widths": list(seg.widths), "recentre": seg.recentre}))
+    meta = {"widths": list(seg.widths), "recentre": seg.recentre, "symmetries": seg.symmetries}
+    write_text_atomic(directory / METADATA, json.dumps(meta))
     return directory
 
 
@@ -171,20 +200,27 @@ def load(directory) -> Segmenter:
     meta = json.loads((directory / METADATA).read_text())
     flat = safetensors_numpy.load_file(directory / WEIGHTS)
     variables = traverse_util.unflatten_dict({k: jnp.asarray(v) for k, v in flat.items()}, sep="/")
-    return Segmenter(tuple(meta["widths"]), variables, bool(meta.get("recentre", True)))
+    symmetries = int(meta.get("symmetries", 1))
+    check_symmetries(symmetries)
+    return Segmenter(tuple(meta["widths"]), variables, bool(meta.get("recentre", True)), symmetries)
 
 
-def _segment_then_encode(encoder_apply: Callable, widths: tuple[int, ...], recentre: bool, params, images):
+def _segment_then_encode(
+    encoder_apply: Callable, widths: tuple[int, ...], recentre: bool, symmetries: int, params, images
+):
     segmenter_variables, encoder_params = params
-    return encoder_apply(encoder_params, prepare(Segmenter(widths, segmenter_variables, recentre), images))
+    return encoder_apply(encoder_params, prepare(Segmenter(widths, segmenter_variables, recentre, symmetries), images))
 
 
 def in_front_of(encoder: encoders.Encoder, seg: Segmenter) -> encoders.Encoder:
     """``encoder`` applied to :func:`prepare`'d crops; the same latent shapes.
     Its fingerprint marks the segmenter, so latent caches of the two never mix."""
-    apply = functools.partial(_segment_then_encode, encoder.apply, tuple(seg.widths), bool(seg.recentre))
+    apply = functools.partial(
+        _segment_then_encode, encoder.apply, tuple(seg.widths), bool(seg.recentre), int(seg.symmetries)
+    )
+    settings = [bytes([seg.recentre])] + ([bytes([seg.symmetries])] if seg.symmetries != 1 else [])  # old keys kept
     digest = hashlib.sha256(
-        b"".join([bytes([seg.recentre])] + [np.asarray(x).tobytes() for x in jax.tree.leaves(seg.variables)])
+        b"".join(settings + [np.asarray(x).tobytes() for x in jax.tree.leaves(seg.variables)])
     ).hexdigest()
     return encoder._replace(
         params=(seg.variables, encoder.params), apply=apply, fingerprint=f"{encoder.fingerprint}+seg-{digest[:12]}"
