@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from effgrot_jax import benchmark, encoders, model, predictor, runtime
+from effgrot_jax import benchmark, encoders, model, predictor, runtime, segmenter
 
 
 def test_run_reports_one_row_per_setting():
@@ -72,12 +72,14 @@ def test_table_has_one_line_per_implementation_and_a_column_per_query_count():
 
 
 def test_shipped_setting_predicts_rotations():
-    settings = benchmark.shipped_settings([2], [1])
+    settings = benchmark.shipped_settings([2], [1], (1, 2))
     if not settings:
         pytest.skip("the shipped model's TAEF2 weights are not on this machine")
     rows = {setting.row["implementation"]: setting.row["encoder"] for setting in settings}
-    # the shipped default has a segmenter: its rows, and the same model without it
-    assert rows == {"effgrot-jax shipped": "taef2+segmenter", "effgrot-jax shipped, no segmenter": "taef2"}
+    # the shipped default has a segmenter: its rows, the same model without it, and at the other symmetries asked
+    shipped_symmetries = segmenter.load(benchmark.SHIPPED).symmetries
+    averaged = {f"effgrot-jax shipped, segmenter x{n}": "taef2+segmenter" for n in (1, 2) if n != shipped_symmetries}
+    assert rows == {"effgrot-jax shipped": "taef2+segmenter", "effgrot-jax shipped, no segmenter": "taef2", **averaged}
     for setting in settings:
         R = np.asarray(setting.call())
         np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)

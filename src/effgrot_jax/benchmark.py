@@ -188,9 +188,10 @@ def bfloat16_variant(net: model.EffGRot, variables: dict, encoder: encoders.Enco
     return net.clone(dtype="bfloat16"), {**variables, "params": to_bf16(variables["params"])}, encoder
 
 
-def shipped_settings(refs: list[int], queries: list[int]) -> list[Setting]:
+def shipped_settings(refs: list[int], queries: list[int], symmetries: tuple[int, ...] = ()) -> list[Setting]:
     """The shipped model (its net, weights and encoder) in :func:`jax_settings`; none, with a note,
-    where its encoder's weights are not found locally."""
+    where its encoder's weights are not found locally. ``symmetries``: also rows with its segmenter
+    averaging over that many flips and turns (segmenter.foreground)."""
     name = json.loads((SHIPPED / predictor.METADATA).read_text())["encoder"]["name"]
     encoder, weights_kind = _get_encoder(name, random_weights=False)
     if weights_kind != "real":
@@ -202,6 +203,9 @@ def shipped_settings(refs: list[int], queries: list[int]) -> list[Setting]:
         settings += jax_settings(
             "effgrot-jax shipped, no segmenter", shipped.with_segmenter(None), weights_kind, refs, queries
         )
+        for n in (n for n in symmetries if n != shipped.segmenter.symmetries):
+            averaging = shipped.with_segmenter(shipped.segmenter._replace(symmetries=n))
+            settings += jax_settings(f"effgrot-jax shipped, segmenter x{n}", averaging, weights_kind, refs, queries)
     return settings
 
 
@@ -267,11 +271,13 @@ def run(
     xla_variants: bool = False,
     bf16_variants: bool = False,
     progress: bool = False,
+    segmenter_symmetries: tuple[int, ...] = (),
 ) -> list[dict]:
     """Result rows, ours first (per refs, per queries), then the shipped model's, then the peer's.
     ``net`` defaults to ViT-S (12 blocks, d=384, 6 heads). ``xla_variants``: ours also compiled with
     :data:`XLA_VARIANTS` (before/after rows for effgrot_jax.runtime's options, in the same process). ``bf16_variants``:
-    ours also in bfloat16 (:data:`BFLOAT16_VARIANTS`, :func:`bfloat16_variant`)."""
+    ours also in bfloat16 (:data:`BFLOAT16_VARIANTS`, :func:`bfloat16_variant`). ``segmenter_symmetries``: the
+    shipped model also with its segmenter at those symmetries."""
     if repeats < 20:
         raise ValueError(f"`repeats` must be >= 20 for a stable median, got {repeats}")
     encoder, weights_kind = _get_encoder(encoder_name, random_weights)
@@ -294,7 +300,7 @@ def run(
         bf16 = predictor.Predictor(*bfloat16_variant(net, variables, encoder, encoder_too), CROP)
         settings += jax_settings(f"effgrot-jax, {label}", bf16, weights_kind, refs, queries)
     if shipped:
-        settings += shipped_settings(refs, queries)
+        settings += shipped_settings(refs, queries, tuple(segmenter_symmetries))
     if peer:
         settings += peer_settings(refs, queries)
     return measure(settings, repeats, warmup, rounds, progress)
@@ -365,6 +371,12 @@ def main(argv=None) -> None:
         action="store_true",
         help="also our rows with the transformer, and with encoder and transformer, in bfloat16",
     )
+    parser.add_argument(
+        "--segmenter-symmetries",
+        type=_int_list,
+        default=[],
+        help="also the shipped model with its segmenter averaged over N flips and turns, e.g. 2,8",
+    )
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
     args = parser.parse_args(argv)
     rows = run(
@@ -381,6 +393,7 @@ def main(argv=None) -> None:
         xla_variants=args.xla_variants,
         bf16_variants=args.bf16_variants,
         progress=True,
+        segmenter_symmetries=tuple(args.segmenter_symmetries),
     )
     print("\n".join(json.dumps(row) for row in rows) if args.json else format_table(rows), flush=True)
 
