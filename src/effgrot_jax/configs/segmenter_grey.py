@@ -11,6 +11,12 @@ procedural test objects have 34-104), and the misses sit on grey parts in front 
 Here 40% of the training objects are turned a shaded grey (``augment.grey_objects``) and 30% of
 the photo crops grey (``photo_grey_prob``), beside the 1 in 8 that ``photo_colour_prob`` already
 greys. Still procedural objects and training photos only.
+
+Measured (session 20, 2 cores to itself): 3,000 steps in 26 minutes; validation IoU 0.908 at step
+1,000 and 0.920 at 3,000 (the shipped segmenter 0.910). Its export is committed as
+pretrained/segmenter_grey. In front of the shipped net with 8 symmetries
+(``attach-segmenter ... --symmetries 8``) the dev meshes' photo IoU goes 0.837 -> 0.866 and the
+procedural one 0.922 -> 0.940 (experiments/RESULTS.md, "Session 20").
 """
 
 from pathlib import Path
