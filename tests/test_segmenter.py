@@ -155,13 +155,13 @@ def test_training_is_deterministic_resumes_and_exports(tmp_path, tiny_renders):
 def test_training_starts_from_a_saved_segmenter_with_grey_objects(tmp_path, tiny_renders):
     first = train_segmenter.train_and_evaluate(_smoke_config(str(tiny_renders), 2), tmp_path / "first")
     config = _smoke_config(str(tiny_renders), 2)
-    config.update(init=str(first))
+    config.init.checkpoint = str(first)
     config.data.grey_object_prob = 0.5
     config.train.update(lr=0.0, end_lr=0.0)  # no update: the export must be the segmenter it started from
     out = train_segmenter.train_and_evaluate(config, tmp_path / "second")
     chex.assert_trees_all_close(segmenter.load(out).variables, segmenter.load(first).variables)
     config.widths = (8, 8)
-    with pytest.raises(ValueError, match="`init`.*widths"):
+    with pytest.raises(ValueError, match="`init.checkpoint`.*widths"):
         train_segmenter.train_and_evaluate(config, tmp_path / "third")
 
 

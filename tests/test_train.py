@@ -551,9 +551,9 @@ SHIPPED_CONFIGS = sorted(p.stem for p in Path(configs.__file__).parent.glob("*.p
 def test_every_config_loads_and_names_a_start_model_that_exists(name):
     config = importlib.import_module(f"effgrot_jax.configs.{name}").get_config()
     assert config.train.num_steps > 0
-    init = config.get("init")  # configs/segmenter.py trains no rotation net and starts from nothing
+    init = config.get("init")
     if init is not None and init.checkpoint:  # the recipe chain stays rebuildable after models move
-        assert (Path(init.checkpoint) / "predictor.json").is_file(), init.checkpoint
+        assert (Path(init.checkpoint) / "predictor.json").is_file(), init.checkpoint  # segmenters too: a model folder
 
 
 def test_detector_view_validation_is_deterministic_and_unlike_the_cache(make_renders, stub_encoder, tmp_path):

@@ -4,7 +4,7 @@ configs/segmenter.py --config.data.path DIR[,DIR...] --workdir runs/segmenter``.
 Every step draws ``batch_size`` stored views (masks from their alpha), composites them on
 ``background_mix`` backgrounds and applies ``corruption`` (augment.py), on the CPU with a numpy
 Generator seeded by (seed, step): the same command gives the same curve, and a rerun resumes
-from the latest checkpoint. Loss: per-pixel binary cross-entropy plus soft Dice. ``init`` (a folder with a
+from the latest checkpoint. Loss: per-pixel binary cross-entropy plus soft Dice. ``init.checkpoint`` (a folder with a
 saved segmenter, e.g. a model folder) starts from that segmenter instead of a random one. The trained
 segmenter is written to ``WORKDIR/segmenter`` (segmenter.save); ``predictor attach-segmenter``
 puts it into a model folder.
@@ -96,9 +96,12 @@ def train_and_evaluate(config, workdir) -> Path:
         raise ValueError(f"`data.val_objects` must be >= 1 (held out for validation), got {config.data.val_objects}")
     widths = tuple(config.widths)
     segmenter.check_widths(widths, config.data.crop_size)
-    start_from = segmenter.load(Path(config.init).expanduser()) if config.init else None
+    init_folder = config.init.checkpoint
+    start_from = segmenter.load(Path(init_folder).expanduser()) if init_folder else None
     if start_from is not None and tuple(start_from.widths) != widths:
-        raise ValueError(f"`init` {config.init} has widths {tuple(start_from.widths)}, the config's are {widths}")
+        raise ValueError(
+            f"`init.checkpoint` {init_folder} has widths {tuple(start_from.widths)}, the config's are {widths}"
+        )
     corruption = augment.Corruption(**config.data.corruption.to_dict())
     source = augment.BackgroundMix(**config.data.background_mix.to_dict()).source()
     datasets = [renders.open_renders(Path(f).expanduser()) for f in folders]

@@ -27,7 +27,8 @@ def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
     config.widths = (16, 32, 64, 64)
-    config.init = ""  # a folder holding a saved segmenter to start from; "" starts from scratch
+    config.init = ml_collections.ConfigDict()
+    config.init.checkpoint = ""  # a folder holding a saved segmenter to start from; "" starts from scratch
     config.data = ml_collections.ConfigDict()
     config.data.path = ""
     config.data.crop_size = 64

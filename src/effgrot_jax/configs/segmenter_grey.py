@@ -30,7 +30,7 @@ SHIPPED_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "gen
 
 def get_config() -> ml_collections.ConfigDict:
     config = segmenter_long.get_config()
-    config.init = SHIPPED_MODEL
+    config.init.checkpoint = SHIPPED_MODEL
     config.train.num_steps = 3000
     config.train.lr = 5e-4
     config.data.grey_object_prob = 0.4
