@@ -203,7 +203,7 @@ def shipped_settings(refs: list[int], queries: list[int], symmetries: tuple[int,
         settings += jax_settings(
             "effgrot-jax shipped, no segmenter", shipped.with_segmenter(None), weights_kind, refs, queries
         )
-        for n in (n for n in symmetries if n != shipped.segmenter.symmetries):
+        for n in sorted(set(symmetries) - {shipped.segmenter.symmetries}):
             averaging = shipped.with_segmenter(shipped.segmenter._replace(symmetries=n))
             settings += jax_settings(f"effgrot-jax shipped, segmenter x{n}", averaging, weights_kind, refs, queries)
     return settings
