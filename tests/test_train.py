@@ -553,7 +553,9 @@ def test_every_config_loads_and_names_a_start_model_that_exists(name):
     assert config.train.num_steps > 0
     init = config.get("init")
     if init is not None and init.checkpoint:  # the recipe chain stays rebuildable after models move
-        assert (Path(init.checkpoint) / "predictor.json").is_file(), init.checkpoint  # segmenters too: a model folder
+        # A segmenter starts from any folder holding one (a bare segmenter or a model with one).
+        start_file = "segmenter.json" if name.startswith("segmenter") else "predictor.json"
+        assert (Path(init.checkpoint) / start_file).is_file(), init.checkpoint
 
 
 def test_detector_view_validation_is_deterministic_and_unlike_the_cache(make_renders, stub_encoder, tmp_path):

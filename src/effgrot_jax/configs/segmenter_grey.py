@@ -1,5 +1,5 @@
-"""The shipped segmenter (segmenter_long.py's, in pretrained/general) fine-tuned with grey objects on
-grey photos, the rest as segmenter_long.py:
+"""segmenter_long.py's segmenter (pretrained/segmenter_long, shipped in pretrained/general until
+session 21) fine-tuned with grey objects on grey photos, the rest as segmenter_long.py:
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_grey.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
@@ -25,12 +25,12 @@ import ml_collections
 
 from effgrot_jax.configs import segmenter_long
 
-SHIPPED_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
+SEGMENTER_LONG = str(Path(__file__).resolve().parent.parent / "pretrained" / "segmenter_long")
 
 
 def get_config() -> ml_collections.ConfigDict:
     config = segmenter_long.get_config()
-    config.init.checkpoint = SHIPPED_MODEL
+    config.init.checkpoint = SEGMENTER_LONG
     config.train.num_steps = 3000
     config.train.lr = 5e-4
     config.data.grey_object_prob = 0.4

@@ -5,19 +5,20 @@
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
         --workdir ~/.cache/effgrot_jax/runs/segmenter_long
 
-The shipped default (pretrained/general, general_resegmented.py) carries this command's segmenter
-and was trained behind it. Validation IoU (``metrics.jsonl``): 0.827 at step 1,000, 0.899 at 4,000
+Its export is committed as pretrained/segmenter_long; the net of pretrained/general
+(general_resegmented.py) was trained behind it. Validation IoU (``metrics.jsonl``): 0.827 at step 1,000, 0.899 at 4,000
 and 0.910 at 6,000, where segmenter.py's 2,000 steps end at 0.869. Measured on 2 cores: steps
 1,500-6,000 in 37 min 50 s, about 2.0 steps/s (session 10); the first 1,500 ran in session 9
 beside other jobs.
 """
 
+from pathlib import Path
+
 import ml_collections
 
-from effgrot_jax import photos
 from effgrot_jax.configs import segmenter
 
-SEGMENTER = str(photos.cache_root() / "runs" / "segmenter_long" / "segmenter")  # the command's export
+SEGMENTER = str(Path(__file__).resolve().parent.parent / "pretrained" / "segmenter_long")  # the command's export
 
 
 def get_config() -> ml_collections.ConfigDict:
