@@ -9,7 +9,8 @@ Test sets are rendered on first use into ``--data-root`` (the commands are in TE
 dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of RESULTS.md and,
 with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition, and
 every finished object of the condition under way, is saved at once; ``--resume`` reuses them, so a
-killed run goes on where it stopped (at the object):
+killed run goes on where it stopped (at the object), from a copy of the checkpoint or the file
+elsewhere too (the model is matched by its contents, :func:`model_digest`):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
 """
@@ -17,6 +18,7 @@ killed run goes on where it stopped (at the object):
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import subprocess
 import sys
@@ -24,9 +26,10 @@ from pathlib import Path
 from typing import NamedTuple
 
 import common
+import jax
 import numpy as np
 
-from effgrot_jax import augment, estimates, files, inplane, photos, protocol
+from effgrot_jax import augment, estimates, files, inplane, model, photos, protocol
 
 NAME = "generalisation"
 DEFAULT_ROOT = photos.cache_root() / "data"
@@ -155,20 +158,38 @@ def select_conditions(only: str | None) -> list[Condition]:
     return [c for c in CONDITIONS if only is None or any(s.strip() in c.label for s in only.split(";"))]
 
 
+def model_digest(predictor) -> str:
+    """SHA-256 of what the model computes with: its net's fields and variables and its image encoder's
+    fingerprint (encoder weights, segmenter and its settings). The same files anywhere give the same digest."""
+    digest = hashlib.sha256(json.dumps(model.net_fields(predictor.net), sort_keys=True).encode())
+    digest.update(predictor.image_encoder.fingerprint.encode())
+    for leaf in jax.tree.leaves(predictor.variables):
+        digest.update(np.asarray(leaf).tobytes())
+    return digest.hexdigest()
+
+
 def run_settings(args, predictor, refs: list[int]) -> dict:
-    """What a condition's results depend on besides its test set: a resumed run must match them."""
+    """What a condition's results depend on besides its test set: a resumed run must match them. The
+    model is compared by :func:`model_digest`, so a run resumes from a copy of its checkpoint elsewhere."""
     return {
-        "checkpoint": str(Path(args.checkpoint).resolve()),
+        "model": model_digest(predictor),
         "estimate": predictor.estimate,
         "inplane_aug": predictor.inplane_policy(args.inplane_aug),
         "adapt_steps": predictor.adapt_steps,
         "adapt_learning_rate": predictor.adapt_learning_rate,
-        "data_root": str(Path(args.data_root).expanduser().resolve()),
         "refs": refs,
         "max_objects": args.max_objects,
         "query_jitter": args.query_jitter,
         "seed": args.seed,
         "photo_split": args.photo_split,
+    }
+
+
+def run_paths(args) -> dict:
+    """Where the results came from (kept beside the settings; a resumed run need not match them)."""
+    return {
+        "checkpoint": str(Path(args.checkpoint).resolve()),
+        "data_root": str(Path(args.data_root).expanduser().resolve()),
     }
 
 
@@ -242,7 +263,7 @@ def main(argv: list[str]) -> dict:
     root = Path(args.data_root).expanduser()
     predictor = load_predictor(args)
     conditions = select_conditions(args.only)
-    settings = run_settings(args, predictor, refs)
+    settings, paths = run_settings(args, predictor, refs), run_paths(args)
     done, unfinished = resumed_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
 
@@ -258,7 +279,12 @@ def main(argv: list[str]) -> dict:
 
         def save(errors, label=condition.label):
             if args.out_json:
-                record = {"settings": settings, "conditions": done, "unfinished": {label: _lists(errors)}}
+                record = {
+                    "settings": settings,
+                    "paths": paths,
+                    "conditions": done,
+                    "unfinished": {label: _lists(errors)},
+                }
                 files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
         errors = condition_errors(predictor, objects, refs, args.inplane_aug, unfinished.get(condition.label, {}), save)
@@ -266,7 +292,8 @@ def main(argv: list[str]) -> dict:
         print(table(results, refs), file=sys.stderr)
         if args.out_json:
             done[condition.label] = results[condition.label]
-            files.write_text_atomic(args.out_json, json.dumps({"settings": settings, "conditions": done}, indent=1))
+            record = {"settings": settings, "paths": paths, "conditions": done}
+            files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
     policy = predictor.inplane_policy(args.inplane_aug)
     photo_words = {

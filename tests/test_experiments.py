@@ -533,12 +533,20 @@ def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_se
     first = script("generalisation").main(args)
     saved = json.loads(out.read_text())
     assert saved["conditions"] == first and saved["settings"]["refs"] == [4]
+    assert saved["paths"]["checkpoint"] == str(Path(trained).resolve())  # where, beside the settings it resumes by
 
     def no_evaluation(*_, **__):
         raise AssertionError("a saved condition was evaluated again")
 
     monkeypatch.setattr(script("generalisation").protocol, "per_query_errors", no_evaluation)
     assert script("generalisation").main(args) == first
+    exported = tmp_path / "exported"  # the same model in another folder (another machine, a shipped copy)
+    predictor.load(trained).save(exported)
+    assert script("generalisation").main([str(exported) if a == str(trained) else a for a in args]) == first
+    seg = segmenter.Segmenter((4, 8), segmenter.init_variables(jax.random.key(0), (4, 8), 32))
+    predictor.load(trained).with_segmenter(seg).save(segmented := tmp_path / "segmented")
+    with pytest.raises(ValueError, match=r"other settings \(model\)"):
+        script("generalisation").main([str(segmented) if a == str(trained) else a for a in args])
     with pytest.raises(ValueError, match=r"other settings \(seed\)"):
         script("generalisation").main([*args, "--seed", "1"])
     with pytest.raises(ValueError, match=r"other settings \(adapt_learning_rate\)"):
