@@ -460,7 +460,8 @@ class Predictor:
 
 
 # The shipped models: ``general`` (the default: trained for backgrounds, detector boxes and any
-# viewpoint, behind the segmenter of configs/segmenter_long.py; configs/general_resegmented.py from
+# viewpoint; configs/general_resegmented.py's net, trained behind configs/segmenter_long.py's segmenter and
+# shipped since session 23 behind configs/segmenter_grey.py's at 8 symmetries; general_resegmented.py from
 # ``general_v4`` (configs/general_segmented.py, behind configs/segmenter.py's segmenter), from
 # ``general_v3``, which is configs/general_clutter.py with that segmenter attached, from
 # ``general_v2`` (configs/general_stem.py), from ``general_v1`` (configs/general.py)) and ``cpu``
