@@ -1,4 +1,5 @@
-"""Stage 5, the shipped default (pretrained/general): stage 4 (general_segmented.py) fine-tuned
+"""Stage 5, the shipped default's net (pretrained/general; behind segmenter_grey.py's segmenter since
+session 23, behind segmenter_long.py's until then): stage 4 (general_segmented.py) fine-tuned
 behind the longer-trained segmenter of segmenter_long.py, on new caches of that segmenter's output.
 Changes to general_segmented.py:
 - ``init.checkpoint``: stage 4, which has already learnt the crops a segmenter gives;

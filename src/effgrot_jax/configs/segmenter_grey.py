@@ -22,18 +22,14 @@ procedural one 0.922 -> 0.940 (experiments/RESULTS.md, "Session 20"). Shipped as
 src/effgrot_jax/pretrained/general --symmetries 8`` (experiments/RESULTS.md, "Session 23").
 """
 
-from pathlib import Path
-
 import ml_collections
 
 from effgrot_jax.configs import segmenter_long
 
-SEGMENTER_LONG = str(Path(__file__).resolve().parent.parent / "pretrained" / "segmenter_long")
-
 
 def get_config() -> ml_collections.ConfigDict:
     config = segmenter_long.get_config()
-    config.init.checkpoint = SEGMENTER_LONG
+    config.init.checkpoint = segmenter_long.SEGMENTER
     config.train.num_steps = 3000
     config.train.lr = 5e-4
     config.data.grey_object_prob = 0.4
