@@ -316,7 +316,9 @@ def predict_latents(trained, ref_latents, ref_rotations, query_latents) -> tuple
 
 def predict(trained, ref_views: Views, query_images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Model rotations (Q, 3, 3) and last-layer attention over the references (Q, K), from images."""
-    return predict_latents(trained, trained.encode(ref_views.images), ref_views.rotations, trained.encode(query_images))
+    return predict_latents(
+        trained, trained.encode(ref_views.images), ref_views.rotations, trained.encode_queries(query_images)
+    )
 
 
 def angle_deg(R1, R2) -> np.ndarray:

@@ -68,8 +68,8 @@ def object_estimates(trained, obj, refs) -> dict:
     queries = obj.images if obj.query_images is None else obj.query_images
     pool_latents = trained.encode(obj.images)
     queries = encoders.resize_square(queries, trained.crop_size)
-    crop_latents = [trained.encode(recrop(queries, *crop)) for crop in CROPS]
-    roll_latents = [trained.encode(inplane.rotate_inplane(queries, obj.rotations, a)[0]) for a in ROLLS_DEG]
+    crop_latents = [trained.encode_queries(recrop(queries, *crop)) for crop in CROPS]
+    roll_latents = [trained.encode_queries(inplane.rotate_inplane(queries, obj.rotations, a)[0]) for a in ROLLS_DEG]
     out = {}
     for k in refs:
         ref_idx, query_idx = protocol.split_references(obj.rotations, k)

@@ -72,8 +72,9 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool, 
     """{condition: {"error": (Q,), score name: (Q,)}} for one ObjectViews, the references onboarded as
     the model does (its estimate; ``inplane_aug``, None: its in-plane policy, may roll them)."""
     latents = trained.encode(obj.images)
+    query_latents = trained.encode_queries(obj.images) if trained.encodes_queries_apart else latents
     rolled = (
-        [trained.encode(inplane.rotate_inplane(obj.images, obj.rotations, a)[0]) for a in ROLL_ANGLES_DEG]
+        [trained.encode_queries(inplane.rotate_inplane(obj.images, obj.rotations, a)[0]) for a in ROLL_ANGLES_DEG]
         if with_inplane
         else []
     )
@@ -81,7 +82,7 @@ def object_scores(trained, obj, refs: list[int], hole: int, with_inplane: bool, 
     for label, (ref_idx, query_idx) in conditions(obj.rotations, refs, hole).items():
         ref_latents, ref_rotations = protocol.reference_latents(trained, obj, latents, ref_idx, inplane_aug)
         args = (trained, ref_latents, ref_rotations)
-        predicted, attention = common.predict_latents(*args, latents[query_idx])
+        predicted, attention = common.predict_latents(*args, query_latents[query_idx])
         out[label] = {
             "error": common.angle_deg(predicted, obj.rotations[query_idx]),
             **confidence.scores(predicted, attention, ref_rotations),

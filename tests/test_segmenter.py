@@ -93,6 +93,24 @@ def test_symmetries_are_stored_and_change_the_fingerprint(tmp_path, seg):
     assert one != eight  # at 1 the key is as before symmetries existed: loading the shipped models checks it
 
 
+def test_query_symmetries_are_stored_and_give_the_queries_segmenter(tmp_path, seg):
+    both = seg._replace(symmetries=8, query_symmetries=1)
+    segmenter.save(tmp_path / "s", both)
+    loaded = segmenter.load(tmp_path / "s")
+    assert (loaded.symmetries, loaded.query_symmetries) == (8, 1)
+    assert segmenter.for_queries(loaded).symmetries == 1 and segmenter.for_queries(seg) is seg
+    encoder = make_stub_encoder()
+    assert (
+        segmenter.in_front_of(encoder, segmenter.for_queries(both)).fingerprint
+        == segmenter.in_front_of(encoder, seg).fingerprint
+        != segmenter.in_front_of(encoder, both).fingerprint
+    )
+    meta = json.loads((tmp_path / "s" / segmenter.METADATA).read_text())
+    (tmp_path / "s" / segmenter.METADATA).write_text(json.dumps({**meta, "query_symmetries": 3}))
+    with pytest.raises(ValueError, match="symmetries"):
+        segmenter.load(tmp_path / "s")
+
+
 def test_centre_foreground_moves_the_centroid_to_the_centre_and_leaves_empty_crops():
     images = np.zeros((3, 16, 16, 3), np.float32)
     images[0, 2:6, 3:9] = 1.0  # centroid (3.5, 5.5)

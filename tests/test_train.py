@@ -30,6 +30,7 @@ from effgrot_jax import (
 )
 from effgrot_jax.configs import tiny
 from effgrot_jax.datasets import renders
+from effgrot_jax.datasets.types import ObjectViews
 
 TINY_CONFIG = str(Path(configs.__file__).parent / "tiny.py")
 
@@ -261,6 +262,35 @@ def test_attached_segmenter_is_saved_loaded_and_used(reference_run, tmp_path):
     assert predictor.load(tmp_path / "without").segmenter is None
     with pytest.raises(ValueError, match="no segmenter"):
         trained.foreground(images)
+
+
+def test_queries_go_through_the_segmenter_at_their_own_symmetries(reference_run, tmp_path):
+    """``attach-segmenter --symmetries 8 --query-symmetries 1``: references are encoded at 8, queries
+    at 1, in predict and in the evaluation protocol alike."""
+    trained = predictor.load(reference_run)
+    widths = (4, 8)
+    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, trained.crop_size))
+    segmenter.save(tmp_path / "seg", seg)
+    attach = ["attach-segmenter", str(reference_run), str(tmp_path / "seg")]
+    predictor.main([*attach, str(tmp_path / "apart"), "--symmetries", "8", "--query-symmetries", "1"])
+    predictor.main([*attach, str(tmp_path / "same"), "--symmetries", "8", "--query-symmetries", "8"])
+    apart, same = predictor.load(tmp_path / "apart"), predictor.load(tmp_path / "same")
+    assert apart.encodes_queries_apart and not same.encodes_queries_apart and same.segmenter.query_symmetries is None
+    assert apart.image_encoder.fingerprint == same.image_encoder.fingerprint
+    assert apart.query_encoder.fingerprint == trained.with_segmenter(seg).image_encoder.fingerprint
+    images = np.random.default_rng(0).integers(0, 256, (4, trained.crop_size, trained.crop_size, 3), np.uint8)
+    query_latents = apart.encode_queries(images)
+    np.testing.assert_allclose(query_latents, trained.with_segmenter(seg).encode(images), atol=1e-5)
+    assert np.abs(query_latents - apart.encode(images)).max() > 1e-3  # 8 symmetries are not 1
+    onboarded = apart.onboard(images, np.broadcast_to(np.eye(3), (4, 3, 3)))
+    np.testing.assert_allclose(
+        apart.predict(onboarded, images), apart.predict_latents(onboarded, query_latents), atol=1e-5
+    )
+    views = ObjectViews("obj", images, np.broadcast_to(np.eye(3), (4, 3, 3)).astype(np.float32), None)
+    pool_latents, protocol_queries = protocol.encode_object(apart, views)
+    np.testing.assert_allclose(pool_latents, apart.encode(images), atol=1e-6)
+    np.testing.assert_allclose(protocol_queries, query_latents, atol=1e-6)
+    assert protocol.encode_object(same, views)[1] is None  # the pool's latents serve
 
 
 def _blackout_segmenter(folder: Path, crop_size: int, bias: float = -30.0) -> Path:

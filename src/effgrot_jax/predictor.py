@@ -32,7 +32,7 @@ reference rotations, and an adapted object's net parameters under ``params/``), 
 ``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
-    python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT   # MODEL with a segmenter in front
+    python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT [--symmetries 8 --query-symmetries 1]
     python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N --adapt-learning-rate R
 """
 
@@ -176,6 +176,10 @@ class Predictor:
         self.adapt_config = adapt_config._replace(steps=int(adapt_steps), learning_rate=float(adapt_learning_rate))
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
+        self._query_encoder, self._encode_queries = self._image_encoder, self._encode
+        if segmenter is not None and segmenter.query_symmetries is not None:
+            self._query_encoder = seg_lib.in_front_of(encoder, seg_lib.for_queries(segmenter))
+            self._encode_queries = encoders.make_batched_encode(self._query_encoder, BATCH_SIZE)
 
     def _replace(self, **changes) -> Predictor:
         fields = dict(
@@ -295,6 +299,17 @@ class Predictor:
         """What turns crops into latents: the encoder, with the segmenter in front when there is one."""
         return self._image_encoder
 
+    @property
+    def query_encoder(self) -> encoders.Encoder:
+        """What turns query crops into latents: :attr:`image_encoder`, or where the segmenter has its own
+        ``query_symmetries``, the encoder behind the segmenter at those (``segmenter.for_queries``)."""
+        return self._query_encoder
+
+    @property
+    def encodes_queries_apart(self) -> bool:
+        """Whether queries go through another encoder than references (:attr:`query_encoder`)."""
+        return self._query_encoder is not self._image_encoder
+
     # ------------------------------------------------------------------ images -> latents -> rotations
 
     def _prepare(self, images, name: str) -> np.ndarray:
@@ -302,8 +317,12 @@ class Predictor:
         return encoders.resize_square(validation.check_images(images, name), self.crop_size)
 
     def encode(self, images) -> np.ndarray:
-        """Latents (N, h, w, C) float32 of images (N, H, W, 3), uint8 or float in [0, 1]."""
+        """Latents (N, h, w, C) float32 of reference images (N, H, W, 3), uint8 or float in [0, 1]."""
         return self._encode(self._prepare(images, "images"))
+
+    def encode_queries(self, images) -> np.ndarray:
+        """:meth:`encode` for query images, through :attr:`query_encoder` (what :meth:`predict` encodes with)."""
+        return self._encode_queries(self._prepare(images, "images"))
 
     def onboard_latents(self, latents, ref_rotations) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
@@ -376,8 +395,8 @@ class Predictor:
         predict = functools.partial(
             _predict_images,
             self.net,
-            self._image_encoder.apply,
-            self._image_encoder.params,
+            self._query_encoder.apply,
+            self._query_encoder.params,
             self.adapted_variables(onboarded),
             onboarded,
         )
@@ -619,6 +638,12 @@ def main(argv=None) -> None:
         choices=seg_lib.SYMMETRIES,
         help="average the foreground over this many flips and turns of each crop (that many times the segmenter's cost)",
     )
+    attach.add_argument(
+        "--query-symmetries",
+        type=int,
+        choices=seg_lib.SYMMETRIES,
+        help="queries at this many symmetries instead (default: as --symmetries; references are encoded once)",
+    )
     configure = sub.add_parser(
         "configure",
         help="write MODEL with another estimate, in-plane policy and/or flag threshold "
@@ -638,7 +663,11 @@ def main(argv=None) -> None:
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
     elif args.command == "attach-segmenter":
-        settings = {"recentre": not args.no_recentre, "symmetries": args.symmetries}
+        settings = {
+            "recentre": not args.no_recentre,
+            "symmetries": args.symmetries,
+            "query_symmetries": None if args.query_symmetries in (None, args.symmetries) else args.query_symmetries,
+        }
         seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)._replace(**settings)
         print(
             f"wrote {args.model} with segmenter {args.segmenter} -> {load(args.model).with_segmenter(seg).save(args.out)}"

@@ -30,7 +30,8 @@ distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without sy
 the plain error.
 
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
-``encode``, ``onboard_latents``, ``predict_latents``, ``latent_stats``, ``encoder_name``) and records.
+``encode``, ``encode_queries``, ``encodes_queries_apart``, ``onboard_latents``, ``predict_latents``,
+``latent_stats``, ``encoder_name``) and records.
 """
 
 from __future__ import annotations
@@ -154,10 +155,13 @@ def check_inputs(objects, refs_list) -> list[int]:
 
 def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
     """(pool latents, query latents or None) of an ObjectViews or EvalObject: the query latents are
-    those of the separate queries, or of every view's ``query_images`` (None: the pool's serve)."""
+    those of the separate queries, or of every view's ``query_images``, or where the predictor encodes
+    queries apart (``encodes_queries_apart``) of every view's image (None: the pool's latents serve)."""
     _, pool, queries = pool_and_queries(obj)
     query_images = pool.query_images if queries is None else queries.images
-    return predictor.encode(pool.images), None if query_images is None else predictor.encode(query_images)
+    if query_images is None and predictor.encodes_queries_apart:
+        query_images = pool.images
+    return predictor.encode(pool.images), None if query_images is None else predictor.encode_queries(query_images)
 
 
 def reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug: str | None = None):

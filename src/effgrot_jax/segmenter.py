@@ -15,6 +15,7 @@ effgrot_jax.train_segmenter``); the crop's centre is the object, the rest is bac
     seg = segmenter.Segmenter(widths, variables)
     segmenter.save(folder, seg); seg = segmenter.load(folder)
     encoder = segmenter.in_front_of(encoder, seg)  # an encoders.Encoder that removes the background first
+    query_encoder = segmenter.in_front_of(encoder, segmenter.for_queries(seg))  # at seg.query_symmetries
 
 Pure functions of (widths, variables, images); jittable. Sides must be multiples of
 ``2 ** (len(widths) - 1)``.
@@ -47,6 +48,7 @@ class Segmenter(NamedTuple):
     variables: dict
     recentre: bool = True  # also move each crop so its foreground's centroid is centred
     symmetries: int = 1  # average the foreground over this many of the square's symmetries (foreground)
+    query_symmetries: int | None = None  # queries at this many instead (None: as the references)
 
 
 def _coordinates(batch: int, size: int) -> jax.Array:
@@ -142,6 +144,14 @@ def foreground(widths: Sequence[int], variables: dict, images: jax.Array, symmet
     return sum(_untransform(probabilities[k * batch : (k + 1) * batch], k) for k in range(symmetries)) / symmetries
 
 
+def for_queries(seg: Segmenter) -> Segmenter:
+    """The segmenter queries go through: ``seg`` at ``seg.query_symmetries`` where set. References are
+    encoded once, at onboarding, so they can afford more symmetries than a query on its hot path."""
+    if seg.query_symmetries is None:
+        return seg
+    return seg._replace(symmetries=seg.query_symmetries, query_symmetries=None)
+
+
 def remove_background(widths: Sequence[int], variables: dict, images: jax.Array) -> jax.Array:
     """images (B, S, S, 3) float in [0, 1] -> the same, each pixel scaled by its foreground probability."""
     return images * foreground(widths, variables, images)[..., None]
@@ -184,6 +194,8 @@ def save(directory, seg: Segmenter) -> Path:
     flat = traverse_util.flatten_dict(jax.device_get(seg.variables), sep="/")
     write_safetensors_atomic(directory / WEIGHTS, flat)
     meta = {"widths": list(seg.widths), "recentre": seg.recentre, "symmetries": seg.symmetries}
+    if seg.query_symmetries is not None:
+        meta["query_symmetries"] = seg.query_symmetries
     write_text_atomic(directory / METADATA, json.dumps(meta))
     return directory
 
@@ -200,9 +212,11 @@ def load(directory) -> Segmenter:
     meta = json.loads((directory / METADATA).read_text())
     flat = safetensors_numpy.load_file(directory / WEIGHTS)
     variables = traverse_util.unflatten_dict({k: jnp.asarray(v) for k, v in flat.items()}, sep="/")
-    symmetries = int(meta.get("symmetries", 1))
-    check_symmetries(symmetries)
-    return Segmenter(tuple(meta["widths"]), variables, bool(meta.get("recentre", True)), symmetries)
+    symmetries, query_symmetries = int(meta.get("symmetries", 1)), meta.get("query_symmetries")
+    for n in [symmetries] + ([] if query_symmetries is None else [query_symmetries]):
+        check_symmetries(n)
+    recentre = bool(meta.get("recentre", True))
+    return Segmenter(tuple(meta["widths"]), variables, recentre, symmetries, query_symmetries)
 
 
 def _segment_then_encode(
