@@ -76,8 +76,8 @@ def test_shipped_setting_predicts_rotations():
     if not settings:
         pytest.skip("the shipped model's TAEF2 weights are not on this machine")
     rows = {setting.row["implementation"]: setting.row["encoder"] for setting in settings}
-    # the shipped default has a segmenter: its rows, the same model without it, and at the other symmetries asked
-    shipped_symmetries = segmenter.load(benchmark.SHIPPED).symmetries
+    # the shipped default has a segmenter: its rows, the same model without it, and its queries at the other symmetries asked
+    shipped_symmetries = segmenter.for_queries(segmenter.load(benchmark.SHIPPED)).symmetries
     averaged = {f"effgrot-jax shipped, segmenter x{n}": "taef2+segmenter" for n in (1, 2) if n != shipped_symmetries}
     assert rows == {"effgrot-jax shipped": "taef2+segmenter", "effgrot-jax shipped, no segmenter": "taef2", **averaged}
     for setting in settings:

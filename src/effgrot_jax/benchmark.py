@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from effgrot_jax import encoders, model, predictor, rotations, runtime
+from effgrot_jax import segmenter as seg_lib
 from effgrot_jax.validation import check_images
 
 CROP = 64
@@ -127,7 +128,7 @@ def jax_settings(
     calls it; with ``compiler_options`` (XLA options for these compilations only, overriding the
     process's), one call of the same computation jitted here with those options."""
     rng = np.random.default_rng(0)
-    net, variables, encoder = bundle.net, bundle.variables, bundle.image_encoder  # a segmenter's cost included
+    net, variables, encoder = bundle.net, bundle.variables, bundle.query_encoder  # a segmenter's cost included
 
     @functools.partial(jax.jit, compiler_options=compiler_options)
     def image_to_rotation(encoder_params, variables, references, images):
@@ -191,7 +192,7 @@ def bfloat16_variant(net: model.EffGRot, variables: dict, encoder: encoders.Enco
 def shipped_settings(refs: list[int], queries: list[int], symmetries: tuple[int, ...] = ()) -> list[Setting]:
     """The shipped model (its net, weights and encoder) in :func:`jax_settings`; none, with a note,
     where its encoder's weights are not found locally. ``symmetries``: also rows with its segmenter
-    averaging over that many flips and turns (segmenter.foreground)."""
+    averaging each query over that many flips and turns (segmenter.foreground)."""
     name = json.loads((SHIPPED / predictor.METADATA).read_text())["encoder"]["name"]
     encoder, weights_kind = _get_encoder(name, random_weights=False)
     if weights_kind != "real":
@@ -203,8 +204,8 @@ def shipped_settings(refs: list[int], queries: list[int], symmetries: tuple[int,
         settings += jax_settings(
             "effgrot-jax shipped, no segmenter", shipped.with_segmenter(None), weights_kind, refs, queries
         )
-        for n in sorted(set(symmetries) - {shipped.segmenter.symmetries}):
-            averaging = shipped.with_segmenter(shipped.segmenter._replace(symmetries=n))
+        for n in sorted(set(symmetries) - {seg_lib.for_queries(shipped.segmenter).symmetries}):
+            averaging = shipped.with_segmenter(shipped.segmenter._replace(symmetries=n, query_symmetries=None))
             settings += jax_settings(f"effgrot-jax shipped, segmenter x{n}", averaging, weights_kind, refs, queries)
     return settings
 
