@@ -160,7 +160,8 @@ def select_conditions(only: str | None) -> list[Condition]:
 
 def model_digest(predictor) -> str:
     """SHA-256 of what the model computes with: its net's fields and variables and its image encoder's
-    fingerprint (encoder weights, segmenter and its settings; the queries' too where they differ). The same files anywhere give the same digest."""
+    fingerprint (encoder weights, segmenter and its settings; the queries' too where they differ).
+    The same files anywhere give the same digest."""
     digest = hashlib.sha256(json.dumps(model.net_fields(predictor.net), sort_keys=True).encode())
     digest.update(predictor.image_encoder.fingerprint.encode())
     if predictor.encodes_queries_apart:

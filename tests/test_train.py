@@ -276,6 +276,7 @@ def test_queries_go_through_the_segmenter_at_their_own_symmetries(reference_run,
     predictor.main([*attach, str(tmp_path / "same"), "--symmetries", "8", "--query-symmetries", "8"])
     apart, same = predictor.load(tmp_path / "apart"), predictor.load(tmp_path / "same")
     assert apart.encodes_queries_apart and not same.encodes_queries_apart and same.segmenter.query_symmetries is None
+    assert not same.with_segmenter(same.segmenter._replace(query_symmetries=8)).encodes_queries_apart
     assert apart.image_encoder.fingerprint == same.image_encoder.fingerprint
     assert apart.query_encoder.fingerprint == trained.with_segmenter(seg).image_encoder.fingerprint
     images = np.random.default_rng(0).integers(0, 256, (4, trained.crop_size, trained.crop_size, 3), np.uint8)

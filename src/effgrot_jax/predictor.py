@@ -177,7 +177,7 @@ class Predictor:
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
         self._query_encoder, self._encode_queries = self._image_encoder, self._encode
-        if segmenter is not None and segmenter.query_symmetries is not None:
+        if segmenter is not None and seg_lib.for_queries(segmenter).symmetries != segmenter.symmetries:
             self._query_encoder = seg_lib.in_front_of(encoder, seg_lib.for_queries(segmenter))
             self._encode_queries = encoders.make_batched_encode(self._query_encoder, BATCH_SIZE)
 
