@@ -177,8 +177,9 @@ class Predictor:
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
         self._query_encoder, self._encode_queries = self._image_encoder, self._encode
-        if segmenter is not None and seg_lib.for_queries(segmenter).symmetries != segmenter.symmetries:
-            self._query_encoder = seg_lib.in_front_of(encoder, seg_lib.for_queries(segmenter))
+        query_segmenter = None if segmenter is None else seg_lib.for_queries(segmenter)
+        if query_segmenter is not None and query_segmenter.symmetries != segmenter.symmetries:
+            self._query_encoder = seg_lib.in_front_of(encoder, query_segmenter)
             self._encode_queries = encoders.make_batched_encode(self._query_encoder, BATCH_SIZE)
 
     def _replace(self, **changes) -> Predictor:

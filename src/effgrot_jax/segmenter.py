@@ -213,8 +213,9 @@ def load(directory) -> Segmenter:
     flat = safetensors_numpy.load_file(directory / WEIGHTS)
     variables = traverse_util.unflatten_dict({k: jnp.asarray(v) for k, v in flat.items()}, sep="/")
     symmetries, query_symmetries = int(meta.get("symmetries", 1)), meta.get("query_symmetries")
-    for n in [symmetries] + ([] if query_symmetries is None else [query_symmetries]):
-        check_symmetries(n)
+    check_symmetries(symmetries)
+    if query_symmetries is not None:
+        check_symmetries(query_symmetries)
     recentre = bool(meta.get("recentre", True))
     return Segmenter(tuple(meta["widths"]), variables, recentre, symmetries, query_symmetries)
 
