@@ -1,4 +1,5 @@
-"""Command line: ``python -m data_gen render --out DIR (--procedural N | --meshes DIR) ...``.
+"""Command line: ``python -m data_gen render --out DIR (--procedural N | --meshes DIR) ...``, and
+``render-bop`` (data_gen/bop.py) and ``symmetries`` (data_gen/symmetries.py).
 
 See data_gen/README.md for the output format and the defaults.
 """
@@ -8,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from data_gen import bop
+from data_gen import bop, symmetries
 from data_gen.job import Settings, run
 
 
@@ -101,6 +102,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="render processes (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     bop.add_parser(commands)
+    symmetries.add_parser(commands)
     return parser
 
 
@@ -132,6 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "render-bop":
             return bop.main(args)
+        if args.command == "symmetries":
+            return symmetries.main(args)
         settings = settings_from_args(args)
         manifest = run(settings, args.seed, args.out, workers=args.workers, progress=not args.no_progress)
     except (ValueError, RuntimeError) as error:  # bad options, or no GL platform

@@ -23,6 +23,7 @@ import numpy as np
 
 from data_gen import api as data_gen_api
 from effgrot_jax import checkpoint, datasets, predictor, protocol, rotations, train
+from effgrot_jax.datasets import renders
 from effgrot_jax.validation import parse_counts
 
 EXPERIMENTS = Path(__file__).resolve().parent
@@ -144,11 +145,18 @@ def load_checkpoint(path, estimate: str | None = None) -> predictor.Predictor:
     return loaded if estimate is None else loaded.with_estimate(estimate)
 
 
-@functools.lru_cache(maxsize=4)
 def load_test_objects(data: str, split: str, crop_size: int, max_objects: int | None) -> tuple:
-    """The first ``max_objects`` objects (all if None) of a data_gen folder's split, as ObjectViews."""
+    """The first ``max_objects`` objects (all if None) of a data_gen folder's split, as ObjectViews
+    (loaded once a process, and again where the folder's models_info.json, its symmetries, changed)."""
     if max_objects is not None and max_objects < 1:
         raise ValueError(f"`--max-objects` must be >= 1, got {max_objects}")
+    info = Path(data) / renders.MODELS_INFO
+    stamp = (info.stat().st_mtime_ns, info.stat().st_size) if info.is_file() else None
+    return _load_test_objects(data, split, crop_size, max_objects, stamp)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_test_objects(data: str, split: str, crop_size: int, max_objects: int | None, _symmetries_stamp) -> tuple:
     return tuple(datasets.load("renders", data, split=split, crop_size=crop_size)[:max_objects])
 
 

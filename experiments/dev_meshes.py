@@ -11,7 +11,10 @@
    visual meshes placed at the URDF's zero-joint pose;
 3. renders them with ``python -m data_gen render --meshes`` (150 views, 64 px, seed 2, all test)
    into ``CACHE/data/dev_meshes_tabletop`` (default tabletop elevations) and
-   ``CACHE/data/dev_meshes_sphere`` (whole sphere, roll +-30). Every step skips what exists.
+   ``CACHE/data/dev_meshes_sphere`` (whole sphere, roll +-30);
+4. finds each object's symmetries by rendering (``python -m data_gen symmetries``, data_gen/symmetries.py)
+   into each folder's ``models_info.json``: evaluations score symmetric objects (the lego brick's
+   quarter turns) with the symmetry-aware error beside the plain one. Every step skips what exists.
 """
 
 from __future__ import annotations
@@ -258,25 +261,15 @@ def extract(data: PybulletData, meshes_dir: Path, scratch: Path) -> list[dict]:
 
 
 def render(meshes_dir: Path, data_dir: Path, workers: int) -> None:
-    """Renders every dataset of :data:`RENDERS` (data_gen resumes and skips finished objects)."""
+    """Renders every dataset of :data:`RENDERS` and finds its objects' symmetries (data_gen resumes
+    both and skips finished objects)."""
     repo = Path(__file__).resolve().parent.parent
     for name, extra in RENDERS.items():
-        command = [
-            sys.executable,
-            "-m",
-            "data_gen",
-            "render",
-            "--meshes",
-            str(meshes_dir),
-            "--out",
-            str(data_dir / name),
-            *RENDER_OPTIONS,
-            *extra,
-            "--workers",
-            str(workers),
-        ]
-        print(" ".join(command), flush=True)
-        subprocess.run(command, cwd=repo, check=True)
+        out = str(data_dir / name)
+        render_args = ["--meshes", str(meshes_dir), "--out", out, *RENDER_OPTIONS, *extra, "--workers", str(workers)]
+        for command in (["render", *render_args], ["symmetries", "--data", out]):
+            print(" ".join(["python -m data_gen", *command]), flush=True)
+            subprocess.run([sys.executable, "-m", "data_gen", *command], cwd=repo, check=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -30,6 +30,7 @@ import jax
 import numpy as np
 
 from effgrot_jax import augment, estimates, files, inplane, model, photos, protocol
+from effgrot_jax.datasets import renders
 
 NAME = "generalisation"
 DEFAULT_ROOT = photos.cache_root() / "data"
@@ -73,6 +74,13 @@ def ensure_test_set(root: Path, name: str) -> Path:
     return folder
 
 
+def symmetries_digest(folder: Path) -> str | None:
+    """SHA-256 of the test set's models_info.json (its objects' symmetries), None where it has none:
+    a condition's results are reused only with the symmetries they were scored with."""
+    path = folder / renders.MODELS_INFO
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
 def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int, photo_split: str = "test") -> list:
     """The objects as the condition shows them (see :func:`augment.detector_views`)."""
     if not with_photos:
@@ -82,7 +90,8 @@ def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int
 
 
 def table(results: dict, refs: list[int]) -> str:
-    """Issue 8's table; a model with a retrieval head adds a column for its retrieval (protocol.RETRIEVAL)."""
+    """Issue 8's table; a model with a retrieval head adds a column for its retrieval (protocol.RETRIEVAL).
+    Rows with symmetric objects (the test set's models_info.json) also give the symmetry-aware Acc@15."""
     retrieval = any(protocol.RETRIEVAL in r["refs"][str(refs[0])] for r in results.values())
     rows = []
     for condition in CONDITIONS:
@@ -94,6 +103,12 @@ def table(results: dict, refs: list[int]) -> str:
             return " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)
 
         extra = [cell(protocol.RETRIEVAL)] if retrieval else []
+        per_object = by_k[str(refs[0])]["per_object"].values()
+        if any(o.get("symmetric") for o in per_object):
+            aware = {str(k): by_k[str(k)]["symmetry_aware"] for k in refs}
+            symmetric = [cell("model", by_k=aware), cell("latent_nn", by_k=aware)]
+        else:
+            symmetric = ["-", "-"]
         rows.append(
             [
                 condition.label,
@@ -104,6 +119,7 @@ def table(results: dict, refs: list[int]) -> str:
                 cell("latent_nn"),
                 cell("model", "acc5"),
                 cell("model", "median_err"),
+                *symmetric,
                 condition.target,
             ]
         )
@@ -116,6 +132,8 @@ def table(results: dict, refs: list[int]) -> str:
         "latent NN",
         "model Acc@5",
         "model median err (deg)",
+        "symmetry-aware model Acc@15",
+        "symmetry-aware latent NN",
         "target",
     ]
     return common.markdown_table(header, rows)
@@ -213,7 +231,19 @@ def resumed_results(args, settings: dict) -> tuple[dict, dict]:
     unfinished = {
         label: {int(k): _arrays(e) for k, e in by_k.items()} for label, by_k in saved.get("unfinished", {}).items()
     }
-    return saved["conditions"], unfinished
+    done, root = {}, Path(args.data_root).expanduser()
+    for condition in CONDITIONS:
+        if condition.label not in saved["conditions"] and condition.label not in unfinished:
+            continue
+        digest = symmetries_digest(root / condition.data)
+        if condition.label in saved["conditions"]:
+            if saved["conditions"][condition.label].get("symmetries") == digest:
+                done[condition.label] = saved["conditions"][condition.label]
+            else:
+                print(f"{condition.label}: its test set's symmetries changed, computed again", file=sys.stderr)
+        elif saved.get("unfinished_symmetries") != digest:
+            del unfinished[condition.label]
+    return done, unfinished
 
 
 def _lists(tree: dict) -> dict:
@@ -277,21 +307,26 @@ def main(argv: list[str]) -> dict:
             results[condition.label] = done[condition.label]
             print(f"reused from {args.out_json}", file=sys.stderr)
             continue
+        symmetries = symmetries_digest(folders[condition.data])
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
         objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
 
-        def save(errors, label=condition.label):
+        def save(errors, label=condition.label, symmetries=symmetries):
             if args.out_json:
                 record = {
                     "settings": settings,
                     "paths": paths,
                     "conditions": done,
                     "unfinished": {label: _lists(errors)},
+                    "unfinished_symmetries": symmetries,
                 }
                 files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
         errors = condition_errors(predictor, objects, refs, args.inplane_aug, unfinished.get(condition.label, {}), save)
-        results[condition.label] = protocol.results_of_errors(predictor, errors, args.inplane_aug)
+        results[condition.label] = {
+            **protocol.results_of_errors(predictor, errors, args.inplane_aug),
+            "symmetries": symmetries,
+        }
         print(table(results, refs), file=sys.stderr)
         if args.out_json:
             done[condition.label] = results[condition.label]

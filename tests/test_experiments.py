@@ -555,6 +555,34 @@ def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_se
         script("generalisation").main([a for a in args if a not in ("--out-json", str(out))])
 
 
+def test_generalisation_scores_symmetric_objects_and_recomputes_when_their_symmetries_change(
+    workspace, trained, tmp_path, monkeypatch
+):
+    generalisation = script("generalisation")
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4")
+    test_set = tmp_path / "data" / "procedural_test"
+    test_set.unlink()
+    shutil.copytree(workspace["test"], test_set)  # a copy: its models_info.json stays in this test
+    plain = generalisation.main(args)["procedural, tabletop, black"]
+    assert plain["symmetries"] is None and not any(o["symmetric"] for o in plain["refs"]["4"]["per_object"].values())
+    first = generalisation.renders.open_renders(test_set).object_names("test")[0]
+    about_z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    (test_set / "models_info.json").write_text(json.dumps({first: about_z}))
+    aware = generalisation.main(args)["procedural, tabletop, black"]  # computed again, with the symmetries
+    entry = aware["refs"]["4"]
+    assert aware["symmetries"] is not None and entry["per_object"][first]["symmetric"]
+    assert entry["model"] == plain["refs"]["4"]["model"]  # the plain error does not change
+    assert entry["symmetry_aware"]["latent_nn"]["acc15"] >= entry["latent_nn"]["acc15"]
+    ((header, row),) = section_tables(workspace, "generalisation")
+    assert row[header.index("symmetry-aware model Acc@15")] == f"{entry['symmetry_aware']['model']['acc15']:.1f}"
+
+    def no_evaluation(*_, **__):
+        raise AssertionError("a saved condition was evaluated again")
+
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", no_evaluation)
+    assert generalisation.main(args)["procedural, tabletop, black"] == aware
+
+
 def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, trained, tmp_path, monkeypatch):
     generalisation = script("generalisation")
     args, out = resumed_run_args(workspace, trained, tmp_path, "4,8")

@@ -13,7 +13,7 @@ CYLINDER_WITH_CAPS = {**CYLINDER, "symmetries_discrete": [np.pad(FLIP_X, ((0, 1)
 
 
 def _about(axis, angle_deg) -> np.ndarray:
-    return symmetry._axis_rotations(np.asarray(axis, float), np.deg2rad([angle_deg]))[0]
+    return symmetry.axis_rotations(np.asarray(axis, float), np.deg2rad([angle_deg]))[0]
 
 
 def test_group_sizes_and_identity_first():

@@ -25,8 +25,8 @@ of the per-object numbers (every object weighs the same).
 
 Symmetric objects (``ObjectViews.symmetries``, e.g. from BOP's ``models_info.json``): beside the
 plain error, the symmetry-aware one, ``min_S angle(R_pred, R_gt S)`` over the object's symmetry
-group, for ``model`` and for the symmetry-aware ``oracle`` (the reference nearest under that
-distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without symmetries it is
+group, for ``model``, ``latent_nn`` and for the symmetry-aware ``oracle`` (the reference nearest
+under that distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without symmetries it is
 the plain error.
 
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
@@ -47,7 +47,7 @@ from effgrot_jax.datasets.types import EvalObject
 
 METHODS = ("model", "oracle", "latent_nn")
 METRICS = ("acc5", "acc10", "acc15", "mean_err", "median_err")
-SYMMETRY_AWARE = ("model", "oracle")  # methods also scored with the symmetry-aware error
+SYMMETRY_AWARE = ("model", "oracle", "latent_nn")  # methods also scored with the symmetry-aware error
 RETRIEVAL = "retrieval"  # the method a network with a retrieval head adds
 ALL_METHODS = (*METHODS, RETRIEVAL)
 
@@ -116,6 +116,7 @@ def symmetry_aware_errors(predictions: dict, symmetries: np.ndarray) -> dict:
     chosen = {
         "model": predictions["model"],
         "oracle": symmetry.nearest_reference(predictions["ref_rotations"], truth, symmetries),
+        "latent_nn": predictions["latent_nn"],
     }
     return {m: symmetry.symmetric_error_deg(chosen[m], truth, symmetries) for m in SYMMETRY_AWARE}
 
@@ -291,7 +292,7 @@ def results_of_errors(predictor, errors: dict, inplane_aug: str | None = None) -
 
 def format_table(results: dict) -> str:
     """The object-averaged metrics of every K and method as a plain-text table; where any object is
-    symmetric, also the symmetry-aware rows (``model~sym``, ``oracle~sym``) and, per symmetric
+    symmetric, also the symmetry-aware rows (``model~sym``, ``oracle~sym``, ``latent_nn~sym``) and, per symmetric
     object, its Acc@15 plain and symmetry-aware."""
     header = f"{'refs':>5} {'method':<11}" + "".join(f"{m:>11}" for m in METRICS)
     lines = [header, "-" * len(header)]

@@ -19,7 +19,7 @@ import numpy as np
 DEFAULT_STEP_DEG = 1.0
 
 
-def _axis_rotations(axis, angles_rad: np.ndarray) -> np.ndarray:
+def axis_rotations(axis, angles_rad: np.ndarray) -> np.ndarray:
     """Rotations (A, 3, 3) by ``angles_rad`` (A,) about the unit ``axis`` (Rodrigues)."""
     x, y, z = axis
     skew = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
@@ -54,7 +54,7 @@ def symmetry_rotations(model_info: dict, step_deg: float = DEFAULT_STEP_DEG, nam
         if axis.shape != (3,) or np.linalg.norm(axis) < 1e-9:
             raise ValueError(f"{name}: symmetries_continuous[{i}] needs a non-zero 3-vector 'axis'")
         count = int(np.ceil(360.0 / step_deg))
-        continuous.append(_axis_rotations(axis / np.linalg.norm(axis), np.arange(count) * (2.0 * np.pi / count)))
+        continuous.append(axis_rotations(axis / np.linalg.norm(axis), np.arange(count) * (2.0 * np.pi / count)))
     # One sampled continuous group about one axis is the usual case; several axes (a sphere) compose.
     sampled = continuous[0]
     for group in continuous[1:]:

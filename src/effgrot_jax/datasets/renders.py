@@ -3,6 +3,9 @@
 ds = open_renders("data/train")
 for name in ds.object_names("train"):
     views = ds.load(name)      # ObjectViews: images (V,S,S,3) uint8, rotations (V,3,3), masks (V,S,S)
+
+An optional ``models_info.json`` beside the manifest (BOP's layout keyed by object name, as
+``python -m data_gen symmetries`` writes it) gives the objects' symmetries (``ObjectViews.symmetries``).
 """
 
 from __future__ import annotations
@@ -13,11 +16,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from effgrot_jax import symmetry
 from effgrot_jax.datasets.types import ObjectViews
 from effgrot_jax.rotations import check_rotations
 
 FORMAT = "effgrot-renders"
 FORMAT_VERSION = 1
+MODELS_INFO = "models_info.json"
 SPLITS = ("train", "val", "test")
 
 
@@ -28,6 +33,11 @@ class RenderedDataset:
         self.root = root
         self.manifest = manifest
         self._objects = {o["name"]: o for o in manifest["objects"]}
+        info_path = root / MODELS_INFO
+        try:
+            self.models_info = json.loads(info_path.read_text()) if info_path.is_file() else {}
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{info_path} is not valid JSON: {error}") from None
 
     @property
     def complete(self) -> bool:
@@ -76,7 +86,9 @@ class RenderedDataset:
         rotations = check_rotations(self.cameras(name)["R"], f"{name}/cameras.npz R")
         if len(rotations) != num_views:
             raise ValueError(f"object {name!r}: {len(rotations)} rotations for {num_views} views")
-        return ObjectViews(name=name, images=images, rotations=rotations, masks=masks)
+        info = self.models_info.get(name, {})
+        symmetries = symmetry.symmetry_rotations(info, name=name) if symmetry.is_symmetric(info) else None
+        return ObjectViews(name=name, images=images, rotations=rotations, masks=masks, symmetries=symmetries)
 
 
 def open_renders(path: str | Path) -> RenderedDataset:
