@@ -9,9 +9,10 @@ turns by 360 k / n (n = 2..8) about the coordinate axes and the object's princip
 about which every candidate and an incommensurate turn pass is a continuous symmetry (a surface of
 revolution). The test reads pixels only, never a model: it marks what no image could tell apart,
 such as a lego brick turned by 90 degrees. The default tolerance, 2 degrees, is strict: on the
-dev meshes (experiments/dev_meshes.py) the lego brick's quarter turns scored 0.03-0.08 of a
-5-degree tolerance's threshold, while half turns of nearly symmetric random_urdfs shapes, which
-the shipped model tells apart, scored 0.6-0.9 of it and pass at 5 degrees but not at 2.
+dev meshes (experiments/dev_meshes.py) the lego brick's quarter turns score 0.06 of its threshold,
+the half turns of nearly symmetric random_urdfs shapes 1.1-1.8 (they would pass at 5 degrees,
+at 0.6-0.9 of that threshold), and of the 56 dev meshes only random_urdfs_700's half turn (0.94;
+alike to the eye at 64 px) passes beside the brick.
 
     python -m data_gen symmetries --data DIR [--views 24] [--tolerance-deg 2]
 """
