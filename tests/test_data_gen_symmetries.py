@@ -59,6 +59,13 @@ def test_a_rerun_keeps_the_file_and_other_settings_recompute(rendered):
     assert {e["symmetry_check"]["views"] for e in open_renders(rendered).models_info.values()} == {6}
 
 
+def test_procedural_folders_regenerate_their_objects(tmp_path):
+    settings = job.Settings(procedural=1, views=2, size=16, split_fractions=(0, 0, 1))
+    job.run(settings, 4, tmp_path, progress=False)
+    info = open_renders(symmetries.write_models_info(tmp_path, views=4, progress=False).parent).models_info
+    assert list(info) == ["proc_000000"] and info["proc_000000"]["symmetry_check"]["views"] == 4
+
+
 @pytest.mark.parametrize("kwargs, message", [({"views": 0}, "--views"), ({"tolerance_deg": 0.0}, "--tolerance-deg")])
 def test_bad_options_are_reported(tmp_path, kwargs, message):
     with pytest.raises(ValueError, match=message):
