@@ -103,7 +103,7 @@ def table(results: dict, refs: list[int]) -> str:
             return " / ".join(f"{by_k[str(k)][method][key]:.1f}" for k in refs)
 
         extra = [cell(protocol.RETRIEVAL)] if retrieval else []
-        per_object = by_k[str(refs[0])]["per_object"].values()
+        per_object = by_k[str(refs[0])].get("per_object", {}).values()
         if any(o.get("symmetric") for o in per_object):
             aware = {str(k): by_k[str(k)]["symmetry_aware"] for k in refs}
             symmetric = [cell("model", by_k=aware), cell("latent_nn", by_k=aware)]
