@@ -203,6 +203,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         "query_jitter": args.query_jitter,
         "seed": args.seed,
         "photo_split": args.photo_split,
+        **({"onboard_symmetries": True} if args.onboard_symmetries else {}),  # absent: earlier files resume
     }
 
 
@@ -254,14 +255,17 @@ def _arrays(tree: dict) -> dict:
     return {key: _arrays(v) if isinstance(v, dict) else np.asarray(v, np.float64) for key, v in tree.items()}
 
 
-def condition_errors(predictor, objects, refs: list[int], inplane_aug, errors: dict, save) -> dict:
+def condition_errors(
+    predictor, objects, refs: list[int], inplane_aug, errors: dict, save, onboard_symmetries: bool = False
+) -> dict:
     """:func:`protocol.per_query_errors` of ``objects``, object by object: those ``errors`` already
     holds are kept, and ``save(errors)`` runs after each new one."""
     errors = {k: dict(errors.get(k, {})) for k in refs}
     for number, obj in enumerate(objects):
         if all(obj.name in errors[k] for k in refs):
             continue
-        for k, by_object in protocol.per_query_errors(predictor, [obj], refs, inplane_aug).items():
+        found = protocol.per_query_errors(predictor, [obj], refs, inplane_aug, onboard_symmetries=onboard_symmetries)
+        for k, by_object in found.items():
             errors[k].update(by_object)
         save(errors)
         print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
@@ -288,6 +292,11 @@ def main(argv: list[str]) -> dict:
     )
     parser.add_argument(
         "--resume", action="store_true", help="reuse the conditions --out-json already holds for the same settings"
+    )
+    parser.add_argument(
+        "--onboard-symmetries",
+        action="store_true",
+        help="onboard symmetric objects (the test set's models_info.json) with their symmetries; own section",
     )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -322,7 +331,15 @@ def main(argv: list[str]) -> dict:
                 }
                 files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
-        errors = condition_errors(predictor, objects, refs, args.inplane_aug, unfinished.get(condition.label, {}), save)
+        errors = condition_errors(
+            predictor,
+            objects,
+            refs,
+            args.inplane_aug,
+            unfinished.get(condition.label, {}),
+            save,
+            args.onboard_symmetries,
+        )
         results[condition.label] = {
             **protocol.results_of_errors(predictor, errors, args.inplane_aug),
             "symmetries": symmetries,
@@ -356,6 +373,8 @@ def main(argv: list[str]) -> dict:
     if args.adapt_learning_rate is not None:
         rate = f"{args.adapt_learning_rate:g}"
         section, title = f"{section}_adapt_rate_{rate}", title + f", adaptation at rate {rate}"
+    if args.onboard_symmetries:
+        section, title = f"{section}_onboard_symmetries", title + ", symmetric objects onboarded with their symmetries"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

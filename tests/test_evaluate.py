@@ -170,6 +170,14 @@ def test_symmetric_objects_get_the_symmetry_aware_error_too(tiny_setup):
     assert per_object["obj1"]["symmetry_aware"]["oracle"] == per_object["obj1"]["oracle"]
     table = protocol.format_table(results)
     assert "model~sym" in table and "symmetric objects (1)" in table and "obj0:" in table
+    assert np.all(aware["latent_nn"] <= errors["obj0"]["latent_nn"] + 1e-3)
+    # Onboarded with its symmetries, the symmetric object's references carry their canonical labels;
+    # the other object, and the methods that only copy a reference's rotation, are as before.
+    onboarded = protocol.per_query_errors(trained, marked, [4], onboard_symmetries=True)[4]
+    np.testing.assert_array_equal(onboarded["obj1"]["model"], errors["obj1"]["model"])
+    for method in ("oracle", "latent_nn"):
+        np.testing.assert_allclose(onboarded["obj0"]["symmetry_aware"][method], aware[method], atol=1e-2)
+    assert not np.allclose(onboarded["obj0"]["symmetry_aware"]["model"], aware["model"], atol=1e-2)
 
 
 def test_inplane_aug_only_adds_references(tiny_setup):

@@ -581,6 +581,13 @@ def test_generalisation_scores_symmetric_objects_and_recomputes_when_their_symme
 
     monkeypatch.setattr(generalisation.protocol, "per_query_errors", no_evaluation)
     assert generalisation.main(args)["procedural, tabletop, black"] == aware
+    with pytest.raises(ValueError, match=r"other settings \(onboard_symmetries\)"):
+        generalisation.main([*args, "--onboard-symmetries"])
+    monkeypatch.undo()
+    onboarded = generalisation.main([*args, "--onboard-symmetries", "--out-json", str(out.with_name("sym.json"))])
+    entry = onboarded["procedural, tabletop, black"]["refs"]["4"]
+    assert entry["symmetry_aware"]["oracle"] == aware["refs"]["4"]["symmetry_aware"]["oracle"]
+    assert len(section_tables(workspace, "generalisation_onboard_symmetries")) == 1
 
 
 def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, trained, tmp_path, monkeypatch):

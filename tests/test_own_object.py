@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from effgrot_jax import conventions, onboard, predict, predictor, rotations
+from effgrot_jax import conventions, onboard, predict, predictor, rotations, symmetry
 
 pytest.importorskip("pyrender")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
@@ -121,3 +121,25 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
     again = onboard.load_object(object_dir)
     for key in ("head_fc2", "latent_proj"):
         np.testing.assert_array_equal(again.onboarded.params[key]["kernel"], loaded.onboarded.params[key]["kernel"])
+
+
+def test_onboard_a_symmetric_object_labels_its_references_by_their_canonical_equivalents(mug, tmp_path):
+    about_z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    (tmp_path / "sym.json").write_text(json.dumps(about_z))
+    with pytest.raises(SystemExit, match="give `--mesh`"):
+        onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--find-symmetries"])
+    (tmp_path / "none.json").write_text("{}")
+    with pytest.raises(SystemExit, match="neither"):
+        onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--symmetries", str(tmp_path / "none.json")])
+    args = ["--mesh", str(mug), "--refs", "8"]
+    object_dir = onboard.main([*args, "--out", str(tmp_path / "mug"), "--symmetries", str(tmp_path / "sym.json")])
+    loaded = onboard.load_object(object_dir)
+    assert loaded.info["symmetries"] == about_z
+    model = predictor.load(onboard.DEFAULT_MODEL)
+    _, R = onboard.mesh_references(mug, model.crop_size, 8)
+    canonical = symmetry.canonical_rotations(R, symmetry.symmetry_rotations(about_z))
+    np.testing.assert_allclose(loaded.onboarded.rotations, canonical, atol=1e-5)
+    # The mug's handle breaks the symmetry its body has: nothing is found, the labels are as rendered.
+    found = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "found"), "--find-symmetries"]))
+    assert "symmetries" not in found.info
+    np.testing.assert_allclose(found.onboarded.rotations, R, atol=1e-6)

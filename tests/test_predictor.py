@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from data_gen.api import look_at_views
-from effgrot_jax import baselines, inplane, model, onboard, rotations
+from effgrot_jax import baselines, inplane, model, onboard, rotations, symmetry
 from effgrot_jax.predictor import Predictor, average, load_onboarded
 
 CROP = 16
@@ -70,6 +70,18 @@ def test_predict_matches_model_on_resized_latents(onboarded):
     # Latents in, the same rotations out.
     chex.assert_trees_all_close(predictor.predict_latents(obj, predictor.encode(queries)), R, atol=1e-5)
     assert predictor.latent_shape == (CROP // 8, CROP // 8, CHANNELS) and predictor.embed_dim == 32
+
+
+def test_onboarding_with_symmetries_labels_references_by_their_canonical_equivalents(onboarded):
+    predictor, _, ref_R = onboarded
+    about_z = symmetry.symmetry_rotations({"symmetries_continuous": [{"axis": [0, 0, 1]}]}, step_deg=90.0)
+    canonical = symmetry.canonical_rotations(ref_R, about_z)
+    obj = predictor.onboard(_images(6), ref_R, symmetries=about_z)
+    np.testing.assert_allclose(obj.rotations, canonical, atol=1e-6)
+    assert not np.allclose(canonical, ref_R, atol=1e-3)
+    by_hand = predictor.onboard(_images(6), canonical)
+    queries = _images(3, seed=1)
+    np.testing.assert_allclose(predictor.predict(obj, queries), predictor.predict(by_hand, queries), atol=1e-5)
 
 
 def test_inplane_augmented_references_are_the_rolled_views(onboarded):

@@ -73,3 +73,18 @@ def test_symmetry_aware_oracle_finds_the_reference_equivalent_under_the_symmetry
     np.testing.assert_allclose(picked, turned, atol=1e-6)
     plain = symmetry.nearest_reference(refs, queries, np.eye(3)[None])
     assert not np.allclose(plain, turned, atol=1e-3)  # without the symmetry a decoy is nearer
+
+
+def test_canonical_rotations_pick_the_equivalent_nearest_the_identity():
+    quarter_turns = np.stack([_about([0, 0, 1], a) for a in (0, 90, 180, 270)])
+    R = _random_rotations_np(np.random.default_rng(3), 40)
+    canonical = symmetry.canonical_rotations(R, quarter_turns)
+    assert canonical.shape == (40, 3, 3) and canonical.dtype == np.float32
+    np.testing.assert_allclose(symmetry.symmetric_error_deg(canonical, R, quarter_turns), 0.0, atol=1e-2)
+    to_identity = lambda M: symmetry.symmetric_error_deg(M, np.broadcast_to(np.eye(3), M.shape), np.eye(3)[None])  # noqa: E731
+    every_equivalent = np.stack([to_identity(R @ S) for S in quarter_turns], axis=1)
+    np.testing.assert_allclose(to_identity(canonical), every_equivalent.min(axis=1), atol=1e-3)
+    np.testing.assert_allclose(symmetry.canonical_rotations(canonical, quarter_turns), canonical, atol=1e-6)
+    np.testing.assert_allclose(symmetry.canonical_rotations(R, np.eye(3)[None]), R, atol=1e-6)
+    with pytest.raises(ValueError, match="symmetries"):
+        symmetry.canonical_rotations(R, np.eye(3))

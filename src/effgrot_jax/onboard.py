@@ -5,6 +5,7 @@
         [--obj-id N] [--images DIR] [--masks DIR] [--table-convention opencv] [--refs 64]
     ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json; pretrained/cpu: never)
     ... [--adapt-steps 100]                 # fine-tune the net on these references first (adapt.py; default: the model's)
+    ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
 ``--refs`` viewpoints chosen by farthest-point sampling among 50 candidates per reference, drawn
@@ -20,7 +21,12 @@ the in-plane policy (``effgrot_jax.inplane``) rolls the references, the rolled c
 references and crops too. Mesh references are rendered upright, so ``auto`` leaves them as they
 are; ``--inplane-aug always`` is for queries that will be seen with camera roll. With
 ``--adapt-steps N`` the net is fine-tuned N steps on the references (``effgrot_jax.adapt``) and the
-folder keeps the adapted parameters with the references.
+folder keeps the adapted parameters with the references. A symmetric object (a brick, a can)
+looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's
+models_info.json, ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a
+mesh, ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels
+the references by their equivalents nearest the identity (``Predictor.onboard``), and predictions
+are then one of the equivalent rotations; object.json keeps the symmetries.
 Read it back with :func:`load_object`; ``effgrot_jax.predict`` takes it as ``--object``.
 """
 
@@ -35,7 +41,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from effgrot_jax import conventions, inplane, predictor, rotations, validation
+from effgrot_jax import conventions, inplane, predictor, rotations, symmetry, validation
 from effgrot_jax.datasets import posed
 from effgrot_jax.files import write_bytes_atomic, write_text_atomic
 
@@ -89,12 +95,47 @@ def photo_references(path, crop_size: int, refs: int | None = None, margin: floa
     return views.images, views.rotations
 
 
-def write_object(out, model: predictor.Predictor, crops: np.ndarray, ref_rotations: np.ndarray, source: dict) -> Path:
+def mesh_symmetries(mesh, crop_size: int, up_axis: str = "z", seed: int = 0) -> dict | None:
+    """The mesh's symmetries as a models_info.json entry, found by rendering (``data_gen.symmetries``);
+    None where it has none."""
+    from data_gen import meshes, render
+    from data_gen import symmetries as found
+    from data_gen.job import Settings
+
+    render.choose_gl_platform()
+    geometry, _, _ = meshes.load_mesh(mesh)
+    entry = found.find_symmetries(Settings(size=crop_size, up_axis=up_axis, meshes="."), geometry, 24, 2.0, seed)
+    return (
+        {k: entry[k] for k in ("symmetries_discrete", "symmetries_continuous")}
+        if symmetry.is_symmetric(entry)
+        else None
+    )
+
+
+def read_symmetries(path) -> dict:
+    """A models_info.json entry (``symmetries_discrete`` / ``symmetries_continuous``) from a JSON file, checked."""
+    if not Path(path).is_file():
+        raise ValueError(f"`--symmetries` {path} does not exist")
+    try:
+        entry = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"`--symmetries` {path} is not valid JSON: {error}") from None
+    if not isinstance(entry, dict) or not symmetry.is_symmetric(entry):
+        raise ValueError(f"`--symmetries` {path} lists neither symmetries_discrete nor symmetries_continuous")
+    symmetry.symmetry_rotations(entry, name=str(path))  # raises on a malformed one
+    return {k: entry[k] for k in ("symmetries_discrete", "symmetries_continuous") if k in entry}
+
+
+def write_object(
+    out, model: predictor.Predictor, crops: np.ndarray, ref_rotations: np.ndarray, source: dict, symmetries=None
+) -> Path:
     """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
-    where the model's in-plane policy rolls them, the rolled copies are references and crops too."""
+    where the model's in-plane policy rolls them, the rolled copies are references and crops too.
+    ``symmetries``: a models_info.json entry of the object's symmetries, or None."""
     out = Path(out)
     crops, ref_rotations = model.reference_views(crops, ref_rotations)
-    onboarded = model.onboard(crops, ref_rotations, inplane_aug="never")
+    group = symmetry.symmetry_rotations(symmetries) if symmetries and symmetry.is_symmetric(symmetries) else None
+    onboarded = model.onboard(crops, ref_rotations, inplane_aug="never", symmetries=group)
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)
     for i, crop in enumerate(crops):
@@ -106,6 +147,7 @@ def write_object(out, model: predictor.Predictor, crops: np.ndarray, ref_rotatio
         "num_references": len(crops),
         "crop_size": model.crop_size,
         "source": source,
+        **({"symmetries": symmetries} if symmetries else {}),
     }
     write_text_atomic(out / OBJECT_JSON, json.dumps(info, indent=2))
     return out
@@ -167,6 +209,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--model", default=str(DEFAULT_MODEL), help="trained model folder (default: the shipped one)")
     parser.add_argument("--refs", type=int, default=64, help="number of references (mesh: rendered; photos: at most)")
     inplane.add_policy_argument(parser)  # e.g. "always" for upright references and queries seen with camera roll
+    symmetric = parser.add_mutually_exclusive_group()
+    symmetric.add_argument("--symmetries", help="JSON file: the object's models_info.json entry (its symmetries)")
+    symmetric.add_argument(
+        "--find-symmetries", action="store_true", help="mesh: find its symmetries by rendering (data_gen.symmetries)"
+    )
     parser.add_argument(
         "--adapt-steps",
         type=int,
@@ -191,6 +238,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> Path:
     if args.refs < 2:
         raise ValueError(f"`--refs` must be at least 2, got {args.refs}")
+    if args.find_symmetries and args.mesh is None:
+        raise ValueError("`--find-symmetries` renders the mesh: give `--mesh` (photos: `--symmetries FILE`)")
+    symmetries = None if args.symmetries is None else read_symmetries(args.symmetries)
     model = predictor.load(args.model)
     model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
     model = model if args.adapt_steps is None else model.with_adapt_steps(args.adapt_steps)
@@ -216,7 +266,10 @@ def run(args: argparse.Namespace) -> Path:
             "format": options["format"] or posed.detect_format(args.photos),
             "margin": args.margin,
         }
-    out = write_object(args.out, model, crops, ref_rotations, source)
+    if args.find_symmetries:
+        symmetries = mesh_symmetries(args.mesh, model.crop_size, args.up_axis, args.seed)
+        print(f"symmetries found: {symmetries or 'none'}", file=sys.stderr)
+    out = write_object(args.out, model, crops, ref_rotations, source, symmetries)
     print(
         f"onboarded {len(crops)} views as {json.loads((out / OBJECT_JSON).read_text())['num_references']} references -> {out}",
         file=sys.stderr,

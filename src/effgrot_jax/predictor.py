@@ -62,6 +62,7 @@ from effgrot_jax import (
     inplane,
     model,
     rotations,
+    symmetry,
     validation,
 )
 from effgrot_jax import segmenter as seg_lib
@@ -325,13 +326,18 @@ class Predictor:
         """:meth:`encode` for query images, through :attr:`query_encoder` (what :meth:`predict` encodes with)."""
         return self._encode_queries(self._prepare(images, "images"))
 
-    def onboard_latents(self, latents, ref_rotations) -> Onboarded:
+    def onboard_latents(self, latents, ref_rotations, symmetries=None) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
-        net is first fine-tuned on them (adapt.py)."""
+        net is first fine-tuned on them (adapt.py). ``symmetries`` (S, 3, 3), the object's symmetry
+        rotations (``effgrot_jax.symmetry``) where known: the references are labelled with their
+        equivalents nearest the identity (:func:`symmetry.canonical_rotations`), and predictions are
+        then one of the equivalent rotations."""
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
+        if symmetries is not None:
+            ref_rotations = symmetry.canonical_rotations(ref_rotations, symmetries)
         params = None
         if self.adapt_steps:
             params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, self.adapt_config)[0]
@@ -339,8 +345,9 @@ class Predictor:
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
 
-    def onboard(self, images, ref_rotations, inplane_aug: str | None = None) -> Onboarded:
-        """References from images (K, H, W, 3) and their rotations (K, 3, 3).
+    def onboard(self, images, ref_rotations, inplane_aug: str | None = None, symmetries=None) -> Onboarded:
+        """References from images (K, H, W, 3) and their rotations (K, 3, 3); ``symmetries``: see
+        :meth:`onboard_latents`.
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
@@ -351,7 +358,7 @@ class Predictor:
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         images, ref_rotations = self.reference_views(images, ref_rotations, inplane_aug)
-        return self.onboard_latents(self._encode(images), ref_rotations)
+        return self.onboard_latents(self._encode(images), ref_rotations, symmetries)
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):

@@ -178,11 +178,15 @@ def reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug: str |
     return predictor.encode(ref_images), ref_rotations
 
 
-def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, latents=None) -> dict:
+def object_predictions(
+    predictor, obj, k: int, inplane_aug: str | None = None, latents=None, onboard_symmetries: bool = False
+) -> dict:
     """Every method's predictions for one object with ``k`` references.
 
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
-    ``(pool latents, query latents or None)`` (:func:`encode_object` when None). Returns
+    ``(pool latents, query latents or None)`` (:func:`encode_object` when None);
+    ``onboard_symmetries``: a symmetric object is onboarded with its symmetries
+    (``Predictor.onboard_latents``), as a user who knows them would. Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3)}``
     (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references.
@@ -199,7 +203,8 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
     ref_latents, ref_rotations = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
     query_rotations = np.asarray(query_rotations, np.float32)
     stats = predictor.latent_stats
-    onboarded = predictor.onboard_latents(ref_latents, ref_rotations)
+    symmetries = object_symmetries(obj) if onboard_symmetries else None
+    onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries)
     out = {
         "ref_rotations": ref_rotations,
         "query_rotations": query_rotations,
@@ -215,7 +220,13 @@ def object_predictions(predictor, obj, k: int, inplane_aug: str | None = None, l
 
 
 def per_query_errors(
-    predictor, objects, refs_list, inplane_aug: str | None = None, progress: bool = False, latents=None
+    predictor,
+    objects,
+    refs_list,
+    inplane_aug: str | None = None,
+    progress: bool = False,
+    latents=None,
+    onboard_symmetries: bool = False,
 ) -> dict:
     """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``; a
     symmetric object's entry also holds ``"symmetry_aware": {method: (Q,)}`` (:data:`SYMMETRY_AWARE`).
@@ -223,7 +234,8 @@ def per_query_errors(
     ``objects``: a sequence of ``ObjectViews`` (references by FPS, the other views are queries) or
     :class:`EvalObject` (separate reference pool and queries); ``inplane_aug``: the in-plane
     policy (None: the predictor's); ``latents``: optional precomputed ``(pool latents, query latents
-    or None)`` per object (then ``images`` may be None, unless the references are rolled).
+    or None)`` per object (then ``images`` may be None, unless the references are rolled);
+    ``onboard_symmetries``: see :func:`object_predictions`.
     """
     refs_list = check_inputs(objects, refs_list)
     if latents is not None and len(latents) != len(objects):
@@ -233,7 +245,7 @@ def per_query_errors(
         name = pool_and_queries(obj)[0]
         object_latents = encode_object(predictor, obj) if latents is None else latents[number]
         for k in refs_list:
-            out = object_predictions(predictor, obj, k, inplane_aug, object_latents)
+            out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries)
             errors[k][name] = {
                 m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64)
                 for m in methods_of(predictor)

@@ -95,3 +95,19 @@ def nearest_reference(ref_rotations, query_rotations, symmetries) -> np.ndarray:
     rel = np.einsum("kji,qjl->qkil", refs, queries)
     closeness = np.einsum("qkil,sli->qks", rel, symmetries).max(axis=2)
     return refs[np.argmax(closeness, axis=1)].astype(np.float32)
+
+
+def canonical_rotations(rotations, symmetries) -> np.ndarray:
+    """Each rotation (N, 3, 3) replaced by its equivalent ``R @ S`` nearest the identity, S among
+    ``symmetries`` (S, 3, 3); float32. Views that look alike then carry nearby labels, where the
+    labels as given jump between equivalents (a lego brick's views a quarter turn apart look the
+    same and carry rotations 90 degrees apart), so a net onboarded on them reads one consistent
+    answer instead of averaging several."""
+    rotations = np.asarray(rotations, np.float64)
+    symmetries = np.asarray(symmetries, np.float64)
+    if rotations.ndim != 3 or rotations.shape[1:] != (3, 3):
+        raise ValueError(f"`rotations` must be (N, 3, 3), got {rotations.shape}")
+    if symmetries.ndim != 3 or symmetries.shape[1:] != (3, 3):
+        raise ValueError(f"`symmetries` must be (S, 3, 3), got {symmetries.shape}")
+    best = np.argmax(np.einsum("nij,sji->ns", rotations, symmetries), axis=1)  # trace(R S), largest nearest I
+    return (rotations @ symmetries[best]).astype(np.float32)
