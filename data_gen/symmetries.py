@@ -10,7 +10,7 @@ about which every candidate and an incommensurate turn pass is a continuous symm
 revolution). The test reads pixels only, never a model: it marks what no image could tell apart,
 such as a lego brick turned by 90 degrees. The default tolerance, 2 degrees, is strict: on the
 dev meshes (experiments/dev_meshes.py) the lego brick's quarter turns score 0.06 of its threshold,
-the half turns of nearly symmetric random_urdfs shapes 1.1-1.8 (they would pass at 5 degrees,
+the half turns of nearly symmetric random_urdfs shapes 1.2-1.8 (they would pass at 5 degrees,
 at 0.6-0.9 of that threshold), and of the 56 dev meshes only random_urdfs_700's half turn (0.94;
 alike to the eye at 64 px) passes beside the brick.
 
@@ -34,6 +34,7 @@ from effgrot_jax.datasets.renders import MODELS_INFO
 ORDERS = (2, 3, 4, 5, 6, 8)
 INCOMMENSURATE_DEG = 137.50776  # 360 / golden ratio^2: passes about an axis only if every turn does
 SAME_AXIS_COS = np.cos(np.deg2rad(5.0))
+DEFAULT_VIEWS, DEFAULT_TOLERANCE_DEG = 24, 2.0
 
 
 def axis_rotation(axis: np.ndarray, angle_deg: float) -> np.ndarray:
@@ -126,7 +127,11 @@ def settings_of(manifest: dict) -> job.Settings:
 
 
 def write_models_info(
-    folder, views: int = 24, tolerance_deg: float = 2.0, seed: int = 0, progress: bool = True
+    folder,
+    views: int = DEFAULT_VIEWS,
+    tolerance_deg: float = DEFAULT_TOLERANCE_DEG,
+    seed: int = 0,
+    progress: bool = True,
 ) -> Path:
     """Finds the symmetries of every object of a data_gen folder into ``folder/models_info.json``,
     keyed by object name; objects already there (with the same check settings) are kept, and the
@@ -160,11 +165,11 @@ def add_parser(commands) -> None:
     """The ``symmetries`` subcommand of ``python -m data_gen``."""
     p = commands.add_parser("symmetries", help="find the objects' symmetries of a rendered folder (resumes)")
     p.add_argument("--data", required=True, help="a data_gen render folder; writes DATA/models_info.json")
-    p.add_argument("--views", type=int, default=24, help="random cameras compared (default %(default)s)")
+    p.add_argument("--views", type=int, default=DEFAULT_VIEWS, help="random cameras compared (default %(default)s)")
     p.add_argument(
         "--tolerance-deg",
         type=float,
-        default=2.0,
+        default=DEFAULT_TOLERANCE_DEG,
         help="a symmetry's views must differ less than poses this far apart do (default %(default)s)",
     )
     p.add_argument("--seed", type=int, default=0, help="cameras, lights and turns follow it")
@@ -174,7 +179,7 @@ def add_parser(commands) -> None:
 def main(args) -> int:
     path = write_models_info(args.data, args.views, args.tolerance_deg, args.seed, progress=not args.no_progress)
     info = json.loads(path.read_text())
-    found = {n: e for n, e in info.items() if e["symmetries_discrete"] or e["symmetries_continuous"]}
+    found = {n: e for n, e in info.items() if symmetry.is_symmetric(e)}
     for name, entry in found.items():
         print(f"{name}: {len(entry['symmetries_discrete'])} discrete, {len(entry['symmetries_continuous'])} continuous")
     print(f"{len(found)} of {len(info)} objects symmetric -> {path}")

@@ -104,12 +104,9 @@ def mesh_symmetries(mesh, crop_size: int, up_axis: str = "z", seed: int = 0) -> 
 
     render.choose_gl_platform()
     geometry, _, _ = meshes.load_mesh(mesh)
-    entry = found.find_symmetries(Settings(size=crop_size, up_axis=up_axis, meshes="."), geometry, 24, 2.0, seed)
-    return (
-        {k: entry[k] for k in ("symmetries_discrete", "symmetries_continuous")}
-        if symmetry.is_symmetric(entry)
-        else None
-    )
+    settings = Settings(size=crop_size, up_axis=up_axis, meshes=".")
+    entry = found.find_symmetries(settings, geometry, found.DEFAULT_VIEWS, found.DEFAULT_TOLERANCE_DEG, seed)
+    return {k: entry[k] for k in symmetry.KEYS} if symmetry.is_symmetric(entry) else None
 
 
 def read_symmetries(path) -> dict:
@@ -123,7 +120,7 @@ def read_symmetries(path) -> dict:
     if not isinstance(entry, dict) or not symmetry.is_symmetric(entry):
         raise ValueError(f"`--symmetries` {path} lists neither symmetries_discrete nor symmetries_continuous")
     symmetry.symmetry_rotations(entry, name=str(path))  # raises on a malformed one
-    return {k: entry[k] for k in ("symmetries_discrete", "symmetries_continuous") if k in entry}
+    return {k: entry[k] for k in symmetry.KEYS if k in entry}
 
 
 def write_object(
@@ -134,7 +131,7 @@ def write_object(
     ``symmetries``: a models_info.json entry of the object's symmetries, or None."""
     out = Path(out)
     crops, ref_rotations = model.reference_views(crops, ref_rotations)
-    group = symmetry.symmetry_rotations(symmetries) if symmetries and symmetry.is_symmetric(symmetries) else None
+    group = None if symmetries is None else symmetry.group_or_none(symmetries)
     onboarded = model.onboard(crops, ref_rotations, inplane_aug="never", symmetries=group)
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)
@@ -147,7 +144,7 @@ def write_object(
         "num_references": len(crops),
         "crop_size": model.crop_size,
         "source": source,
-        **({"symmetries": symmetries} if symmetries else {}),
+        **({"symmetries": symmetries} if symmetries is not None else {}),
     }
     write_text_atomic(out / OBJECT_JSON, json.dumps(info, indent=2))
     return out

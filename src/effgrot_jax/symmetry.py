@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 DEFAULT_STEP_DEG = 1.0
+KEYS = ("symmetries_discrete", "symmetries_continuous")  # what a models_info.json entry says of them
 
 
 def axis_rotations(axis, angles_rad: np.ndarray) -> np.ndarray:
@@ -29,7 +30,12 @@ def axis_rotations(axis, angles_rad: np.ndarray) -> np.ndarray:
 
 def is_symmetric(model_info: dict) -> bool:
     """Whether a ``models_info.json`` entry lists any symmetry."""
-    return bool(model_info.get("symmetries_discrete")) or bool(model_info.get("symmetries_continuous"))
+    return any(bool(model_info.get(key)) for key in KEYS)
+
+
+def group_or_none(model_info: dict, step_deg: float = DEFAULT_STEP_DEG, name: str = "object") -> np.ndarray | None:
+    """:func:`symmetry_rotations` of an entry that lists symmetries, None for one that lists none."""
+    return symmetry_rotations(model_info, step_deg, name) if is_symmetric(model_info) else None
 
 
 def symmetry_rotations(model_info: dict, step_deg: float = DEFAULT_STEP_DEG, name: str = "object") -> np.ndarray:

@@ -231,15 +231,12 @@ def load_bop_views(
     keep = np.arange(len(images))
     if max_views is not None and max_views < len(images):
         keep = np.unique(np.linspace(0, len(images) - 1, max_views).round().astype(int))
-    symmetric = symmetry.is_symmetric(info[int(obj_id)])
     return ObjectViews(
         name=object_name(obj_id),
         images=np.stack(images)[keep],
         rotations=_orthonormalise(np.stack(rots)[keep]),
         masks=np.stack(masks)[keep] if with_masks else None,
-        symmetries=symmetry.symmetry_rotations(info[int(obj_id)], symmetry_step_deg, object_name(obj_id))
-        if symmetric
-        else None,
+        symmetries=symmetry.group_or_none(info[int(obj_id)], symmetry_step_deg, object_name(obj_id)),
     )
 
 

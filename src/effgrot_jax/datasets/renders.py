@@ -86,8 +86,7 @@ class RenderedDataset:
         rotations = check_rotations(self.cameras(name)["R"], f"{name}/cameras.npz R")
         if len(rotations) != num_views:
             raise ValueError(f"object {name!r}: {len(rotations)} rotations for {num_views} views")
-        info = self.models_info.get(name, {})
-        symmetries = symmetry.symmetry_rotations(info, name=name) if symmetry.is_symmetric(info) else None
+        symmetries = symmetry.group_or_none(self.models_info.get(name, {}), name=name)
         return ObjectViews(name=name, images=images, rotations=rotations, masks=masks, symmetries=symmetries)
 
 
