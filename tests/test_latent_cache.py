@@ -108,3 +108,21 @@ def test_latent_stats_per_channel():
 def test_bad_background_setting():
     with pytest.raises(ValueError, match="config.data.backgrounds"):
         latent_cache.background_source("/no/such/folder")
+
+
+def test_grey_objects_are_drawn_per_object_and_keep_their_own_folder(dataset):
+    images = np.random.default_rng(0).integers(0, 256, (6, 8, 8, 3), dtype=np.uint8)
+    names = [f"obj{i:03d}" for i in range(200)]
+    greyed = [not np.array_equal(latent_cache.object_colours(images, n, 0.3), images) for n in names]
+    assert 40 <= sum(greyed) <= 80  # about 30% of the objects
+    grey = latent_cache.object_colours(images, names[greyed.index(True)], 0.3)
+    assert np.all(grey[..., 0] == grey[..., 1]) and np.all(grey[..., 1] == grey[..., 2])  # every view grey
+    np.testing.assert_array_equal(latent_cache.object_colours(images, names[greyed.index(True)], 0.3), grey)
+    assert latent_cache.object_colours(images, names[0], 0.0) is images
+    plain, _ = _build(dataset)
+    all_grey, object_names = _build(dataset, grey_object_prob=1.0)
+    assert all_grey.name == plain.name + "-g1"
+    grey_latents, plain_latents = (latent_cache.load(d, object_names).latents[0] for d in (all_grey, plain))
+    assert np.abs(grey_latents.astype(np.float32) - plain_latents).max() > 1e-3
+    with pytest.raises(ValueError, match="grey_object_prob"):
+        _build(dataset, grey_object_prob=1.5)

@@ -502,6 +502,21 @@ def test_unset_data_path_is_refused(tmp_path):
         train.train_and_evaluate(tiny.get_config(), tmp_path / "run", progress=False)
 
 
+@pytest.mark.parametrize(
+    "update, message",
+    [
+        (dict(grey_object_prob=0.3, on_the_fly_encoding=True), "grey_object_prob` needs cached latents"),
+        (dict(grey_object_prob=1.5), r"grey_object_prob` must be in \[0, 1\]"),
+    ],
+)
+def test_bad_grey_object_setting_is_refused_before_training(update, message, make_renders, tmp_path):
+    config = _config(make_renders(splits={"train": 4}, num_views=12))
+    config.data.update(**update)
+    with pytest.raises(ValueError, match=message):
+        train.train_and_evaluate(config, tmp_path / "run", progress=False)
+    assert not list((tmp_path / "run").glob("**/*.npz"))
+
+
 def test_command_line_reports_bad_input_without_a_traceback(tmp_path, tmp_root):
     result = subprocess.run(
         _train_command(tmp_path / "nowhere", tmp_path / "run"),

@@ -8,6 +8,8 @@ Layout: ``DATA/latents/<encoder fingerprint>-<crop>-<backgrounds>/``
 Every file is written to a temporary name and renamed, so a run killed mid-way leaves only whole
 files and the next run resumes with the objects still missing. With backgrounds, each view gets
 ``variants`` composites, each on a different background drawn deterministically from the object name.
+With ``grey_object_prob``, that share of the objects (drawn from the name too, so an object's query
+and reference caches agree) is turned a shaded grey in every view and variant before compositing.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from effgrot_jax.files import write_atomic
 
 CACHE_FORMAT_VERSION = 1
 _BACKGROUND_SEED = 20260101  # fixed, so a cache does not depend on the training seed
+_GREY_SEED = 20261220
 
 BackgroundSource = augment.BackgroundSource
 
@@ -82,11 +85,15 @@ def background_key(
     variants: int,
     corruption: augment.Corruption = augment.NONE,
     mix: augment.BackgroundMix | None = None,
+    grey_object_prob: float = 0.0,
 ) -> str:
     """Short name of a view setting for the cache folder: ``none``, ``builtin4``, ``dir<hash>4``,
-    ``mix<hash>4``; with a corruption, ``-c<hash>`` of its fields is appended."""
+    ``mix<hash>4``; with a corruption, ``-c<hash>`` of its fields is appended, with grey objects
+    ``-g<prob>``."""
     if variants < 1:
         raise ValueError(f"`config.data.background_variants` must be >= 1, got {variants}")
+    if not 0 <= grey_object_prob <= 1:
+        raise ValueError(f"`config.data.grey_object_prob` must be in [0, 1], got {grey_object_prob}")
     if backgrounds == "none":
         key = "none" if variants == 1 else f"none{variants}"
     elif backgrounds == "builtin":
@@ -108,6 +115,8 @@ def background_key(
     if corruption != augment.NONE:
         fields = json.dumps(dataclasses.asdict(corruption), sort_keys=True)
         key += f"-c{hashlib.sha1(fields.encode()).hexdigest()[:8]}"
+    if grey_object_prob > 0:
+        key += f"-g{grey_object_prob:g}"
     return key
 
 
@@ -147,6 +156,16 @@ def prepare_views(
         flat = encoders.resize_square(composites.reshape((-1, size, size, 3)), crop_size)
         composites = flat.reshape(composites.shape[:2] + (crop_size, crop_size, 3))
     return composites.astype(np.float32) / 255.0
+
+
+def object_colours(images: np.ndarray, name: str, grey_object_prob: float) -> np.ndarray:
+    """The views uint8 (V, S, S, 3) of object ``name`` as cached: at chance ``grey_object_prob``,
+    drawn from the name alone, all of them one shaded grey (channel mean times 0.8-1.6), as
+    untextured real meshes render; otherwise as rendered."""
+    if grey_object_prob == 0:
+        return images
+    rng = np.random.default_rng([_GREY_SEED, zlib.crc32(name.encode())])
+    return augment.to_grey(images, rng.uniform(0.8, 1.6)) if rng.random() < grey_object_prob else images
 
 
 def _source_digest(data_path: Path, name: str) -> str:
@@ -198,6 +217,7 @@ def build(
     progress: bool = True,
     corruption: augment.Corruption = augment.NONE,
     mix: augment.BackgroundMix | None = None,
+    grey_object_prob: float = 0.0,
 ) -> Path:
     """Encodes the views of ``names`` that are not cached yet (or whose renders changed); returns the folder.
 
@@ -206,7 +226,7 @@ def build(
     """
     data_path = Path(data_path)
     variants = 1 if backgrounds == "none" and corruption == augment.NONE else variants
-    view_key = background_key(backgrounds, variants, corruption, mix)
+    view_key = background_key(backgrounds, variants, corruption, mix, grey_object_prob)
     directory = cache_dir(data_path, encoder.fingerprint, crop_size, view_key)
     _check_or_write_info(
         directory,
@@ -228,7 +248,8 @@ def build(
     for name in tqdm(todo, desc=f"encoding views ({encoder.name})", unit="object", disable=not progress):
         views = dataset.load(name)
         rng = np.random.default_rng([_BACKGROUND_SEED, zlib.crc32(name.encode())])
-        images = prepare_views(views.images, views.masks, crop_size, source, variants, rng, corruption)
+        coloured = object_colours(views.images, name, grey_object_prob)
+        images = prepare_views(coloured, views.masks, crop_size, source, variants, rng, corruption)
         latents = encode(images.reshape((-1,) + images.shape[2:]))
         latents = latents.reshape(images.shape[:2] + latents.shape[1:]).astype(np.float16)
         arrays = dict(

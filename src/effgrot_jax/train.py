@@ -234,6 +234,8 @@ def _check_config(config) -> None:
         raise ValueError(f"`config.data.crop_size` must be a multiple of 8, got {config.data.crop_size}")
     if config.data.separate_references and config.data.on_the_fly_encoding:
         raise ValueError("`config.data.separate_references` needs cached latents; unset `on_the_fly_encoding`")
+    if config.data.grey_object_prob > 0 and config.data.on_the_fly_encoding:
+        raise ValueError("`config.data.grey_object_prob` needs cached latents; unset `on_the_fly_encoding`")
     if config.train.batch_objects % jax.device_count():
         raise ValueError(
             f"`config.train.batch_objects`={config.train.batch_objects} must be divisible by the "
@@ -311,6 +313,7 @@ def _open_data(config, encoder, progress: bool):
                 progress=progress,
                 corruption=augment.Corruption(**corruption.to_dict()),
                 mix=augment.BackgroundMix(**d.background_mix.to_dict()),
+                grey_object_prob=d.grey_object_prob,
             )
             if val_names and not config.eval.detector_views:
                 val_parts[role].append(latent_cache.load(build(val_names), val_names))

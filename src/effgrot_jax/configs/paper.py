@@ -100,6 +100,8 @@ def get_config() -> ml_collections.ConfigDict:
             reference_corruption=ml_collections.ConfigDict(
                 dict(shift=0.0, scale=0.0, photometric=False, occluder_prob=0.0, clean_prob=0.0)
             ),
+            # Share of the objects turned a shaded grey in all their cached views (latent_cache.object_colours).
+            grey_object_prob=0.0,
             on_the_fly_encoding=False,  # encode every batch with fresh backgrounds instead of the cache
             encode_batch_size=64,
         )

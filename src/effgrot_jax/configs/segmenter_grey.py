@@ -22,9 +22,13 @@ procedural one 0.922 -> 0.940 (experiments/RESULTS.md, "Session 20"). Shipped as
 src/effgrot_jax/pretrained/general --symmetries 8`` (experiments/RESULTS.md, "Session 23").
 """
 
+from pathlib import Path
+
 import ml_collections
 
 from effgrot_jax.configs import segmenter_long
+
+SEGMENTER = str(Path(__file__).resolve().parent.parent / "pretrained" / "segmenter_grey")  # the export
 
 
 def get_config() -> ml_collections.ConfigDict:

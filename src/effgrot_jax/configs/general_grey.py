@@ -1,0 +1,30 @@
+"""Stage 6 (tried in session 26): the shipped default's net (stage 5, general_resegmented.py)
+fine-tuned on caches where 30% of the training objects are a shaded grey in every view, behind the
+shipped grey segmenter (segmenter_grey.py, at 1 symmetry for the caches).
+
+The real meshes of experiments/generalisation.py render grey (mean channel spread 2 of 255 where the
+procedural test objects have 34-104; experiments/RESULTS.md "Session 20") and the dev-mesh rows are
+the ones that miss: the net must read shape, not paint. Changes to general_resegmented.py:
+- ``init.checkpoint``: the shipped default (its net);
+- ``segmenter.path``: segmenter_grey.py's export, the segmenter the default ships with;
+- ``data.grey_object_prob``: 0.3 (``latent_cache.object_colours``: drawn per object from its name,
+  so its query and reference caches agree).
+
+    python -m effgrot_jax.train --config configs/general_grey.py \\
+        --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
+        --workdir ~/.cache/effgrot_jax/runs/general_grey
+
+(the datasets and the clutter pool as in general.py and general_clutter.py; four new caches.)
+"""
+
+import ml_collections
+
+from effgrot_jax.configs import general_resegmented, general_sphere, segmenter_grey
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = general_resegmented.get_config()
+    config.init.checkpoint = general_sphere.STAGE_5_MODEL
+    config.segmenter.path = segmenter_grey.SEGMENTER
+    config.data.grey_object_prob = 0.3
+    return config
