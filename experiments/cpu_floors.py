@@ -8,7 +8,8 @@ convolutions), ``Eigen`` (YNNPACK off: XLA's own kernels) and, for dots, ``oneDN
 fusion for dots; jaxlib 0.10.2 has no oneDNN path for convolutions):
 - a 2048^3 matmul, float32 and bfloat16 inputs with float32 accumulation (GFLOP/s);
 - the TAESD encoder's main op, a 3x3 convolution 64 -> 64 channels at 64x64, on 4 images (the
-  encoder's chunk), float32 and bfloat16 (GFLOP/s);
+  encoder's chunk), float32 and bfloat16 (GFLOP/s), and in bfloat16 also rewritten as nine dots
+  of shifted views (float32 accumulation): does the bfloat16 matmul's rate carry over to it?
 - the ViT-S pass of 1 and of 30 query latents against 64 cached references (queries/s; its
   dots are YNNPACK's or Eigen's);
 - one query's pass is memory-bound (each weight matrix is used for one token): a sum over 85 MB of
@@ -49,6 +50,17 @@ def _conv(x, w):
     )
 
 
+def _conv_as_dots(x, w):
+    """The 3x3 'SAME' convolution of :func:`_conv` as the sum of nine 1x1 ones (dots) over shifted views."""
+    size = x.shape[1]
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    return sum(
+        jnp.einsum("bhwc,cd->bhwd", padded[:, i : i + size, j : j + size], w[i, j], preferred_element_type=jnp.float32)
+        for i in range(3)
+        for j in range(3)
+    )
+
+
 def _dot(a, b):
     return jnp.dot(a, b, preferred_element_type=jnp.float32)
 
@@ -77,6 +89,7 @@ def _token_through(matrices):
 def cases(rng):
     """(name, op, args, work per call, unit, libraries) per measured op; work in GFLOP, GB or queries."""
     out = []
+    conv_flop = 2 * 4 * 64 * 64 * 64 * 64 * 9 / 1e9
     for dtype in (jnp.float32, jnp.bfloat16):
         a, b = (jnp.asarray(rng.random((2048, 2048), np.float32), dtype) for _ in range(2))
         x = jnp.asarray(rng.random((4, 64, 64, 64), np.float32), dtype)
@@ -90,11 +103,21 @@ def cases(rng):
                 f"conv 3x3 64->64, 4 x 64x64, {name}",
                 _conv,
                 (x, w),
-                2 * 4 * 64 * 64 * 64 * 64 * 9 / 1e9,
+                conv_flop,
                 "GFLOP/s",
                 ("YNNPACK", "Eigen"),
             )
         )
+    out.append(
+        (
+            "conv 3x3 64->64, 4 x 64x64, bfloat16 as nine dots",
+            _conv_as_dots,
+            (x, w),
+            conv_flop,
+            "GFLOP/s",
+            ("YNNPACK", "Eigen"),
+        )
+    )
     net = model.EffGRot()  # ViT-S
     variables = model.init_variables(net, jax.random.key(0), (8, 8, 4))
     ref_latents = jnp.asarray(rng.random((64, 8, 8, 4), np.float32))

@@ -769,3 +769,11 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     assert on_black == segmenter_iou.mask_errors(predictor.load(model).foreground(first.images), first.masks)
     (table,) = section_tables(workspace, "segmenter_iou")
     assert [row[1] for row in table[1:]] == ["black", "photos"] * len(segmenter_iou.TEST_SETS)
+
+
+def test_cpu_floors_convolution_as_nine_dots_is_the_convolution():
+    cpu_floors = script("cpu_floors")
+    rng = np.random.default_rng(0)
+    x = jax.numpy.asarray(rng.standard_normal((2, 8, 8, 5), np.float32))
+    w = jax.numpy.asarray(rng.standard_normal((3, 3, 5, 7), np.float32))
+    chex.assert_trees_all_close(cpu_floors._conv_as_dots(x, w), cpu_floors._conv(x, w), atol=1e-4)
