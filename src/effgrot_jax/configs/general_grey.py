@@ -14,7 +14,10 @@ the ones that miss: the net must read shape, not paint. Changes to general_reseg
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
         --workdir ~/.cache/effgrot_jax/runs/general_grey
 
-(the datasets and the clutter pool as in general.py and general_clutter.py; four new caches.)
+(the datasets and the clutter pool as in general.py and general_clutter.py. Measured in session 26 on 2 cores:
+the four new caches 54 minutes, 2.2-2.9 s per object and cache; the 3,000 steps 15 min 23 s. On the tabletop
+rows of experiments/generalisation.py it moved the dev meshes +0.2 to +0.9 points Acc@15, within a 15-object row's
+noise, and cost the procedural photo row 1.0 / 0.8 / 0.3: not shipped; experiments/RESULTS.md, "Session 26".)
 """
 
 import ml_collections
