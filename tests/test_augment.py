@@ -131,6 +131,30 @@ def test_grey_objects_greys_some_views_keeps_black_and_draws_nothing_at_zero():
         augment.grey_objects(images, rng, 1.5)
 
 
+def test_add_stubs_grows_objects_by_thin_rods_in_their_colour_and_draws_nothing_at_zero():
+    images = np.zeros((40, 32, 32, 3), np.uint8)
+    images[:, 12:20, 12:20] = (200, 100, 50)
+    masks = images[..., 0] > 0
+    out, out_masks = augment.add_stubs(images, masks, np.random.default_rng(1), 0.5)
+    chex.assert_shape(out_masks, masks.shape)
+    assert out_masks.dtype == masks.dtype
+    grown = (out_masks & ~masks).sum((1, 2))
+    assert 5 < np.count_nonzero(grown) < 35 and np.all(out_masks >= masks)  # about half the views, never shrunk
+    assert np.array_equal(out[grown == 0], images[grown == 0])
+    new = out_masks & ~masks
+    assert np.all(out[new].astype(int).sum(-1) > 0)  # the rods are drawn where the mask grew ...
+    assert np.all(out[~out_masks] == 0)  # ... and nowhere else
+    ratio = out[new][:, 0].astype(float) / np.maximum(out[new][:, 2], 1)
+    np.testing.assert_allclose(ratio, 4.0, rtol=0.1)  # the object's hue, shaded
+    again = augment.add_stubs(images, masks, np.random.default_rng(1), 0.5)
+    assert np.array_equal(again[0], out) and np.array_equal(again[1], out_masks)
+    untouched = np.random.default_rng(2)
+    assert augment.add_stubs(images, masks, untouched, 0.0)[0] is images
+    assert untouched.random() == np.random.default_rng(2).random()
+    with pytest.raises(ValueError, match="prob"):
+        augment.add_stubs(images, masks, untouched, -0.1)
+
+
 def test_photo_grey_prob_greys_photo_crops():
     mix = augment.BackgroundMix(black=0, plain=0, builtin=0, photo=1, photo_grey_prob=1.0)
     out = mix.source()(np.random.default_rng(0), 4, 32)

@@ -175,6 +175,7 @@ def test_training_starts_from_a_saved_segmenter_with_grey_objects(tmp_path, tiny
     config = _smoke_config(str(tiny_renders), 2)
     config.init.checkpoint = str(first)
     config.data.grey_object_prob = 0.5
+    config.data.stub_prob = 0.5
     config.train.update(lr=0.0, end_lr=0.0)  # no update: the export must be the segmenter it started from
     out = train_segmenter.train_and_evaluate(config, tmp_path / "second")
     chex.assert_trees_all_close(segmenter.load(out).variables, segmenter.load(first).variables)
@@ -194,3 +195,8 @@ def test_training_refuses_bad_settings(tmp_path, tiny_renders):
         train_segmenter.train_and_evaluate(config, tmp_path / "e")
     with pytest.raises(ValueError, match="data.path"):
         train_segmenter.train_and_evaluate(_smoke_config("", 4), tmp_path / "d")
+    config = _smoke_config(str(tiny_renders), 4)
+    config.data.stub_prob = 1.5
+    with pytest.raises(ValueError, match=r"stub_prob` must be in \[0, 1\]"):
+        train_segmenter.train_and_evaluate(config, tmp_path / "f")
+    assert not (tmp_path / "f").exists()

@@ -220,6 +220,43 @@ def grey_objects(images: np.ndarray, rng: np.random.Generator, prob: float) -> n
     return out
 
 
+def add_stubs(
+    images: np.ndarray, masks: np.ndarray, rng: np.random.Generator, prob: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Views uint8 (V, S, S, 3) on black and masks (V, S, S), each at chance ``prob`` given 1-3 thin
+    rods (2-5 px wide, 15-40% of the crop long) that start near the object's outline and point
+    roughly outwards, in the object's mean colour, shaded 0.7-1.3, and added to its mask. Real meshes have pins, handles and
+    axles a few pixels wide, and the segmenter dropped them where they carry the orientation. No draw
+    at ``prob`` 0, so runs without it reproduce."""
+    if not 0 <= prob <= 1:
+        raise ValueError(f"add_stubs: `prob` must be in [0, 1], got {prob}")
+    if prob == 0:
+        return images, masks
+    size = images.shape[1]
+    out_images, out_masks = images.copy(), masks.copy()
+    for v in np.flatnonzero(rng.random(len(images)) < prob):
+        inside = masks[v] > 0.5
+        ys, xs = np.nonzero(inside)
+        if len(ys) == 0:
+            continue
+        base = images[v][inside].astype(np.float32).mean(axis=0)
+        mask = out_masks[v].astype(np.uint8)
+        dy, dx = ys - ys.mean(), xs - xs.mean()
+        rim = np.flatnonzero(np.hypot(dy, dx) >= np.percentile(np.hypot(dy, dx), 70))
+        for _ in range(int(rng.integers(1, 4))):
+            i = int(rng.choice(rim))  # near the outline, pointing roughly outwards: it sticks out
+            angle = np.arctan2(dy[i], dx[i]) + rng.uniform(-0.8, 0.8)
+            length = rng.uniform(0.15, 0.4) * size
+            start = (int(xs[i]), int(ys[i]))
+            end = (int(round(xs[i] + length * np.cos(angle))), int(round(ys[i] + length * np.sin(angle))))
+            width = int(rng.integers(2, 6))
+            colour = tuple(float(c) for c in (base * rng.uniform(0.7, 1.3)).clip(0, 255))
+            cv2.line(out_images[v], start, end, colour, width)
+            cv2.line(mask, start, end, 1, width)
+        out_masks[v] = mask.astype(masks.dtype)
+    return out_images, out_masks
+
+
 @dataclasses.dataclass(frozen=True)
 class BackgroundMix:
     """Each background drawn at random: black, one plain colour, built-in procedural, a photo crop,

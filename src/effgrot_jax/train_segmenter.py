@@ -58,13 +58,21 @@ def load_views(parts, crop_size: int) -> Views:
 
 
 def batch(
-    views: Views, rng: np.random.Generator, size: int, corruption, source, grey_object_prob: float = 0.0
+    views: Views,
+    rng: np.random.Generator,
+    size: int,
+    corruption,
+    source,
+    grey_object_prob: float = 0.0,
+    stub_prob: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``size`` random views as a detector crops them, each object first turned grey at chance
-    ``grey_object_prob``: images (B, S, S, 3) float [0, 1], masks (B, S, S)."""
+    """``size`` random views as a detector crops them, each object first given thin rods at chance
+    ``stub_prob`` (augment.add_stubs), then turned grey at chance ``grey_object_prob``: images
+    (B, S, S, 3) float [0, 1], masks (B, S, S)."""
     index = rng.integers(len(views.images), size=size)
-    objects = augment.grey_objects(views.images[index], rng, grey_object_prob)
-    images, masks = augment.corrupt_views_and_masks(objects, views.masks[index], rng, corruption, source)
+    objects, object_masks = augment.add_stubs(views.images[index], views.masks[index], rng, stub_prob)
+    objects = augment.grey_objects(objects, rng, grey_object_prob)
+    images, masks = augment.corrupt_views_and_masks(objects, object_masks, rng, corruption, source)
     return images.astype(np.float32) / 255.0, masks
 
 
@@ -92,6 +100,9 @@ def train_and_evaluate(config, workdir) -> Path:
         raise ValueError(
             f"need 0 <= train.warmup_steps < train.num_steps, got {config.train.warmup_steps}, {config.train.num_steps}"
         )
+    for name in ("grey_object_prob", "stub_prob"):
+        if not 0 <= config.data[name] <= 1:
+            raise ValueError(f"`data.{name}` must be in [0, 1], got {config.data[name]}")
     if config.data.val_objects < 1:
         raise ValueError(f"`data.val_objects` must be >= 1 (held out for validation), got {config.data.val_objects}")
     widths = tuple(config.widths)
@@ -144,7 +155,13 @@ def train_and_evaluate(config, workdir) -> Path:
         ):
             rng = np.random.default_rng([config.seed, 0, step])
             images, masks = batch(
-                train_views, rng, config.train.batch_size, corruption, source, config.data.grey_object_prob
+                train_views,
+                rng,
+                config.train.batch_size,
+                corruption,
+                source,
+                config.data.grey_object_prob,
+                config.data.stub_prob,
             )
             state, loss = train_step(state, images, masks)
             losses.append(float(loss))

@@ -37,6 +37,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.data.background_mix = stage_3.data.background_mix
     config.data.corruption = stage_3.data.corruption
     config.data.grey_object_prob = 0.0  # augment.grey_objects, before the backgrounds
+    config.data.stub_prob = 0.0  # augment.add_stubs, before greying
     config.train = ml_collections.ConfigDict()
     config.train.num_steps = 2000
     config.train.batch_size = 32
