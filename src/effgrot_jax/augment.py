@@ -225,8 +225,8 @@ def add_stubs(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Views uint8 (V, S, S, 3) on black and masks (V, S, S), each at chance ``prob`` given 1-3 thin
     rods (2-5 px wide, 15-40% of the crop long) that start near the object's outline and point
-    roughly outwards, in the object's mean colour, shaded 0.7-1.3, and added to its mask. Real meshes have pins, handles and
-    axles a few pixels wide, and the segmenter dropped them where they carry the orientation. No draw
+    roughly outwards, in the object's mean colour shaded 0.7-1.3, and added to its mask. Real meshes
+    have pins, handles and axles a few pixels wide, which the segmenter dropped on photos. No draw
     at ``prob`` 0, so runs without it reproduce."""
     if not 0 <= prob <= 1:
         raise ValueError(f"add_stubs: `prob` must be in [0, 1], got {prob}")
