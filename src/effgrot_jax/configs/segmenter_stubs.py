@@ -12,8 +12,8 @@ dev meshes lose 11-18 points of Acc@15 on photos against black with the ground-t
 
 Measured (session 27, 2 cores): 1,500 steps in 21 minutes, validation IoU 0.922 (segmenter_grey
 0.920). In front of the shipped net (``attach-segmenter src/effgrot_jax/pretrained/general
-WORKDIR/segmenter OUT --symmetries 8``) the dev meshes' photo IoU goes 0.862 -> 0.878 (every 10th
-view), but the photo rows do not move beyond their noise: dev meshes 36.1 / 52.2 / 60.8 -> 35.6 /
+WORKDIR/segmenter OUT --symmetries 8``) the dev meshes' photo IoU goes 0.866 -> 0.882
+(experiments/segmenter_iou.py), but the photo rows do not move beyond their noise: dev meshes 36.1 / 52.2 / 60.8 -> 35.6 /
 51.4 / 61.7, procedural 75.4 / 92.1 / 96.6 -> 75.2 / 91.6 / 96.1 (Acc@15 at K = 16 / 32 / 64).
 Not shipped.
 """
