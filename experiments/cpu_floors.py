@@ -108,16 +108,9 @@ def cases(rng):
                 ("YNNPACK", "Eigen"),
             )
         )
-    out.append(
-        (
-            "conv 3x3 64->64, 4 x 64x64, bfloat16 as nine dots",
-            _conv_as_dots,
-            (x, w),
-            conv_flop,
-            "GFLOP/s",
-            ("YNNPACK", "Eigen"),
-        )
-    )
+        if dtype == jnp.bfloat16:
+            nine_dots = (f"conv 3x3 64->64, 4 x 64x64, {name} as nine dots", _conv_as_dots, (x, w), conv_flop)
+            out.append((*nine_dots, "GFLOP/s", ("YNNPACK", "Eigen")))
     net = model.EffGRot()  # ViT-S
     variables = model.init_variables(net, jax.random.key(0), (8, 8, 4))
     ref_latents = jnp.asarray(rng.random((64, 8, 8, 4), np.float32))

@@ -242,7 +242,8 @@ def add_stubs(
         base = images[v][inside].astype(np.float32).mean(axis=0)
         mask = out_masks[v].astype(np.uint8)
         dy, dx = ys - ys.mean(), xs - xs.mean()
-        rim = np.flatnonzero(np.hypot(dy, dx) >= np.percentile(np.hypot(dy, dx), 70))
+        radius = np.hypot(dy, dx)
+        rim = np.flatnonzero(radius >= np.percentile(radius, 70))
         for _ in range(int(rng.integers(1, 4))):
             i = int(rng.choice(rim))  # near the outline, pointing roughly outwards: it sticks out
             angle = np.arctan2(dy[i], dx[i]) + rng.uniform(-0.8, 0.8)

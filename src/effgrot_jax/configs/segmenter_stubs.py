@@ -7,14 +7,15 @@ thin rods drawn onto half the training objects (``augment.add_stubs``), the rest
 
 Why: on the dev meshes' photos the shipped segmenter drops the pins and axles (2-6 px across) of
 the random_urdfs shapes, and those parts tell the near-symmetric bodies' orientations apart; the
-dev meshes lose 11-18 points of Acc@15 on photos against black with the ground-truth box
+dev meshes lose 12-18 points of Acc@15 on photos against black with the ground-truth box
 (experiments/RESULTS.md, "Session 27"). Still procedural objects and training photos only.
 
 Measured (session 27, 2 cores): 1,500 steps in 21 minutes, validation IoU 0.922 (segmenter_grey
 0.920). In front of the shipped net (``attach-segmenter src/effgrot_jax/pretrained/general
 WORKDIR/segmenter OUT --symmetries 8``) the dev meshes' photo IoU goes 0.866 -> 0.882
-(experiments/segmenter_iou.py), but the photo rows do not move beyond their noise: dev meshes 36.1 / 52.2 / 60.8 -> 35.6 /
-51.4 / 61.7, procedural 75.4 / 92.1 / 96.6 -> 75.2 / 91.6 / 96.1 (Acc@15 at K = 16 / 32 / 64).
+(experiments/segmenter_iou.py), but the photo rows do not move beyond their noise: dev meshes
+36.1 / 52.2 / 60.8 -> 35.6 / 51.4 / 61.7, procedural 75.4 / 92.1 / 96.6 -> 75.2 / 91.6 / 96.1
+(Acc@15 at K = 16 / 32 / 64).
 Not shipped.
 """
 
