@@ -25,15 +25,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--procedural-version",
         type=int,
-        choices=(1, 2),
+        choices=(1, 2, 3),
         default=d.procedural_version,
         help="procedural generator: 1 = textured primitives (the first training sets), "
-        "2 = household-object-like parts and materials (default)",
+        "2 = household-object-like parts and materials (default), 3 = machined assemblies of boxes, plates, rods and discs",
     )
     p.add_argument(
         "--texture-photos",
         metavar="DIR",
-        help="photos for version 2's photographic textures (default: scikit-image's train photos)",
+        help="photos for versions 2 and 3's photographic textures (default: scikit-image's train photos)",
     )
     p.add_argument(
         "--sphere-fraction",

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_gen import cameras, meshes, procedural, procedural_v2, render, writer
+from data_gen import cameras, meshes, procedural, procedural_v2, procedural_v3, render, writer
 
 _SPLITS = ("train", "val", "test")
 _SPLIT_STREAM = 0x5D117  # seeds the split permutation, apart from every object's stream
@@ -38,7 +38,7 @@ class Settings:
     up_axis: str = "z"
     procedural: int = 0
     procedural_version: int = 2
-    texture_photos: str | None = None  # version 2's photographic textures; None: scikit-image's train photos
+    texture_photos: str | None = None  # versions 2 and 3's photographic textures; None: scikit-image's train photos
     sphere_fraction: float = 0.0  # objects (chosen by seed) viewed over the whole sphere with roll
     sphere_roll: float = 30.0
     meshes: str | None = None
@@ -67,8 +67,8 @@ class Settings:
             raise ValueError(f"--sphere-roll must be in [0, 180] degrees, got {self.sphere_roll}")
         if not 0.0 <= self.sphere_fraction <= 1.0:
             raise ValueError(f"--sphere-fraction must be in [0, 1], got {self.sphere_fraction}")
-        if self.procedural_version not in (1, 2):
-            raise ValueError(f"--procedural-version must be 1 or 2, got {self.procedural_version}")
+        if self.procedural_version not in (1, 2, 3):
+            raise ValueError(f"--procedural-version must be 1, 2 or 3, got {self.procedural_version}")
         if self.texture_photos is not None and not Path(self.texture_photos).is_dir():
             raise ValueError(f"--texture-photos: {self.texture_photos} is not a folder")
         if not 0.0 <= self.distance_jitter < 1.0 or self.distance * (1.0 - self.distance_jitter) <= 1.0:
@@ -154,7 +154,8 @@ def load_object(settings: Settings, seed: int, spec: ObjectSpec):
         rng = object_rngs(seed, spec)["geometry"]
         if settings.procedural_version == 1:
             return procedural.make_object(rng), np.zeros(3), 1.0
-        return procedural_v2.make_object(rng, _texture_photos(settings)), np.zeros(3), 1.0
+        generator = procedural_v2 if settings.procedural_version == 2 else procedural_v3
+        return generator.make_object(rng, _texture_photos(settings)), np.zeros(3), 1.0
     return meshes.load_mesh(spec.source)
 
 

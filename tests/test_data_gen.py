@@ -19,7 +19,7 @@ import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from data_gen import cameras, job, meshes, procedural, procedural_v2  # noqa: E402
+from data_gen import cameras, job, meshes, procedural, procedural_v2, procedural_v3  # noqa: E402
 from data_gen.__main__ import main, parser, settings_from_args  # noqa: E402
 from effgrot_jax.datasets.renders import open_renders  # noqa: E402
 from effgrot_jax.rotations import check_rotations  # noqa: E402
@@ -326,22 +326,67 @@ def test_version_1_output_unchanged(tmp_path):
     assert rendered.hexdigest() == V1_OBJECTS_SHA256  # pixels too: a different GL stack would change them
 
 
+def _assert_normalised_parts(parts) -> None:
+    """Centred on the bounding box, farthest vertex at 1, every part a valid textured material."""
+    points = np.concatenate([p.positions for p in parts])
+    np.testing.assert_allclose(np.linalg.norm(points, axis=-1).max(), 1.0, rtol=1e-5)
+    np.testing.assert_allclose((points.min(0) + points.max(0)) / 2, 0.0, atol=1e-5)
+    for p in parts:
+        chex.assert_shape(p.texture, (procedural.TEXTURE_SIZE, procedural.TEXTURE_SIZE, 3))
+        assert np.all(np.isfinite(p.normals)) and 0 <= p.metallic <= 1
+
+
 def test_version_2_objects():
     photos = [np.random.default_rng(0).integers(0, 256, (90, 120, 3), dtype=np.uint8)]
     counts, plain, parts_seen = [], 0, 0
     for i in range(60):
         parts = procedural_v2.make_object(np.random.default_rng([0, i]), photos)
-        points = np.concatenate([p.positions for p in parts])
-        np.testing.assert_allclose(np.linalg.norm(points, axis=-1).max(), 1.0, rtol=1e-5)
-        np.testing.assert_allclose((points.min(0) + points.max(0)) / 2, 0.0, atol=1e-5)
-        for p in parts:
-            chex.assert_shape(p.texture, (procedural.TEXTURE_SIZE, procedural.TEXTURE_SIZE, 3))
-            assert np.all(np.isfinite(p.normals)) and 0 <= p.metallic <= 1
+        _assert_normalised_parts(parts)
         counts.append(len(parts))
         plain += sum(bool(np.all(p.texture == p.texture[0, 0])) for p in parts)
         parts_seen += len(parts)
     assert min(counts) >= 1 and max(counts) <= 6 and len(set(counts)) >= 4
     assert plain / parts_seen >= 0.4  # the model must read shape, not only paint
+
+
+def test_version_3_objects():
+    photos = [np.random.default_rng(0).integers(0, 256, (90, 120, 3), dtype=np.uint8)]
+    counts, thin_parts = [], 0
+    for i in range(60):
+        parts = procedural_v3.make_object(np.random.default_rng([0, i]), photos)
+        _assert_normalised_parts(parts)
+        for p in parts:
+            extent = p.positions.max(0) - p.positions.min(0)
+            thin_parts += bool(np.sort(extent)[1] < 0.2 * extent.max())  # a rod or pin: long and narrow
+        counts.append(len(parts))
+    assert min(counts) >= 2 and max(counts) <= 6 and len(set(counts)) >= 4
+    assert thin_parts >= 30  # thin features are what the generator is for
+    first, again = (procedural_v3.make_object(np.random.default_rng([0, 3]), photos) for _ in range(2))
+    for a, b in zip(first, again, strict=True):
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.texture, b.texture)
+
+
+def test_version_3_parts_stand_square_on_a_face():
+    base = trimesh.creation.box(extents=[0.8, 0.5, 0.3])
+    for i in range(40):
+        mesh, transform, _ = procedural_v3._attachment(np.random.default_rng(i), base, round_sides=False)
+        rotation = transform[:3, :3]
+        np.testing.assert_allclose(np.abs(rotation).sum(0), 1.0, atol=1e-12)  # a signed permutation: right angles
+        placed = mesh.copy()
+        placed.apply_transform(transform)
+        (lo, hi), (base_lo, base_hi) = placed.bounds, base.bounds
+        assert np.all(lo < base_hi) and np.all(hi > base_lo)  # it reaches into the base: attached, not floating
+        assert np.any(hi > base_hi + 1e-3) or np.any(lo < base_lo - 1e-3)  # and stands out of it
+
+
+def test_version_3_renders_and_is_recorded(tmp_path):
+    manifest = job.run(job.Settings(procedural=2, views=3, size=32, procedural_version=3), 5, tmp_path, progress=False)
+    assert manifest["settings"]["procedural_version"] == 3 and not manifest["failed"]
+    views = open_renders(tmp_path).load("proc_000001")
+    assert views.masks.any(axis=(1, 2)).all()
+    with pytest.raises(ValueError, match="--procedural-version must be 1, 2 or 3"):
+        job.Settings(procedural=2, procedural_version=4).validate()
 
 
 def _elevation_and_roll(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
