@@ -1,8 +1,8 @@
 """Procedural objects, version 3: machined assemblies of boxes, plates, rods, pins and discs.
 
-A body (a sharp box, a drum or disc, a rounded box or an L-shaped bracket) carries parts set at
-right angles on the faces of the parts before it: pins and rods standing out of a face, axles
-through a part, plates, blocks and discs on a face. Every part is turned by a multiple of 90 degrees
+A body (a sharp box, most often bar-like, a drum or disc, a rounded box or an L-shaped bracket) carries parts set at
+right angles on the faces of the parts before it: pins and rods standing out of a face, axles and
+square bars through a part, plates, blocks and discs on a face. Every part is turned by a multiple of 90 degrees
 about the face's normal, so the objects are boxy, carry thin features and are mostly asymmetric:
 their shape, not their paint, tells their orientation. Materials and finishes are version 2's; 70%
 of the objects use one material for every part.
@@ -40,7 +40,7 @@ def _body(rng: np.random.Generator) -> list[tuple[trimesh.Trimesh, np.ndarray, b
     """(local mesh, transform, whether its sides are round) of the body's one or two parts."""
     kind = str(rng.choice(["box", "drum", "rounded_box", "bracket"], p=[0.45, 0.2, 0.15, 0.2]))
     if kind == "box":
-        return [(_box(rng.uniform(0.3, 1.2, 3)), np.eye(4), False)]
+        return [(_box(rng.permutation([rng.uniform(0.6, 1.4), *rng.uniform(0.15, 0.7, 2)])), np.eye(4), False)]
     if kind == "drum":  # a disc when short, a drum when long
         return [(_cylinder(rng.uniform(0.2, 0.6), rng.uniform(0.08, 1.0)), np.eye(4), True)]
     if kind == "rounded_box":
@@ -80,11 +80,13 @@ def _attachment(rng: np.random.Generator, base: trimesh.Trimesh, round_sides: bo
     point[axis] = hi[axis] if sign > 0 else lo[axis]
     rotation = _face_frame(rng, axis, sign)
     normal = rotation[:, 2]
-    kind = str(rng.choice(["pin", "axle", "plate", "block", "disc"], p=[0.35, 0.15, 0.2, 0.15, 0.15]))
-    if kind == "axle":  # through the part, out of both faces
-        length = (hi - lo)[axis] + 2 * rng.uniform(0.1, 0.4)
+    kind = str(rng.choice(["pin", "axle", "bar", "plate", "block", "disc"], p=[0.25, 0.1, 0.25, 0.15, 0.15, 0.1]))
+    if kind in ("axle", "bar"):  # through the part, out of both faces
+        length = (hi - lo)[axis] + 2 * rng.uniform(0.1, 0.6)
         point[axis] = (lo + hi)[axis] / 2
-        return _cylinder(rng.uniform(0.03, 0.07), length), _placed(rotation, point), True
+        if kind == "axle":
+            return _cylinder(rng.uniform(0.03, 0.07), length), _placed(rotation, point), True
+        return _box([*rng.uniform(0.1, 0.35, 2), length]), _placed(rotation, point), False
     if kind == "pin":
         radius, height = rng.uniform(0.03, 0.08), rng.uniform(0.15, 0.6)
         mesh, round_part = _cylinder(radius, height), True
@@ -95,7 +97,7 @@ def _attachment(rng: np.random.Generator, base: trimesh.Trimesh, round_sides: bo
         height = rng.uniform(0.03, 0.08)
         mesh, round_part = _box([*rng.uniform(0.2, 0.8, 2), height]), False
     else:
-        extents = rng.uniform(0.1, 0.4, 3)
+        extents = rng.uniform(0.15, 0.5, 3)
         height = extents[2]
         mesh, round_part = _box(extents), False
     return mesh, _placed(rotation, point + normal * (height / 2 - _SINK)), round_part
