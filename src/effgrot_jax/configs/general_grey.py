@@ -18,6 +18,18 @@ the ones that miss: the net must read shape, not paint. Changes to general_reseg
 the four new caches 54 minutes, 2.2-2.9 s per object and cache; the 3,000 steps 15 min 23 s. On the tabletop
 rows of experiments/generalisation.py it moved the dev meshes +0.2 to +0.9 points Acc@15, within a 15-object row's
 noise, and cost the procedural photo row 1.0 / 0.8 / 0.3: not shipped; experiments/RESULTS.md, "Session 26".)
+
+Stage 7 (session 28) is this config with data_gen version 3's machined objects as a third folder:
+
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/v3_train300 --procedural-version 3 --procedural 300 \
+        --views 100 --size 64 --seed 40 --sphere-fraction 0.4 --workers 2
+    python -m effgrot_jax.train --config configs/general_grey.py \
+        --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300,~/.cache/effgrot_jax/data/v3_train300 \
+        --workdir ~/.cache/effgrot_jax/runs/general_machined
+
+(version 3's two caches 30 minutes, the 3,000 steps 24 minutes, beside a segmenter training). Dev meshes +1.8 / +1.7 /
++0.7 on black and +2.3 / +2.0 / +0.8 on photos, better on 10-11 of 15 objects at K = 16 and 32, still short of the
+targets; experiments/RESULTS.md, "Session 28".
 """
 
 import ml_collections

@@ -17,6 +17,10 @@ WORKDIR/segmenter OUT --symmetries 8``) the dev meshes' photo IoU goes 0.866 -> 
 36.1 / 52.2 / 60.8 -> 35.6 / 51.4 / 61.7, procedural 75.4 / 92.1 / 96.6 -> 75.2 / 91.6 / 96.1
 (Acc@15 at K = 16 / 32 / 64).
 Not shipped.
+
+Session 28 ran it with ``--config.data.stub_prob 0`` on data_gen version 3's machined objects as a third folder
+(``~/.cache/effgrot_jax/data/v3_train300``, the command in general_grey.py's docstring): validation IoU 0.922, the
+dev meshes' photo IoU 0.866 -> 0.885, about what the rods gave (experiments/RESULTS.md, "Session 28").
 """
 
 import ml_collections
