@@ -10,7 +10,7 @@ import argparse
 import sys
 
 from data_gen import bop, symmetries
-from data_gen.job import Settings, run
+from data_gen.job import PROCEDURAL_VERSIONS, Settings, run
 
 
 def parser() -> argparse.ArgumentParser:
@@ -25,7 +25,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--procedural-version",
         type=int,
-        choices=(1, 2, 3),
+        choices=PROCEDURAL_VERSIONS,
         default=d.procedural_version,
         help="procedural generator: 1 = textured primitives (the first training sets), "
         "2 = household-object-like parts and materials (default), 3 = machined assemblies of boxes, plates, rods and discs",
@@ -33,7 +33,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--texture-photos",
         metavar="DIR",
-        help="photos for versions 2 and 3's photographic textures (default: scikit-image's train photos)",
+        help="photos for the photographic textures of versions 2 and 3 (default: scikit-image's train photos)",
     )
     p.add_argument(
         "--sphere-fraction",

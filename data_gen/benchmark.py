@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from data_gen.job import Settings, run
+from data_gen.job import PROCEDURAL_VERSIONS, Settings, run
 
 
 def measure(settings: Settings, workers: int) -> tuple[float, float]:
@@ -36,7 +36,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--size", type=int, default=64)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--procedural-version", type=int, choices=(1, 2, 3), default=Settings.procedural_version)
+    parser.add_argument(
+        "--procedural-version", type=int, choices=PROCEDURAL_VERSIONS, default=Settings.procedural_version
+    )
     args = parser.parse_args(argv)
     if args.objects < args.workers + 2:
         parser.error("--objects must exceed --workers by at least 2 for a steady-state rate")

@@ -18,6 +18,7 @@ import numpy as np
 from data_gen import cameras, meshes, procedural, procedural_v2, procedural_v3, render, writer
 
 _SPLITS = ("train", "val", "test")
+PROCEDURAL_VERSIONS = (1, 2, 3)  # data_gen/procedural.py, procedural_v2.py, procedural_v3.py
 _SPLIT_STREAM = 0x5D117  # seeds the split permutation, apart from every object's stream
 _MANIFEST_INTERVAL_S = 5.0
 _MAX_CRASHES = 2  # an object in flight during this many worker crashes is recorded as failed
@@ -38,7 +39,7 @@ class Settings:
     up_axis: str = "z"
     procedural: int = 0
     procedural_version: int = 2
-    texture_photos: str | None = None  # versions 2 and 3's photographic textures; None: scikit-image's train photos
+    texture_photos: str | None = None  # photographic textures of versions 2 and 3; None: scikit-image's train photos
     sphere_fraction: float = 0.0  # objects (chosen by seed) viewed over the whole sphere with roll
     sphere_roll: float = 30.0
     meshes: str | None = None
@@ -67,7 +68,7 @@ class Settings:
             raise ValueError(f"--sphere-roll must be in [0, 180] degrees, got {self.sphere_roll}")
         if not 0.0 <= self.sphere_fraction <= 1.0:
             raise ValueError(f"--sphere-fraction must be in [0, 1], got {self.sphere_fraction}")
-        if self.procedural_version not in (1, 2, 3):
+        if self.procedural_version not in PROCEDURAL_VERSIONS:
             raise ValueError(f"--procedural-version must be 1, 2 or 3, got {self.procedural_version}")
         if self.texture_photos is not None and not Path(self.texture_photos).is_dir():
             raise ValueError(f"--texture-photos: {self.texture_photos} is not a folder")
