@@ -121,6 +121,15 @@ def _make_part(rng: np.random.Generator, anchor: np.ndarray, reach: float) -> tu
     return place_part(local, transform, texture, roughness=float(rng.uniform(0.4, 1.0)))
 
 
+def part_transform(rotation: np.ndarray, scale, translation) -> np.ndarray:
+    """The (4, 4) transform scaling a part by ``scale`` (a number or 3 per-axis factors), then turning it by
+    ``rotation`` (3, 3) and moving it by ``translation`` (3,)."""
+    transform = np.eye(4)
+    transform[:3, :3] = rotation @ np.diag(np.broadcast_to(np.asarray(scale, float), (3,)))
+    transform[:3, 3] = translation
+    return transform
+
+
 def place_part(
     local: trimesh.Trimesh, transform: np.ndarray, texture: np.ndarray, roughness: float, metallic: float = 0.0
 ) -> tuple[trimesh.Trimesh, Part]:

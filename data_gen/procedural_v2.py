@@ -22,6 +22,7 @@ from data_gen.procedural import (
     TEXTURE_SIZE,
     Part,
     normalise,
+    part_transform,
     place_part,
     procedural_texture,
 )
@@ -271,20 +272,13 @@ def _frame(z_axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], axis=1)
 
 
-def _transform(rotation: np.ndarray, scale, translation) -> np.ndarray:
-    transform = np.eye(4)
-    transform[:3, :3] = rotation @ np.diag(np.broadcast_to(np.asarray(scale, float), (3,)))
-    transform[:3, 3] = translation
-    return transform
-
-
 def _attach(rng: np.random.Generator, base: trimesh.Trimesh, local: trimesh.Trimesh, size: float) -> np.ndarray:
     """Transform placing ``local`` (scaled by ``size``) on a random surface point of ``base``,
     its z axis along the surface normal, sunk a little into it."""
     point, face = trimesh.sample.sample_surface(base, 1, seed=int(rng.integers(2**31)))
     normal = base.face_normals[face[0]]
     extent = size * (local.bounds[1, 2] - local.bounds[0, 2])
-    return _transform(_frame(normal, rng), size, point[0] + normal * (0.35 * extent))
+    return part_transform(_frame(normal, rng), size, point[0] + normal * (0.35 * extent))
 
 
 def _shapes(rng: np.random.Generator) -> list[tuple[trimesh.Trimesh, np.ndarray]]:
@@ -297,12 +291,12 @@ def _shapes(rng: np.random.Generator) -> list[tuple[trimesh.Trimesh, np.ndarray]
         if kind in ("cup", "can", "vase", "bottle") and rng.random() < 0.6:
             radius = body.vertices[:, :2].max() * 0.97
             arc = handle_arc(rng, height * rng.uniform(0.4, 0.7))
-            parts.append((arc, _transform(np.eye(3), 1.0, [radius, 0, rng.uniform(-0.1, 0.1) * height])))
+            parts.append((arc, part_transform(np.eye(3), 1.0, [radius, 0, rng.uniform(-0.1, 0.1) * height])))
         extras = int(rng.integers(0 if len(parts) > 1 else 1, 3))
     elif archetype == "tool":
         handle = lofted(rng)
         handle_length = rng.uniform(0.8, 1.4)
-        parts = [(handle, _transform(np.eye(3), [rng.uniform(0.5, 1), rng.uniform(0.5, 1), handle_length], 0))]
+        parts = [(handle, part_transform(np.eye(3), [rng.uniform(0.5, 1), rng.uniform(0.5, 1), handle_length], 0))]
         head = flat_part(rng) if rng.random() < 0.6 else _SHAPES[str(rng.choice(["rounded_box", "primitive"]))](rng)
         head_size = rng.uniform(0.5, 1.1)
         head_extent = head_size * (head.bounds[1] - head.bounds[0]).max()
@@ -311,16 +305,18 @@ def _shapes(rng: np.random.Generator) -> list[tuple[trimesh.Trimesh, np.ndarray]
             if rng.random() < 0.5
             else trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0])[:3, :3]
         )
-        parts.append((head, _transform(rotation, head_size, [0, 0, handle_length / 2 + 0.4 * head_extent])))
+        parts.append((head, part_transform(rotation, head_size, [0, 0, handle_length / 2 + 0.4 * head_extent])))
         extras = int(rng.integers(0, 2))
     elif archetype == "toy":
-        parts = [(blob(rng), _transform(_frame(rng.normal(size=3), rng), rng.uniform(0.8, 1.2), 0))]
+        parts = [(blob(rng), part_transform(_frame(rng.normal(size=3), rng), rng.uniform(0.8, 1.2), 0))]
         extras = int(rng.integers(1, 5))
     elif archetype == "box":
         parts = [(rounded_box(rng), np.eye(4))]
         extras = int(rng.integers(0, 4))
     else:
-        parts = [(_SHAPES[str(rng.choice(sorted(_SHAPES)))](rng), _transform(_frame(rng.normal(size=3), rng), 1.0, 0))]
+        parts = [
+            (_SHAPES[str(rng.choice(sorted(_SHAPES)))](rng), part_transform(_frame(rng.normal(size=3), rng), 1.0, 0))
+        ]
         extras = int(rng.integers(1, 6))
     extras = min(extras, 6 - len(parts))
     for _ in range(extras):

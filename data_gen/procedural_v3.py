@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from data_gen.procedural import Part, normalise, place_part
-from data_gen.procedural_v2 import _transform, random_finish, random_texture, rounded_box
+from data_gen.procedural import Part, normalise, part_transform, place_part
+from data_gen.procedural_v2 import random_finish, random_texture, rounded_box
 
 _SINK = 0.02  # how far an attached part reaches into the face it stands on
 _CYLINDER_SECTIONS = 20
@@ -45,7 +45,7 @@ def _body(rng: np.random.Generator) -> list[tuple[trimesh.Trimesh, np.ndarray, b
         (_box([base[0], base[1], thickness]), np.eye(4), False),
         (
             _box([thickness, base[1], upright]),
-            _transform(np.eye(3), 1.0, [(thickness - base[0]) / 2, 0.0, (upright + thickness) / 2 - _SINK]),
+            part_transform(np.eye(3), 1.0, [(thickness - base[0]) / 2, 0.0, (upright + thickness) / 2 - _SINK]),
             False,
         ),
     ]
@@ -78,8 +78,8 @@ def _attachment(rng: np.random.Generator, base: trimesh.Trimesh, round_sides: bo
         length = (hi - lo)[axis] + 2 * rng.uniform(0.1, 0.6)
         point[axis] = (lo + hi)[axis] / 2
         if kind == "axle":
-            return _cylinder(rng.uniform(0.03, 0.07), length), _transform(rotation, 1.0, point), True
-        return _box([*rng.uniform(0.1, 0.35, 2), length]), _transform(rotation, 1.0, point), False
+            return _cylinder(rng.uniform(0.03, 0.07), length), part_transform(rotation, 1.0, point), True
+        return _box([*rng.uniform(0.1, 0.35, 2), length]), part_transform(rotation, 1.0, point), False
     if kind == "pin":
         radius, height = rng.uniform(0.03, 0.08), rng.uniform(0.15, 0.6)
         mesh, round_part = _cylinder(radius, height), True
@@ -93,7 +93,7 @@ def _attachment(rng: np.random.Generator, base: trimesh.Trimesh, round_sides: bo
         extents = rng.uniform(0.15, 0.5, 3)
         height = extents[2]
         mesh, round_part = _box(extents), False
-    return mesh, _transform(rotation, 1.0, point + normal * (height / 2 - _SINK)), round_part
+    return mesh, part_transform(rotation, 1.0, point + normal * (height / 2 - _SINK)), round_part
 
 
 def make_object(rng: np.random.Generator, photos: list[np.ndarray]) -> list[Part]:
