@@ -3,8 +3,8 @@ whole-sphere views of version-1 objects. The training sets view version-1 object
 primitives of the procedural test sets) from the tabletop band only, and whole-sphere views are
 version-2 objects: 144 of the 660 objects. v1_sphere200 adds 200 version-1 objects seen from the
 whole sphere with roll +-30 deg, as the whole-sphere test set is, from another seed.
-Changes to general_resegmented.py: ``init.checkpoint`` is stage 5's net (pretrained/general; its
-segmenter stays segmenter_long.py's, pretrained/segmenter_long); the data paths below.
+Changes to general_resegmented.py: ``init.checkpoint`` is stage 5's net (pretrained/general then,
+general_v5 since session 29; its segmenter stays segmenter_long.py's, pretrained/segmenter_long); the data paths below.
 
     python -m data_gen render --out ~/.cache/effgrot_jax/data/v1_sphere200 --procedural-version 1 \\
         --procedural 200 --views 100 --size 64 --seed 50 --elevation -90 90 --roll 30 --workers 2
@@ -19,16 +19,12 @@ the whole-sphere rows gain 0.8-3.5 points at K = 32 and 64, and every row but on
 (experiments/RESULTS.md, "Session 12").
 """
 
-from pathlib import Path
-
 import ml_collections
 
 from effgrot_jax.configs import general_resegmented
 
-STAGE_5_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
-
 
 def get_config() -> ml_collections.ConfigDict:
     config = general_resegmented.get_config()
-    config.init.checkpoint = STAGE_5_MODEL
+    config.init.checkpoint = general_resegmented.STAGE_5_MODEL
     return config

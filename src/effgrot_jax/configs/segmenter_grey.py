@@ -1,6 +1,6 @@
 """segmenter_long.py's segmenter (pretrained/segmenter_long, shipped in pretrained/general until
 session 22) fine-tuned with grey objects on grey photos, the rest as segmenter_long.py; shipped in
-pretrained/general since session 23, at 8 symmetries:
+pretrained/general in sessions 23-28, at 8 symmetries (pretrained/general_v5 since session 29):
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_grey.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\
@@ -19,7 +19,7 @@ pretrained/segmenter_grey. In front of the shipped net with 8 symmetries
 (``attach-segmenter ... --symmetries 8``) the dev meshes' photo IoU goes 0.837 -> 0.866 and the
 procedural one 0.922 -> 0.940 (experiments/RESULTS.md, "Session 20"). Shipped as
 ``attach-segmenter src/effgrot_jax/pretrained/general src/effgrot_jax/pretrained/segmenter_grey
-src/effgrot_jax/pretrained/general --symmetries 8`` (experiments/RESULTS.md, "Session 23").
+src/effgrot_jax/pretrained/general --symmetries 8`` (now pretrained/general_v5) (experiments/RESULTS.md, "Session 23").
 """
 
 from pathlib import Path

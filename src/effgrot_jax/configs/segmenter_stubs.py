@@ -21,7 +21,8 @@ Not shipped.
 Session 28 ran it with ``--config.data.stub_prob 0`` on data_gen version 3's machined objects as a third folder
 (``~/.cache/effgrot_jax/data/v3_train300``, the command in general_grey.py's docstring): validation IoU 0.922, the
 dev meshes' photo IoU 0.866 -> 0.885, about what the rods gave; behind stage 7's net the dev photo row is
-40.2 / 55.0 / 64.7 (the default 36.1 / 52.2 / 60.8; its other rows not measured; experiments/RESULTS.md, "Session 28").
+40.2 / 55.0 / 64.7 (the default 36.1 / 52.2 / 60.8; experiments/RESULTS.md, "Session 28"). That run is segmenter_machined.py, shipped
+in session 29.
 """
 
 import ml_collections

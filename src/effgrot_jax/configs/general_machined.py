@@ -1,0 +1,34 @@
+"""Stage 7, the shipped default since session 29 (pretrained/general): general_grey.py (stage 5's net,
+pretrained/general_v5, fine-tuned on caches where 30% of the objects are grey, behind the grey segmenter)
+with data_gen version 3's machined objects (bars, drums, brackets carrying pins, axles, plates and blocks
+at right angles) as a third training folder; shipped behind segmenter_machined.py's segmenter, which
+was fine-tuned on the same three folders, at 8 symmetries. Changes to general_grey.py: ``data.path``.
+
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/v3_train300 --procedural-version 3 --procedural 300 \\
+        --views 100 --size 64 --seed 40 --sphere-fraction 0.4 --workers 2
+    python -m effgrot_jax.train --config configs/general_machined.py --workdir ~/.cache/effgrot_jax/runs/general_machined
+    python -m effgrot_jax.train_segmenter --config configs/segmenter_machined.py \\
+        --workdir ~/.cache/effgrot_jax/runs/segmenter_machined
+    python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_machined /tmp/stage7
+    python -m effgrot_jax.predictor attach-segmenter /tmp/stage7 ~/.cache/effgrot_jax/runs/segmenter_machined/segmenter \\
+        src/effgrot_jax/pretrained/general --symmetries 8
+    python -m effgrot_jax.predictor configure src/effgrot_jax/pretrained/general src/effgrot_jax/pretrained/general \\
+        --estimate checked_regression --inplane-aug auto --flag-threshold 57.4 --adapt-steps 200 --adapt-learning-rate 1e-4
+
+(versions 1 and 2's folders and the clutter pool as in general.py and general_clutter.py. Measured in session 28 on
+2 cores: the render 67 s, version 3's two caches 30 minutes, the 3,000 steps 24 minutes beside the segmenter's
+training, which took 92 minutes niced beside everything else. The flag threshold is the one trust_scores.py chose for
+the previous default, kept.) MEASURED
+"""
+
+import ml_collections
+
+from effgrot_jax.configs import general_grey
+
+TRAINING_DATA = ",".join(f"~/.cache/effgrot_jax/data/{name}" for name in ("v2_train360", "v1_train300", "v3_train300"))
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = general_grey.get_config()
+    config.data.path = TRAINING_DATA
+    return config
