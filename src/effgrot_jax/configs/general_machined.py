@@ -3,6 +3,7 @@ pretrained/general_v5, fine-tuned on caches where 30% of the objects are grey, b
 with data_gen version 3's machined objects (bars, drums, brackets carrying pins, axles, plates and blocks
 at right angles) as a third training folder; shipped behind segmenter_machined.py's segmenter, which
 was fine-tuned on the same three folders, at 8 symmetries. Changes to general_grey.py: ``data.path``.
+(The shipped predictor.json records its start model as pretrained/general: where stage 5 was when it trained.)
 
     python -m data_gen render --out ~/.cache/effgrot_jax/data/v3_train300 --procedural-version 3 --procedural 300 \\
         --views 100 --size 64 --seed 40 --sphere-fraction 0.4 --workers 2
@@ -18,7 +19,10 @@ was fine-tuned on the same three folders, at 8 symmetries. Changes to general_gr
 (versions 1 and 2's folders and the clutter pool as in general.py and general_clutter.py. Measured in session 28 on
 2 cores: the render 67 s, version 3's two caches 30 minutes, the 3,000 steps 24 minutes beside the segmenter's
 training, which took 92 minutes niced beside everything else. The flag threshold is the one trust_scores.py chose for
-the previous default, kept.) MEASURED
+the previous default, kept.) Acc@15 at K = 16 / 32 / 64 on experiments/generalisation.py's rows against the
+previous default (pretrained/general_v5): dev meshes on black 57.1 / 74.9 / 84.0 (55.1 / 73.7 / 84.2), on photos
+40.2 / 55.0 / 64.7 (36.1 / 52.2 / 60.8); procedural on black 83.9 / 97.6 / 99.8 (83.6 / 97.2 / 99.7), on photos
+75.6 / 92.6 / 97.0 (75.4 / 92.1 / 96.6); experiments/RESULTS.md, "Session 28" and "Session 29".
 """
 
 import ml_collections
