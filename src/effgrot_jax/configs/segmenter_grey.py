@@ -18,8 +18,9 @@ Measured (session 20, 2 cores to itself): 3,000 steps in 26 minutes; validation 
 pretrained/segmenter_grey. In front of the shipped net with 8 symmetries
 (``attach-segmenter ... --symmetries 8``) the dev meshes' photo IoU goes 0.837 -> 0.866 and the
 procedural one 0.922 -> 0.940 (experiments/RESULTS.md, "Session 20"). Shipped as
-``attach-segmenter src/effgrot_jax/pretrained/general src/effgrot_jax/pretrained/segmenter_grey
-src/effgrot_jax/pretrained/general --symmetries 8`` (now pretrained/general_v5) (experiments/RESULTS.md, "Session 23").
+``attach-segmenter src/effgrot_jax/pretrained/general_v5 src/effgrot_jax/pretrained/segmenter_grey
+src/effgrot_jax/pretrained/general_v5 --symmetries 8`` (the model was pretrained/general then; experiments/RESULTS.md,
+"Session 23").
 """
 
 from pathlib import Path
