@@ -69,7 +69,9 @@ class Settings:
         if not 0.0 <= self.sphere_fraction <= 1.0:
             raise ValueError(f"--sphere-fraction must be in [0, 1], got {self.sphere_fraction}")
         if self.procedural_version not in PROCEDURAL_VERSIONS:
-            raise ValueError(f"--procedural-version must be 1, 2 or 3, got {self.procedural_version}")
+            *earlier, last = PROCEDURAL_VERSIONS
+            choices = f"{', '.join(map(str, earlier))} or {last}"
+            raise ValueError(f"--procedural-version must be {choices}, got {self.procedural_version}")
         if self.texture_photos is not None and not Path(self.texture_photos).is_dir():
             raise ValueError(f"--texture-photos: {self.texture_photos} is not a folder")
         if not 0.0 <= self.distance_jitter < 1.0 or self.distance * (1.0 - self.distance_jitter) <= 1.0:
