@@ -6,7 +6,7 @@ The real meshes of experiments/generalisation.py render grey (mean channel sprea
 procedural test objects have 34-104; experiments/RESULTS.md "Session 20") and the dev-mesh rows are
 the ones that miss: the net must read shape, not paint. Changes to general_resegmented.py:
 - ``init.checkpoint``: stage 5 (pretrained/general_v5, its net);
-- ``segmenter.path``: segmenter_grey.py's export, the default's segmenter in sessions 23-28;
+- ``segmenter.path``: segmenter_grey.py's export, the default's segmenter in sessions 23-29;
 - ``data.grey_object_prob``: 0.3 (``latent_cache.object_colours``: drawn per object from its name,
   so its query and reference caches agree).
 
@@ -19,7 +19,7 @@ the four new caches 54 minutes, 2.2-2.9 s per object and cache; the 3,000 steps 
 rows of experiments/generalisation.py it moved the dev meshes +0.2 to +0.9 points Acc@15, within a 15-object row's
 noise, and cost the procedural photo row 1.0 / 0.8 / 0.3: not shipped; experiments/RESULTS.md, "Session 26".)
 
-Stage 7 (session 28, the default since session 29) is this config with data_gen version 3's machined objects as a
+Stage 7 (session 28, the default since session 30) is this config with data_gen version 3's machined objects as a
 third folder: configs/general_machined.py, with its commands and numbers.
 """
 

@@ -1,4 +1,4 @@
-"""Stage 7, the shipped default since session 29 (pretrained/general): general_grey.py (stage 5's net,
+"""Stage 7, the shipped default since session 30 (pretrained/general): general_grey.py (stage 5's net,
 pretrained/general_v5, fine-tuned on caches where 30% of the objects are grey, behind the grey segmenter)
 with data_gen version 3's machined objects (bars, drums, brackets carrying pins, axles, plates and blocks
 at right angles) as a third training folder; shipped behind segmenter_machined.py's segmenter, which

@@ -1,5 +1,5 @@
-"""Stage 5, the shipped default's net in sessions 10-28 (pretrained/general_v5 since session 29, behind
-segmenter_grey.py's segmenter as shipped in sessions 23-28; behind segmenter_long.py's until then): stage 4
+"""Stage 5, the shipped default's net in sessions 10-29 (pretrained/general_v5 since session 30, behind
+segmenter_grey.py's segmenter as shipped in sessions 23-29; behind segmenter_long.py's until then): stage 4
 (general_segmented.py) fine-tuned behind the longer-trained segmenter of segmenter_long.py, on new caches
 of that segmenter's output.
 Changes to general_segmented.py:

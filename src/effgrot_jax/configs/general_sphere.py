@@ -4,7 +4,7 @@ primitives of the procedural test sets) from the tabletop band only, and whole-s
 version-2 objects: 144 of the 660 objects. v1_sphere200 adds 200 version-1 objects seen from the
 whole sphere with roll +-30 deg, as the whole-sphere test set is, from another seed.
 Changes to general_resegmented.py: ``init.checkpoint`` is stage 5's net (pretrained/general then,
-general_v5 since session 29; its segmenter stays segmenter_long.py's, pretrained/segmenter_long); the data paths below.
+general_v5 since session 30; its segmenter stays segmenter_long.py's, pretrained/segmenter_long); the data paths below.
 
     python -m data_gen render --out ~/.cache/effgrot_jax/data/v1_sphere200 --procedural-version 1 \\
         --procedural 200 --views 100 --size 64 --seed 50 --elevation -90 90 --roll 30 --workers 2

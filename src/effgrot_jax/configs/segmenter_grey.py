@@ -1,6 +1,6 @@
 """segmenter_long.py's segmenter (pretrained/segmenter_long, shipped in pretrained/general until
 session 22) fine-tuned with grey objects on grey photos, the rest as segmenter_long.py; shipped in
-pretrained/general in sessions 23-28, at 8 symmetries (pretrained/general_v5 since session 29):
+pretrained/general in sessions 23-29, at 8 symmetries (pretrained/general_v5 since session 30):
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_grey.py \\
         --config.data.path ~/.cache/effgrot_jax/data/v2_train360,~/.cache/effgrot_jax/data/v1_train300 \\

@@ -1,4 +1,4 @@
-"""The shipped default's segmenter since session 29 (pretrained/segmenter_machined, in pretrained/general at 8
+"""The shipped default's segmenter since session 30 (pretrained/segmenter_machined, in pretrained/general at 8
 symmetries): segmenter_grey.py's segmenter fine-tuned 1,500 steps as segmenter_stubs.py does, without its rods
 and with data_gen version 3's machined objects as a third folder (general_machined.py's training data):
 

@@ -1,4 +1,4 @@
-"""segmenter_grey.py's segmenter (pretrained/segmenter_grey, the default's in sessions 23-28) fine-tuned with
+"""segmenter_grey.py's segmenter (pretrained/segmenter_grey, the default's in sessions 23-29) fine-tuned with
 thin rods drawn onto half the training objects (``augment.add_stubs``), the rest as segmenter_grey.py:
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_stubs.py \\
@@ -22,7 +22,7 @@ Session 28 ran it with ``--config.data.stub_prob 0`` on data_gen version 3's mac
 (``~/.cache/effgrot_jax/data/v3_train300``, the command in general_machined.py's docstring): validation IoU 0.922, the
 dev meshes' photo IoU 0.866 -> 0.885, about what the rods gave; behind stage 7's net the dev photo row is
 40.2 / 55.0 / 64.7 (the default 36.1 / 52.2 / 60.8; experiments/RESULTS.md, "Session 28"). That run is segmenter_machined.py, shipped
-in session 29.
+in session 30.
 """
 
 import ml_collections
