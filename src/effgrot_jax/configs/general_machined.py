@@ -22,7 +22,8 @@ training, which took 92 minutes niced beside everything else. The flag threshold
 the previous default, kept.) Acc@15 at K = 16 / 32 / 64 on experiments/generalisation.py's rows against the
 previous default (pretrained/general_v5): dev meshes on black 57.1 / 74.9 / 84.0 (55.1 / 73.7 / 84.2), on photos
 40.2 / 55.0 / 64.7 (36.1 / 52.2 / 60.8); procedural on black 83.9 / 97.6 / 99.8 (83.6 / 97.2 / 99.7), on photos
-75.6 / 92.6 / 97.0 (75.4 / 92.1 / 96.6); experiments/RESULTS.md, "Session 28" and "Session 29".
+75.6 / 92.6 / 97.0 (75.4 / 92.1 / 96.6); over the whole sphere on black 53.1 / 80.2 / 97.1 (51.9 / 79.9 / 97.0);
+experiments/RESULTS.md, "Session 28" to "Session 30".
 """
 
 import ml_collections
