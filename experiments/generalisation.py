@@ -13,6 +13,11 @@ killed run goes on where it stopped (at the object), from a copy of the checkpoi
 elsewhere too (the model is matched by its contents, :func:`model_digest`):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
+
+Rows run side by side (``--only``, each into its own ``--out-json``) come together with ``--merge``:
+
+    python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json \
+        --merge ~/runs/black.json ~/runs/photos.json
 """
 
 from __future__ import annotations
@@ -215,24 +220,43 @@ def run_paths(args) -> dict:
     }
 
 
-def resumed_results(args, settings: dict) -> tuple[dict, dict]:
-    """What ``--out-json`` holds, with ``--resume``: ``{label: results}`` of the finished conditions,
-    and ``{label: per-query errors}`` (:func:`protocol.per_query_errors`) of the finished objects of
-    the one under way. Raises where that file was written with other settings."""
+def reused_results(args, settings: dict) -> tuple[dict, dict]:
+    """What the run starts from: ``{label: results}`` of the finished conditions and ``{label:
+    per-query errors}`` (:func:`protocol.per_query_errors`) of the finished objects of unfinished
+    ones, from ``--out-json`` with ``--resume`` and from every ``--merge`` file (rows run side by
+    side into files of their own). Raises where one was written with other settings, or where two
+    hold the same condition with different results."""
     if args.resume and not args.out_json:
         raise ValueError("`--resume` reuses the results of `--out-json`: give it")
-    if not (args.resume and Path(args.out_json).exists()):
-        return {}, {}
-    saved = json.loads(Path(args.out_json).read_text())
+    missing = [path for path in args.merge if not Path(path).is_file()]
+    if missing:
+        raise ValueError(f"`--merge` files not found: {', '.join(missing)}")
+    resumed = [args.out_json] if args.resume and Path(args.out_json).exists() else []
+    done, unfinished = {}, {}
+    for path in [*resumed, *args.merge]:
+        file_done, file_unfinished = saved_results(path, settings, Path(args.data_root).expanduser())
+        for label, result in file_done.items():
+            if done.setdefault(label, result) != result:
+                raise ValueError(
+                    f"{label!r} is finished in two of {', '.join(resumed + args.merge)} with other results"
+                )
+        for label, by_k in file_unfinished.items():
+            for k, by_object in by_k.items():
+                unfinished.setdefault(label, {}).setdefault(k, {}).update(by_object)
+    return done, {label: errors for label, errors in unfinished.items() if label not in done}
+
+
+def saved_results(path: str, settings: dict, root: Path) -> tuple[dict, dict]:
+    """One results file's finished conditions and unfinished objects (see :func:`reused_results`),
+    those whose test set's symmetries changed since left out."""
+    saved = json.loads(Path(path).read_text())
     if saved.get("settings") != settings:
         changed = sorted(k for k in settings if saved.get("settings", {}).get(k) != settings[k])
-        raise ValueError(
-            f"`--out-json` {args.out_json} holds results of other settings ({', '.join(changed)}): not resumed"
-        )
+        raise ValueError(f"`{path}` holds results of other settings ({', '.join(changed)}): not reused")
     unfinished = {
         label: {int(k): _arrays(e) for k, e in by_k.items()} for label, by_k in saved.get("unfinished", {}).items()
     }
-    done, root = {}, Path(args.data_root).expanduser()
+    done = {}
     for condition in CONDITIONS:
         if condition.label not in saved["conditions"] and condition.label not in unfinished:
             continue
@@ -294,6 +318,13 @@ def main(argv: list[str]) -> dict:
         "--resume", action="store_true", help="reuse the conditions --out-json already holds for the same settings"
     )
     parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=[],
+        metavar="JSON",
+        help="also reuse the conditions of these --out-json files of the same settings (rows run side by side)",
+    )
+    parser.add_argument(
         "--onboard-symmetries",
         action="store_true",
         help="onboard symmetric objects (the test set's models_info.json) with their symmetries; own section",
@@ -306,7 +337,7 @@ def main(argv: list[str]) -> dict:
     predictor = load_predictor(args)
     conditions = select_conditions(args.only)
     settings, paths = run_settings(args, predictor, refs), run_paths(args)
-    done, unfinished = resumed_results(args, settings)
+    done, unfinished = reused_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
 
     results = {}
@@ -349,6 +380,9 @@ def main(argv: list[str]) -> dict:
             done[condition.label] = results[condition.label]
             record = {"settings": settings, "paths": paths, "conditions": done}
             files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
+    if args.out_json and args.merge:  # the merged conditions, reused only, are written too
+        record = {"settings": settings, "paths": paths, "conditions": done}
+        files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
     policy = predictor.inplane_policy(args.inplane_aug)
     photo_words = {

@@ -590,6 +590,36 @@ def test_generalisation_scores_symmetric_objects_and_recomputes_when_their_symme
     assert len(section_tables(workspace, "generalisation_onboard_symmetries")) == 1
 
 
+def test_generalisation_merges_rows_run_side_by_side_into_one_file(workspace, trained, tmp_path, monkeypatch):
+    generalisation = script("generalisation")
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4")
+    (tmp_path / "data" / "procedural_sphere_test").symlink_to(workspace["test"])
+    black = ["--only", "procedural, tabletop, black; whole sphere, roll +-30, black"]
+    sides = {}
+    for label in ("procedural, tabletop, black", "procedural, whole sphere, roll +-30, black"):
+        side = tmp_path / f"{len(sides)}.json"
+        sides[label] = generalisation.main([*args, "--out-json", str(side), "--only", label])[label]
+
+    def no_evaluation(*_, **__):
+        raise AssertionError("a merged condition was evaluated again")
+
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", no_evaluation)
+    merge = ["--merge", *(str(tmp_path / f"{i}.json") for i in range(2))]
+    assert generalisation.main([*args, *black, *merge]) == sides
+    assert json.loads(out.read_text())["conditions"] == sides
+    assert generalisation.main([*args, *black, *merge]) == sides  # resumed and merged: the same rows agree
+    with pytest.raises(ValueError, match="not found: nowhere.json"):
+        generalisation.main([*args, "--merge", "nowhere.json"])
+    fresh = [a for a in args if a != "--resume"]  # so that the merge file is the one compared
+    with pytest.raises(ValueError, match=r"0.json. holds results of other settings \(seed\)"):
+        generalisation.main([*fresh, "--seed", "1", "--merge", str(tmp_path / "0.json")])
+    altered = json.loads((tmp_path / "0.json").read_text())
+    altered["conditions"]["procedural, tabletop, black"]["objects"] += 1
+    (tmp_path / "other.json").write_text(json.dumps(altered))
+    with pytest.raises(ValueError, match="finished in two of"):
+        generalisation.main([*args, "--merge", str(tmp_path / "0.json"), str(tmp_path / "other.json")])
+
+
 def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, trained, tmp_path, monkeypatch):
     generalisation = script("generalisation")
     args, out = resumed_run_args(workspace, trained, tmp_path, "4,8")
