@@ -107,17 +107,18 @@ def _box_uvs(local_corners: np.ndarray, local_face_normals: np.ndarray, bounds: 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
-    return trimesh.transformations.quaternion_matrix(q / np.linalg.norm(q))
+    return trimesh.transformations.quaternion_matrix(q / np.linalg.norm(q))[:3, :3]
 
 
 def _make_part(rng: np.random.Generator, anchor: np.ndarray, reach: float) -> tuple[trimesh.Trimesh, Part]:
     kind = rng.choice(sorted(PRIMITIVES))
     local = PRIMITIVES[kind](rng)
     scale = rng.uniform(0.3, 1.0, 3)
-    transform = _random_rotation(rng) @ np.diag(np.append(scale, 1.0))
+    rotation = _random_rotation(rng)
     direction = rng.normal(size=3)
-    transform[:3, 3] = anchor + reach * rng.uniform(0.3, 0.8) * direction / np.linalg.norm(direction)
+    offset = anchor + reach * rng.uniform(0.3, 0.8) * direction / np.linalg.norm(direction)
     texture = procedural_texture(rng)
+    transform = part_transform(rotation, scale, offset)
     return place_part(local, transform, texture, roughness=float(rng.uniform(0.4, 1.0)))
 
 
