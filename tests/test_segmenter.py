@@ -200,3 +200,28 @@ def test_training_refuses_bad_settings(tmp_path, tiny_renders):
     with pytest.raises(ValueError, match=r"stub_prob` must be in \[0, 1\]"):
         train_segmenter.train_and_evaluate(config, tmp_path / "f")
     assert not (tmp_path / "f").exists()
+    config = _smoke_config(str(tiny_renders), 4)
+    config.train.thin_weight = -1.0
+    with pytest.raises(ValueError, match="thin_weight"):
+        train_segmenter.train_and_evaluate(config, tmp_path / "g")
+
+
+def test_thin_parts_are_the_rods_an_opening_removes():
+    masks = np.zeros((1, 32, 32), np.float32)
+    masks[0, 8:24, 8:24] = 1.0  # a 16 px block
+    masks[0, 15:17, 24:31] = 1.0  # a 2 px rod out of its side
+    thin = np.asarray(train_segmenter.thin_parts(masks))
+    chex.assert_shape(thin, masks.shape)
+    assert thin[0, 15:17, 24:31].all() and thin[0, 8:24, 8:24].sum() == 0 == thin[0, :15].sum()
+
+
+def test_thin_weight_raises_the_loss_where_the_rods_are_missed(seg):
+    images = np.random.default_rng(0).uniform(size=(2, 16, 16, 3)).astype(np.float32)
+    masks = np.zeros((2, 16, 16), np.float32)
+    masks[:, 4:12, 4:12] = 1.0
+    masks[:, 7:9, 12:16] = 1.0
+    background_only = _with_output_bias(seg, -1.0)
+    plain, weighted = (
+        float(train_segmenter.loss_fn(WIDTHS, background_only.variables, images, masks, w)) for w in (0.0, 4.0)
+    )
+    assert weighted > plain

@@ -76,9 +76,24 @@ def batch(
     return images.astype(np.float32) / 255.0, masks
 
 
-def loss_fn(widths, variables, images, masks) -> jax.Array:
+THIN_PX = 5  # parts narrower than this many pixels are "thin" (:func:`thin_parts`)
+
+
+def thin_parts(masks: jax.Array, width: int = THIN_PX) -> jax.Array:
+    """(B, S, S) the foreground of ``masks`` (B, S, S) that an opening by a ``width`` px square
+    removes: pins, rods and edges narrower than ``width``."""
+    window, strides = (1, width, width), (1, 1, 1)
+    eroded = jax.lax.reduce_window(masks, jnp.inf, jax.lax.min, window, strides, "SAME")
+    opened = jax.lax.reduce_window(eroded, -jnp.inf, jax.lax.max, window, strides, "SAME")
+    return jnp.clip(masks - opened, 0.0, 1.0)
+
+
+def loss_fn(widths, variables, images, masks, thin_weight: float = 0.0) -> jax.Array:
+    """Binary cross-entropy plus Dice; with ``thin_weight`` the cross-entropy of :func:`thin_parts`'
+    pixels counts ``1 + thin_weight`` times (normalised, so the loss stays on the same scale)."""
     logits = segmenter.logits(widths, variables, images)
-    bce = optax.sigmoid_binary_cross_entropy(logits, masks).mean()
+    weights = 1.0 + thin_weight * thin_parts(masks)
+    bce = (weights * optax.sigmoid_binary_cross_entropy(logits, masks)).sum() / weights.sum()
     p = jax.nn.sigmoid(logits)
     dice = 1.0 - (2.0 * (p * masks).sum((1, 2)) + 1.0) / (p.sum((1, 2)) + masks.sum((1, 2)) + 1.0)
     return bce + dice.mean()
@@ -103,6 +118,8 @@ def train_and_evaluate(config, workdir) -> Path:
     for name in ("grey_object_prob", "stub_prob"):
         if not 0 <= config.data[name] <= 1:
             raise ValueError(f"`data.{name}` must be in [0, 1], got {config.data[name]}")
+    if config.train.thin_weight < 0:
+        raise ValueError(f"`train.thin_weight` must be >= 0, got {config.train.thin_weight}")
     if config.data.val_objects < 1:
         raise ValueError(f"`data.val_objects` must be >= 1 (held out for validation), got {config.data.val_objects}")
     widths = tuple(config.widths)
@@ -143,7 +160,9 @@ def train_and_evaluate(config, workdir) -> Path:
 
     @jax.jit
     def train_step(state: SegState, images, masks):
-        loss, grads = jax.value_and_grad(lambda v: loss_fn(widths, v, images, masks))(state.variables)
+        loss, grads = jax.value_and_grad(lambda v: loss_fn(widths, v, images, masks, config.train.thin_weight))(
+            state.variables
+        )
         updates, opt_state = optimizer.update(grads, state.opt_state, state.variables)
         return SegState(state.step + 1, optax.apply_updates(state.variables, updates), opt_state), loss
 

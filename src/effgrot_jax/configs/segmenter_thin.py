@@ -1,0 +1,23 @@
+"""The shipped segmenter (segmenter_machined.py's, pretrained/segmenter_machined) fine-tuned 1,500 more steps with
+the cross-entropy of thin parts' pixels (narrower than ``train_segmenter.THIN_PX``) weighted 5 times, the rest as
+segmenter_machined.py:
+
+    python -m effgrot_jax.train_segmenter --config configs/segmenter_thin.py \\
+        --workdir ~/.cache/effgrot_jax/runs/segmenter_thin
+
+Why: on the dev meshes' photos the segmenter drops the pins, axles and stubs (2-6 px across) of the random_urdfs
+shapes (experiments/RESULTS.md, "Session 27"), and the dev photo row is the furthest from its target. Drawing rods
+(segmenter_stubs.py) and machined training objects (segmenter_machined.py) each raised the dev photo IoU by
+about 0.02; here the loss itself asks for the thin parts. Still procedural objects and training photos only.
+"""
+
+import ml_collections
+
+from effgrot_jax.configs import segmenter_machined
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = segmenter_machined.get_config()
+    config.init.checkpoint = segmenter_machined.SEGMENTER
+    config.train.thin_weight = 4.0  # a thin pixel counts 1 + 4 times
+    return config
