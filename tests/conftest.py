@@ -7,11 +7,26 @@ under the view's rotation, painted far to near, so the image depends on the whol
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+
+REAL_WEIGHTS = Path(
+    os.environ.get("EFFGROT_WEIGHTS_DIR") or Path(__file__).resolve().parents[1] / ".." / "shared" / "weights"
+)
+
+
+@pytest.fixture
+def real_taef2(monkeypatch) -> Path:
+    """The folder of the real TAEF2 weights, named by ``$EFFGROT_WEIGHTS_DIR`` for the test (the
+    shipped models need them); the test is skipped where they are absent."""
+    if not (REAL_WEIGHTS / "taef2_encoder.pth").is_file():
+        pytest.skip(f"real TAEF2 weights absent: no {REAL_WEIGHTS / 'taef2_encoder.pth'}")
+    monkeypatch.setenv("EFFGROT_WEIGHTS_DIR", str(REAL_WEIGHTS))
+    return REAL_WEIGHTS
 
 
 def _random_rotations_np(rng: np.random.Generator, n: int) -> np.ndarray:

@@ -55,6 +55,7 @@ def _predict_errors(object_dir, photos_dir, R_true, tmp_path, convention="opencv
     return np.degrees(np.diag(rotations.pairwise_angles_np(R, R_true)))
 
 
+@pytest.mark.usefixtures("real_taef2")
 def test_onboard_from_mesh_then_predict_held_back_views(mug, tmp_path):
     object_dir = onboard.main(
         ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "48", "--elevation", "0", "60"]
@@ -71,6 +72,7 @@ def test_onboard_from_mesh_then_predict_held_back_views(mug, tmp_path):
     )
 
 
+@pytest.mark.usefixtures("real_taef2")
 def test_onboard_from_colmap_model_then_predict(mug, tmp_path):
     R, t, K = own_object.write_photos(mug, tmp_path / "project", 40, seed=7)
     model = tmp_path / "project" / "sparse" / "0"
@@ -106,6 +108,7 @@ def test_predict_refuses_a_missing_image_before_any_work(tmp_path, capsys):
         predict.main(["--object", str(tmp_path), "--image", str(tmp_path / "nope.png")])
 
 
+@pytest.mark.usefixtures("real_taef2")
 def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tmp_path):
     with pytest.raises(SystemExit, match="steps"):
         onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--adapt-steps", "-1"])
@@ -123,6 +126,7 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
         np.testing.assert_array_equal(again.onboarded.params[key]["kernel"], loaded.onboarded.params[key]["kernel"])
 
 
+@pytest.mark.usefixtures("real_taef2")
 def test_onboard_a_symmetric_object_labels_its_references_by_their_canonical_equivalents(mug, tmp_path):
     about_z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
     (tmp_path / "sym.json").write_text(json.dumps(about_z))
