@@ -9,6 +9,11 @@ Why: on the dev meshes' photos the segmenter drops the pins, axles and stubs (2-
 shapes (experiments/RESULTS.md, "Session 27"), and the dev photo row is the furthest from its target. Drawing rods
 (segmenter_stubs.py) and machined training objects (segmenter_machined.py) each raised the dev photo IoU by
 about 0.02; here the loss itself asks for the thin parts. Still procedural objects and training photos only.
+
+Measured (session 31, 2 cores beside other jobs): 23 minutes, validation IoU 0.922 (segmenter_machined 0.922); in front
+of the shipped net at 8 symmetries the dev meshes' photo IoU 0.885 -> 0.891 (experiments/segmenter_iou.py), and the dev
+photo row on its first 8 objects 37.0 / 52.4 / 62.4 -> 36.7 / 51.9 / 60.2 (Acc@15 at K = 16 / 32 / 64; better / worse on
+3 / 4, 4 / 4, 1 / 5 objects). Not shipped: experiments/RESULTS.md, "Session 31".
 """
 
 import ml_collections
