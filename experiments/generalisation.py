@@ -345,7 +345,7 @@ def main(argv: list[str]) -> dict:
         print(f"== {condition.label}", file=sys.stderr)
         if condition.label in done:
             results[condition.label] = done[condition.label]
-            print(f"reused from {args.out_json}", file=sys.stderr)
+            print("reused (--out-json with --resume, or --merge)", file=sys.stderr)
             continue
         symmetries = symmetries_digest(folders[condition.data])
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)

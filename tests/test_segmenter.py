@@ -204,6 +204,7 @@ def test_training_refuses_bad_settings(tmp_path, tiny_renders):
     config.train.thin_weight = -1.0
     with pytest.raises(ValueError, match="thin_weight"):
         train_segmenter.train_and_evaluate(config, tmp_path / "g")
+    assert not (tmp_path / "g").exists()
 
 
 def test_thin_parts_are_the_rods_an_opening_removes():
@@ -213,6 +214,8 @@ def test_thin_parts_are_the_rods_an_opening_removes():
     thin = np.asarray(train_segmenter.thin_parts(masks))
     chex.assert_shape(thin, masks.shape)
     assert thin[0, 15:17, 24:31].all() and thin[0, 8:24, 8:24].sum() == 0 == thin[0, :15].sum()
+    with pytest.raises(ValueError, match="odd width"):
+        train_segmenter.thin_parts(masks, 4)
 
 
 def test_thin_weight_raises_the_loss_where_the_rods_are_missed(seg):
@@ -225,3 +228,9 @@ def test_thin_weight_raises_the_loss_where_the_rods_are_missed(seg):
         float(train_segmenter.loss_fn(WIDTHS, background_only.variables, images, masks, w)) for w in (0.0, 4.0)
     )
     assert weighted > plain
+    logits = segmenter.logits(WIDTHS, background_only.variables, images)
+    dice = 1.0 - (2.0 * (jax.nn.sigmoid(logits) * masks).sum((1, 2)) + 1.0) / (
+        jax.nn.sigmoid(logits).sum((1, 2)) + masks.sum((1, 2)) + 1.0
+    )
+    unweighted = float(train_segmenter.optax.sigmoid_binary_cross_entropy(logits, masks).mean() + dice.mean())
+    assert plain == pytest.approx(unweighted, rel=1e-5)  # weight 0: the loss of the segmenters trained before it

@@ -4,7 +4,8 @@ configs/segmenter.py --config.data.path DIR[,DIR...] --workdir runs/segmenter``.
 Every step draws ``batch_size`` stored views (masks from their alpha), composites them on
 ``background_mix`` backgrounds and applies ``corruption`` (augment.py), on the CPU with a numpy
 Generator seeded by (seed, step): the same command gives the same curve, and a rerun resumes
-from the latest checkpoint. Loss: per-pixel binary cross-entropy plus soft Dice. ``init.checkpoint`` (a folder with a
+from the latest checkpoint. Loss: per-pixel binary cross-entropy (thin parts' pixels weighted by
+``train.thin_weight``, :func:`thin_parts`) plus soft Dice. ``init.checkpoint`` (a folder with a
 saved segmenter, e.g. a model folder) starts from that segmenter instead of a random one. The trained
 segmenter is written to ``WORKDIR/segmenter`` (segmenter.save); ``predictor attach-segmenter``
 puts it into a model folder.
@@ -81,7 +82,10 @@ THIN_PX = 5  # parts narrower than this many pixels are "thin" (:func:`thin_part
 
 def thin_parts(masks: jax.Array, width: int = THIN_PX) -> jax.Array:
     """(B, S, S) the foreground of ``masks`` (B, S, S) that an opening by a ``width`` px square
-    removes: pins, rods and edges narrower than ``width``."""
+    removes: pins, rods and edges narrower than ``width`` (odd, so the opening does not shift). Beyond the
+    crop counts as foreground, so a part cut by the crop's edge is thin only if it is thin inside."""
+    if width % 2 == 0:
+        raise ValueError(f"thin_parts needs an odd width, got {width}")
     window, strides = (1, width, width), (1, 1, 1)
     eroded = jax.lax.reduce_window(masks, jnp.inf, jax.lax.min, window, strides, "SAME")
     opened = jax.lax.reduce_window(eroded, -jnp.inf, jax.lax.max, window, strides, "SAME")

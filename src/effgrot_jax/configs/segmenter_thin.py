@@ -1,6 +1,6 @@
 """The shipped segmenter (segmenter_machined.py's, pretrained/segmenter_machined) fine-tuned 1,500 more steps with
 the cross-entropy of thin parts' pixels (narrower than ``train_segmenter.THIN_PX``) weighted 5 times, the rest as
-segmenter_machined.py:
+segmenter_machined.py (the parts the session-27 look found were 2-6 px across; this weights those under 5 px):
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_thin.py \\
         --workdir ~/.cache/effgrot_jax/runs/segmenter_thin
@@ -12,8 +12,8 @@ about 0.02; here the loss itself asks for the thin parts. Still procedural objec
 
 Measured (session 31, 2 cores beside other jobs): 23 minutes, validation IoU 0.922 (segmenter_machined 0.922); in front
 of the shipped net at 8 symmetries the dev meshes' photo IoU 0.885 -> 0.891 (experiments/segmenter_iou.py), and the dev
-photo row on its first 8 objects 37.0 / 52.4 / 62.4 -> 36.7 / 51.9 / 60.2 (Acc@15 at K = 16 / 32 / 64; better / worse on
-3 / 4, 4 / 4, 1 / 5 objects). Not shipped: experiments/RESULTS.md, "Session 31".
+photo row on its first 9 objects 36.9 / 52.9 / 63.0 -> 36.4 / 51.4 / 60.7 (Acc@15 at K = 16 / 32 / 64; better / worse on
+3 / 5, 4 / 5, 1 / 6 objects). Not shipped: experiments/RESULTS.md, "Session 31".
 """
 
 import ml_collections
