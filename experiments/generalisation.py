@@ -232,14 +232,14 @@ def reused_results(args, settings: dict) -> tuple[dict, dict]:
     if missing:
         raise ValueError(f"`--merge` files not found: {', '.join(missing)}")
     resumed = [args.out_json] if args.resume and Path(args.out_json).exists() else []
-    done, unfinished = {}, {}
+    root = Path(args.data_root).expanduser()
+    done, unfinished, origin = {}, {}, {}
     for path in [*resumed, *args.merge]:
-        file_done, file_unfinished = saved_results(path, settings, Path(args.data_root).expanduser())
+        file_done, file_unfinished = saved_results(path, settings, root)
         for label, result in file_done.items():
             if done.setdefault(label, result) != result:
-                raise ValueError(
-                    f"{label!r} is finished in two of {', '.join(resumed + args.merge)} with other results"
-                )
+                raise ValueError(f"{label!r} is finished in two of {origin[label]} and {path} with other results")
+            origin.setdefault(label, path)
         for label, by_k in file_unfinished.items():
             for k, by_object in by_k.items():
                 unfinished.setdefault(label, {}).setdefault(k, {}).update(by_object)
@@ -340,6 +340,11 @@ def main(argv: list[str]) -> dict:
     done, unfinished = reused_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
 
+    def write_finished():
+        if args.out_json:
+            record = {"settings": settings, "paths": paths, "conditions": done}
+            files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
+
     results = {}
     for condition in conditions:
         print(f"== {condition.label}", file=sys.stderr)
@@ -376,13 +381,10 @@ def main(argv: list[str]) -> dict:
             "symmetries": symmetries,
         }
         print(table(results, refs), file=sys.stderr)
-        if args.out_json:
-            done[condition.label] = results[condition.label]
-            record = {"settings": settings, "paths": paths, "conditions": done}
-            files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
-    if args.out_json and args.merge:  # the merged conditions, reused only, are written too
-        record = {"settings": settings, "paths": paths, "conditions": done}
-        files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
+        done[condition.label] = results[condition.label]
+        write_finished()
+    if args.merge:  # the merged conditions, reused only, are written too
+        write_finished()
 
     policy = predictor.inplane_policy(args.inplane_aug)
     photo_words = {

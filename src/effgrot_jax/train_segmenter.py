@@ -96,8 +96,12 @@ def loss_fn(widths, variables, images, masks, thin_weight: float = 0.0) -> jax.A
     """Binary cross-entropy plus Dice; with ``thin_weight`` the cross-entropy of :func:`thin_parts`'
     pixels counts ``1 + thin_weight`` times (normalised, so the loss stays on the same scale)."""
     logits = segmenter.logits(widths, variables, images)
-    weights = 1.0 + thin_weight * thin_parts(masks)
-    bce = (weights * optax.sigmoid_binary_cross_entropy(logits, masks)).sum() / weights.sum()
+    bce = optax.sigmoid_binary_cross_entropy(logits, masks)
+    if thin_weight:  # a Python number: decided once, at tracing
+        weights = 1.0 + thin_weight * thin_parts(masks)
+        bce = (weights * bce).sum() / weights.sum()
+    else:
+        bce = bce.mean()
     p = jax.nn.sigmoid(logits)
     dice = 1.0 - (2.0 * (p * masks).sum((1, 2)) + 1.0) / (p.sum((1, 2)) + masks.sum((1, 2)) + 1.0)
     return bce + dice.mean()

@@ -10,7 +10,7 @@ shapes (experiments/RESULTS.md, "Session 27"), and the dev photo row is the furt
 (segmenter_stubs.py) and machined training objects (segmenter_machined.py) each raised the dev photo IoU by
 about 0.02; here the loss itself asks for the thin parts. Still procedural objects and training photos only.
 
-Measured (session 31, 2 cores beside other jobs): 23 minutes, validation IoU 0.922 (segmenter_machined 0.922); in front
+Measured (session 31, 2 cores beside other jobs): 27 minutes, validation IoU 0.922 (segmenter_machined 0.922); in front
 of the shipped net at 8 symmetries the dev meshes' photo IoU 0.885 -> 0.891 (experiments/segmenter_iou.py), and the dev
 photo row on its first 9 objects 36.9 / 52.9 / 63.0 -> 36.4 / 51.4 / 60.7 (Acc@15 at K = 16 / 32 / 64; better / worse on
 3 / 5, 4 / 5, 1 / 6 objects). Not shipped: experiments/RESULTS.md, "Session 31".
