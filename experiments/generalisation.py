@@ -220,14 +220,23 @@ def run_paths(args) -> dict:
     }
 
 
+class Unfinished(NamedTuple):
+    """A condition's finished objects: ``{k: {object: per-query errors}}`` and the symmetries digest
+    (:func:`symmetries_digest`) of the test set they were scored on."""
+
+    symmetries: str | None
+    errors: dict
+
+
 def reused_results(args, settings: dict) -> tuple[dict, dict]:
     """What the run starts from: ``{label: results}`` of the finished conditions and ``{label:
-    per-query errors}`` (:func:`protocol.per_query_errors`) of the finished objects of unfinished
+    Unfinished}`` (errors of :func:`protocol.per_query_errors`) of the finished objects of unfinished
     ones, from ``--out-json`` with ``--resume`` and from every ``--merge`` file (rows run side by
     side into files of their own). Raises where one was written with other settings, or where two
-    hold the same condition with different results."""
-    if args.resume and not args.out_json:
-        raise ValueError("`--resume` reuses the results of `--out-json`: give it")
+    hold the same condition with different results or digests."""
+    for flag, given in (("--resume", args.resume), ("--merge", args.merge)):
+        if given and not args.out_json:
+            raise ValueError(f"`{flag}` reuses and writes the results of `--out-json`: give it")
     missing = [path for path in args.merge if not Path(path).is_file()]
     if missing:
         raise ValueError(f"`--merge` files not found: {', '.join(missing)}")
@@ -240,34 +249,44 @@ def reused_results(args, settings: dict) -> tuple[dict, dict]:
             if done.setdefault(label, result) != result:
                 raise ValueError(f"{label!r} is finished in two of {origin[label]} and {path} with other results")
             origin.setdefault(label, path)
-        for label, by_k in file_unfinished.items():
-            for k, by_object in by_k.items():
-                unfinished.setdefault(label, {}).setdefault(k, {}).update(by_object)
-    return done, {label: errors for label, errors in unfinished.items() if label not in done}
+        for label, found in file_unfinished.items():
+            known = unfinished.setdefault(label, Unfinished(found.symmetries, {}))
+            if known.symmetries != found.symmetries:
+                raise ValueError(f"{label!r} is unfinished in two of {origin[label]} and {path} on other symmetries")
+            origin.setdefault(label, path)
+            for k, by_object in found.errors.items():
+                known.errors.setdefault(k, {}).update(by_object)
+    return done, {label: found for label, found in unfinished.items() if label not in done}
 
 
 def saved_results(path: str, settings: dict, root: Path) -> tuple[dict, dict]:
-    """One results file's finished conditions and unfinished objects (see :func:`reused_results`),
-    those whose test set's symmetries changed since left out."""
+    """One results file's finished conditions, those whose test set's symmetries changed since left
+    out, and its :class:`Unfinished` ones (their symmetries are checked where the test set is sure to
+    be there, before the condition runs)."""
     saved = json.loads(Path(path).read_text())
-    if saved.get("settings") != settings:
-        changed = sorted(k for k in settings if saved.get("settings", {}).get(k) != settings[k])
+    saved_settings = saved.get("settings", {})
+    if saved_settings != settings:
+        changed = sorted(k for k in {*settings, *saved_settings} if saved_settings.get(k) != settings.get(k))
         raise ValueError(f"`{path}` holds results of other settings ({', '.join(changed)}): not reused")
+    digests = saved.get("unfinished_symmetries", {})
+    if not isinstance(digests, dict):  # files written before session 32: one unfinished condition, one digest
+        digests = dict.fromkeys(saved.get("unfinished", {}), digests)
     unfinished = {
-        label: {int(k): _arrays(e) for k, e in by_k.items()} for label, by_k in saved.get("unfinished", {}).items()
+        label: Unfinished(digests.get(label), {int(k): _arrays(e) for k, e in by_k.items()})
+        for label, by_k in saved.get("unfinished", {}).items()
     }
     done = {}
     for condition in CONDITIONS:
-        if condition.label not in saved["conditions"] and condition.label not in unfinished:
+        if condition.label not in saved["conditions"]:
             continue
-        digest = symmetries_digest(root / condition.data)
-        if condition.label in saved["conditions"]:
-            if saved["conditions"][condition.label].get("symmetries") == digest:
-                done[condition.label] = saved["conditions"][condition.label]
-            else:
-                print(f"{condition.label}: its test set's symmetries changed, computed again", file=sys.stderr)
-        elif saved.get("unfinished_symmetries") != digest:
-            del unfinished[condition.label]
+        folder = root / condition.data
+        if not folder.is_dir():
+            print(f"{condition.label}: its test set {folder} is not here, saved results kept", file=sys.stderr)
+            done[condition.label] = saved["conditions"][condition.label]
+        elif saved["conditions"][condition.label].get("symmetries") == symmetries_digest(folder):
+            done[condition.label] = saved["conditions"][condition.label]
+        else:
+            print(f"{condition.label}: its test set's symmetries changed, computed again", file=sys.stderr)
     return done, unfinished
 
 
@@ -322,7 +341,8 @@ def main(argv: list[str]) -> dict:
         nargs="+",
         default=[],
         metavar="JSON",
-        help="also reuse the conditions of these --out-json files of the same settings (rows run side by side)",
+        help="also reuse the conditions of these --out-json files of the same settings (rows run side by side), "
+        "and write them all into --out-json",
     )
     parser.add_argument(
         "--onboard-symmetries",
@@ -340,10 +360,15 @@ def main(argv: list[str]) -> dict:
     done, unfinished = reused_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
 
-    def write_finished():
-        if args.out_json:
-            record = {"settings": settings, "paths": paths, "conditions": done}
-            files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
+    def write_record():
+        """Every finished condition and every unfinished one's finished objects, run or reused."""
+        if not args.out_json:
+            return
+        record = {"settings": settings, "paths": paths, "conditions": done}
+        if unfinished:
+            record["unfinished"] = {label: _lists(found.errors) for label, found in unfinished.items()}
+            record["unfinished_symmetries"] = {label: found.symmetries for label, found in unfinished.items()}
+        files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
     results = {}
     for condition in conditions:
@@ -353,26 +378,22 @@ def main(argv: list[str]) -> dict:
             print("reused (--out-json with --resume, or --merge)", file=sys.stderr)
             continue
         symmetries = symmetries_digest(folders[condition.data])
+        if unfinished.get(condition.label, Unfinished(symmetries, {})).symmetries != symmetries:
+            print("its test set's symmetries changed: its finished objects computed again", file=sys.stderr)
+            del unfinished[condition.label]
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
         objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
 
         def save(errors, label=condition.label, symmetries=symmetries):
-            if args.out_json:
-                record = {
-                    "settings": settings,
-                    "paths": paths,
-                    "conditions": done,
-                    "unfinished": {label: _lists(errors)},
-                    "unfinished_symmetries": symmetries,
-                }
-                files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
+            unfinished[label] = Unfinished(symmetries, errors)
+            write_record()
 
         errors = condition_errors(
             predictor,
             objects,
             refs,
             args.inplane_aug,
-            unfinished.get(condition.label, {}),
+            unfinished.get(condition.label, Unfinished(symmetries, {})).errors,
             save,
             args.onboard_symmetries,
         )
@@ -382,9 +403,10 @@ def main(argv: list[str]) -> dict:
         }
         print(table(results, refs), file=sys.stderr)
         done[condition.label] = results[condition.label]
-        write_finished()
+        unfinished.pop(condition.label, None)
+        write_record()
     if args.merge:  # the merged conditions, reused only, are written too
-        write_finished()
+        write_record()
 
     policy = predictor.inplane_policy(args.inplane_aug)
     photo_words = {

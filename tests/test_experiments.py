@@ -650,6 +650,50 @@ def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, tr
     assert "unfinished" not in json.loads(out.read_text())
 
 
+def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(workspace, trained, tmp_path, monkeypatch):
+    """With ``--only``, the unfinished objects of conditions not run stay in ``--out-json``; a finished
+    row whose test set is not here is kept (its symmetries cannot have changed where nothing is)."""
+    generalisation = script("generalisation")
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4")
+    (tmp_path / "data" / "procedural_test").unlink()
+    shutil.copytree(workspace["test"], test_set := tmp_path / "data" / "procedural_test")
+    first = generalisation.renders.open_renders(test_set).object_names("test")[0]
+    (test_set / "models_info.json").write_text(json.dumps({first: {"symmetries_continuous": []}}))
+    (tmp_path / "data" / "procedural_sphere_test").symlink_to(workspace["test"])
+    sphere = "procedural, whole sphere, roll +-30, black"
+    evaluate = generalisation.protocol.per_query_errors
+
+    def killed_after_one(predictor, objects, *rest, **kwargs):
+        monkeypatch.setattr(generalisation.protocol, "per_query_errors", interrupted)
+        return evaluate(predictor, objects, *rest, **kwargs)
+
+    def interrupted(*_, **__):
+        raise KeyboardInterrupt
+
+    side = tmp_path / "sphere.json"
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        generalisation.main([*args, "--only", sphere, "--out-json", str(side)])
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", evaluate)
+    (sphere_objects,) = json.loads(side.read_text())["unfinished"][sphere].values()
+    assert len(sphere_objects) == 1
+    black = generalisation.main([*args, "--merge", str(side)])
+    saved = json.loads(out.read_text())
+    assert list(saved["conditions"]) == list(black)
+    assert saved["unfinished"][sphere]["4"].keys() == sphere_objects.keys()  # not run, not lost
+    assert saved["unfinished_symmetries"] == {sphere: None}
+
+    shutil.rmtree(test_set)
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", interrupted)
+    assert generalisation.main(args) == black  # not rendered again to find it unchanged
+    with pytest.raises(ValueError, match="`--merge` reuses and writes the results of `--out-json`: give it"):
+        generalisation.main([a for a in args if a not in ("--out-json", str(out), "--resume")] + ["--merge", str(side)])
+    saved["settings"]["extra"] = 1
+    out.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match=r"other settings \(extra\)"):  # a key only the file has is named too
+        generalisation.main(args)
+
+
 def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, trained):
     args = ["--checkpoint", str(trained), "--refs", "4", "--repeats", "1", *outputs(workspace)]
     with pytest.raises(ValueError, match="adapts 0 steps"):

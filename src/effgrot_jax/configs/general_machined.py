@@ -26,9 +26,13 @@ previous default (pretrained/general_v5): dev meshes on black 57.1 / 74.9 / 84.0
 experiments/RESULTS.md, "Session 28" to "Session 30".
 """
 
+from pathlib import Path
+
 import ml_collections
 
 from effgrot_jax.configs import general_grey
+
+SHIPPED_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")  # this config's model
 
 TRAINING_DATA = ",".join(f"~/.cache/effgrot_jax/data/{name}" for name in ("v2_train360", "v1_train300", "v3_train300"))
 

@@ -1,0 +1,31 @@
+"""Stage 8 (session 32, tried): stage 7 (the shipped default's net, pretrained/general) fine-tuned again on
+general_machined.py's three folders plus a second folder of data_gen version 3's machined objects (seed 41),
+on caches encoded behind the segmenter the default ships behind (segmenter_machined.py; stage 7's caches came
+from segmenter_grey.py's). The dev-mesh rows miss their targets and gained most from the machined objects
+(session 28); this doubles them. Changes to general_machined.py: ``init.checkpoint``, ``segmenter.path``,
+``data.path``; the recipe (3,000 steps at peak rate 3e-5, 30% grey objects) is stage 5-7's.
+
+    python -m data_gen render --out ~/.cache/effgrot_jax/data/v3_train300_seed41 --procedural-version 3 \\
+        --procedural 300 --views 100 --size 64 --seed 41 --sphere-fraction 0.4 --workers 2
+    python -m effgrot_jax.train --config configs/general_machined_more.py \\
+        --workdir ~/.cache/effgrot_jax/runs/general_machined_more
+    python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_machined_more /tmp/stage8
+    python -m effgrot_jax.predictor attach-segmenter /tmp/stage8 src/effgrot_jax/pretrained/segmenter_machined \\
+        ~/.cache/effgrot_jax/models/general_machined_more --symmetries 8
+
+(the other folders and the clutter pool as in general_machined.py.)
+"""
+
+import ml_collections
+
+from effgrot_jax.configs import general_machined, segmenter_machined
+
+TRAINING_DATA = general_machined.TRAINING_DATA + ",~/.cache/effgrot_jax/data/v3_train300_seed41"
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = general_machined.get_config()
+    config.init.checkpoint = general_machined.SHIPPED_MODEL
+    config.segmenter.path = segmenter_machined.SEGMENTER
+    config.data.path = TRAINING_DATA
+    return config
