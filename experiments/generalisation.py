@@ -8,13 +8,14 @@ detector's boxes. Model beside the nearest-reference oracle and the latent neare
 Test sets are rendered on first use into ``--data-root`` (the commands are in TEST_SETS); the
 dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of RESULTS.md and,
 with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition, and
-every finished object of the condition under way, is saved at once; ``--resume`` reuses them, so a
+every finished object of every unfinished one, is saved at once; ``--resume`` reuses them, so a
 killed run goes on where it stopped (at the object), from a copy of the checkpoint or the file
 elsewhere too (the model is matched by its contents, :func:`model_digest`):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
 
-Rows run side by side (``--only``, each into its own ``--out-json``) come together with ``--merge``:
+Rows run side by side (``--only``, each into its own ``--out-json``) come together with ``--merge``
+(with what ``--out-json`` already holds):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json \
         --merge ~/runs/black.json ~/runs/photos.json
@@ -65,11 +66,15 @@ CONDITIONS = (
 )
 
 
+def test_set_complete(folder: Path) -> bool:
+    manifest = folder / "manifest.json"
+    return manifest.exists() and bool(json.loads(manifest.read_text()).get("complete"))
+
+
 def ensure_test_set(root: Path, name: str) -> Path:
     """The test set's folder, rendered with data_gen first if it is missing or unfinished (resumes)."""
     folder = root / name
-    manifest = folder / "manifest.json"
-    if manifest.exists() and json.loads(manifest.read_text()).get("complete"):
+    if test_set_complete(folder):
         return folder
     if name not in TEST_SETS:
         raise ValueError(f"test set {folder} is missing: build it with `python experiments/dev_meshes.py`")
@@ -81,7 +86,8 @@ def ensure_test_set(root: Path, name: str) -> Path:
 
 def symmetries_digest(folder: Path) -> str | None:
     """SHA-256 of the test set's models_info.json (its objects' symmetries), None where it has none:
-    a condition's results are reused only with the symmetries they were scored with."""
+    a condition's results are reused only with the symmetries they were scored with (or, finished,
+    where the test set is not here to check)."""
     path = folder / renders.MODELS_INFO
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
@@ -231,38 +237,44 @@ class Unfinished(NamedTuple):
 def reused_results(args, settings: dict) -> tuple[dict, dict]:
     """What the run starts from: ``{label: results}`` of the finished conditions and ``{label:
     Unfinished}`` (errors of :func:`protocol.per_query_errors`) of the finished objects of unfinished
-    ones, from ``--out-json`` with ``--resume`` and from every ``--merge`` file (rows run side by
-    side into files of their own). Raises where one was written with other settings, or where two
-    hold the same condition with different results or digests."""
+    ones, from ``--out-json`` (with ``--resume`` or ``--merge``) and from every ``--merge`` file (rows
+    run side by side into files of their own). Raises where one was written with other settings, or
+    where two hold the same condition finished with different results, or unfinished on other symmetries."""
     for flag, given in (("--resume", args.resume), ("--merge", args.merge)):
         if given and not args.out_json:
             raise ValueError(f"`{flag}` reuses and writes the results of `--out-json`: give it")
     missing = [path for path in args.merge if not Path(path).is_file()]
     if missing:
         raise ValueError(f"`--merge` files not found: {', '.join(missing)}")
-    resumed = [args.out_json] if args.resume and Path(args.out_json).exists() else []
+    reusing = args.resume or args.merge
+    paths = [*([args.out_json] if reusing and Path(args.out_json).exists() else []), *args.merge]
     root = Path(args.data_root).expanduser()
-    done, unfinished, origin = {}, {}, {}
-    for path in [*resumed, *args.merge]:
-        file_done, file_unfinished = saved_results(path, settings, root)
+    saved = {path: saved_results(path, settings, root) for path in paths}
+    done, done_in = {}, {}
+    for path, (file_done, _) in saved.items():
         for label, result in file_done.items():
             if done.setdefault(label, result) != result:
-                raise ValueError(f"{label!r} is finished in two of {origin[label]} and {path} with other results")
-            origin.setdefault(label, path)
+                raise ValueError(f"{label!r} is finished in two of {done_in[label]} and {path} with other results")
+            done_in.setdefault(label, path)
+    unfinished, unfinished_in = {}, {}
+    for path, (_, file_unfinished) in saved.items():
         for label, found in file_unfinished.items():
+            if label in done:
+                continue
             known = unfinished.setdefault(label, Unfinished(found.symmetries, {}))
             if known.symmetries != found.symmetries:
-                raise ValueError(f"{label!r} is unfinished in two of {origin[label]} and {path} on other symmetries")
-            origin.setdefault(label, path)
+                raise ValueError(f"{label!r} is unfinished in {unfinished_in[label]} and {path} on other symmetries")
+            unfinished_in.setdefault(label, path)
             for k, by_object in found.errors.items():
                 known.errors.setdefault(k, {}).update(by_object)
-    return done, {label: found for label, found in unfinished.items() if label not in done}
+    return done, unfinished
 
 
 def saved_results(path: str, settings: dict, root: Path) -> tuple[dict, dict]:
     """One results file's finished conditions, those whose test set's symmetries changed since left
-    out, and its :class:`Unfinished` ones (their symmetries are checked where the test set is sure to
-    be there, before the condition runs)."""
+    out (kept where the test set is not here, or not completely, to check), and its
+    :class:`Unfinished` ones (their symmetries are checked where the test set is sure to be there,
+    before the condition runs)."""
     saved = json.loads(Path(path).read_text())
     saved_settings = saved.get("settings", {})
     if saved_settings != settings:
@@ -280,8 +292,8 @@ def saved_results(path: str, settings: dict, root: Path) -> tuple[dict, dict]:
         if condition.label not in saved["conditions"]:
             continue
         folder = root / condition.data
-        if not folder.is_dir():
-            print(f"{condition.label}: its test set {folder} is not here, saved results kept", file=sys.stderr)
+        if not test_set_complete(folder):
+            print(f"{condition.label}: its test set {folder} is not complete here, saved results kept", file=sys.stderr)
             done[condition.label] = saved["conditions"][condition.label]
         elif saved["conditions"][condition.label].get("symmetries") == symmetries_digest(folder):
             done[condition.label] = saved["conditions"][condition.label]
@@ -331,18 +343,20 @@ def main(argv: list[str]) -> dict:
     )
     inplane.add_policy_argument(parser)  # an explicit policy or estimate writes its own section
     parser.add_argument(
-        "--out-json", default=None, help="also write every condition's results.json here, after each condition"
+        "--out-json", default=None, help="also write every condition's results.json here, after each object"
     )
     parser.add_argument(
-        "--resume", action="store_true", help="reuse the conditions --out-json already holds for the same settings"
+        "--resume",
+        action="store_true",
+        help="reuse the conditions and objects --out-json already holds for the same settings",
     )
     parser.add_argument(
         "--merge",
         nargs="+",
         default=[],
         metavar="JSON",
-        help="also reuse the conditions of these --out-json files of the same settings (rows run side by side), "
-        "and write them all into --out-json",
+        help="also reuse the conditions and objects of these --out-json files of the same settings (rows run side "
+        "by side), and write them with what --out-json holds into --out-json",
     )
     parser.add_argument(
         "--onboard-symmetries",
@@ -378,9 +392,11 @@ def main(argv: list[str]) -> dict:
             print("reused (--out-json with --resume, or --merge)", file=sys.stderr)
             continue
         symmetries = symmetries_digest(folders[condition.data])
-        if unfinished.get(condition.label, Unfinished(symmetries, {})).symmetries != symmetries:
+        resumed = unfinished.get(condition.label)
+        if resumed is not None and resumed.symmetries != symmetries:
             print("its test set's symmetries changed: its finished objects computed again", file=sys.stderr)
             del unfinished[condition.label]
+            resumed = None
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
         objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
 
@@ -393,7 +409,7 @@ def main(argv: list[str]) -> dict:
             objects,
             refs,
             args.inplane_aug,
-            unfinished.get(condition.label, Unfinished(symmetries, {})).errors,
+            resumed.errors if resumed is not None else {},
             save,
             args.onboard_symmetries,
         )
@@ -405,7 +421,7 @@ def main(argv: list[str]) -> dict:
         done[condition.label] = results[condition.label]
         unfinished.pop(condition.label, None)
         write_record()
-    if args.merge:  # the merged conditions, reused only, are written too
+    if args.merge:  # the merged rows are written even where none of them ran
         write_record()
 
     policy = predictor.inplane_policy(args.inplane_aug)

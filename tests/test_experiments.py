@@ -610,9 +610,9 @@ def test_generalisation_merges_rows_run_side_by_side_into_one_file(workspace, tr
     assert generalisation.main([*args, *black, *merge]) == sides  # resumed and merged: the same rows agree
     with pytest.raises(ValueError, match="not found: nowhere.json"):
         generalisation.main([*args, "--merge", "nowhere.json"])
-    fresh = [a for a in args if a != "--resume"]  # so that the merge file is the one compared
+    elsewhere = ["--out-json", str(tmp_path / "new.json")]  # so that the merge file is the one compared
     with pytest.raises(ValueError, match=r"0.json. holds results of other settings \(seed\)"):
-        generalisation.main([*fresh, "--seed", "1", "--merge", str(tmp_path / "0.json")])
+        generalisation.main([*args, *elsewhere, "--seed", "1", "--merge", str(tmp_path / "0.json")])
     altered = json.loads((tmp_path / "0.json").read_text())
     altered["conditions"]["procedural, tabletop, black"]["objects"] += 1
     (tmp_path / "other.json").write_text(json.dumps(altered))
@@ -651,43 +651,58 @@ def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, tr
 
 
 def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(workspace, trained, tmp_path, monkeypatch):
-    """With ``--only``, the unfinished objects of conditions not run stay in ``--out-json``; a finished
-    row whose test set is not here is kept (its symmetries cannot have changed where nothing is)."""
+    """With ``--only``, the unfinished objects of conditions not run stay in ``--out-json`` with their
+    symmetries; a finished row whose test set is not here is kept (nothing to find changed); an
+    unfinished one whose symmetries changed is computed again."""
     generalisation = script("generalisation")
     args, out = resumed_run_args(workspace, trained, tmp_path, "4")
-    (tmp_path / "data" / "procedural_test").unlink()
-    shutil.copytree(workspace["test"], test_set := tmp_path / "data" / "procedural_test")
-    first = generalisation.renders.open_renders(test_set).object_names("test")[0]
-    (test_set / "models_info.json").write_text(json.dumps({first: {"symmetries_continuous": []}}))
-    (tmp_path / "data" / "procedural_sphere_test").symlink_to(workspace["test"])
+    test_sets = {}
+    for name in ("procedural_test", "procedural_sphere_test"):
+        (tmp_path / "data" / name).unlink(missing_ok=True)
+        shutil.copytree(workspace["test"], test_sets.setdefault(name, tmp_path / "data" / name))
+    first = generalisation.renders.open_renders(test_sets["procedural_test"]).object_names("test")[0]
+    for folder in test_sets.values():
+        (folder / "models_info.json").write_text(json.dumps({first: {"symmetries_continuous": []}}))
     sphere = "procedural, whole sphere, roll +-30, black"
-    evaluate = generalisation.protocol.per_query_errors
+    evaluate, evaluated = generalisation.protocol.per_query_errors, []
 
     def killed_after_one(predictor, objects, *rest, **kwargs):
-        monkeypatch.setattr(generalisation.protocol, "per_query_errors", interrupted)
+        if evaluated:
+            raise KeyboardInterrupt
+        evaluated.append(objects[0].name)
         return evaluate(predictor, objects, *rest, **kwargs)
-
-    def interrupted(*_, **__):
-        raise KeyboardInterrupt
 
     side = tmp_path / "sphere.json"
     monkeypatch.setattr(generalisation.protocol, "per_query_errors", killed_after_one)
     with pytest.raises(KeyboardInterrupt):
         generalisation.main([*args, "--only", sphere, "--out-json", str(side)])
     monkeypatch.setattr(generalisation.protocol, "per_query_errors", evaluate)
-    (sphere_objects,) = json.loads(side.read_text())["unfinished"][sphere].values()
-    assert len(sphere_objects) == 1
     black = generalisation.main([*args, "--merge", str(side)])
     saved = json.loads(out.read_text())
     assert list(saved["conditions"]) == list(black)
-    assert saved["unfinished"][sphere]["4"].keys() == sphere_objects.keys()  # not run, not lost
-    assert saved["unfinished_symmetries"] == {sphere: None}
+    assert list(saved["unfinished"][sphere]["4"]) == evaluated  # not run, not lost
+    digest = generalisation.symmetries_digest(test_sets["procedural_sphere_test"])
+    assert saved["unfinished_symmetries"] == {sphere: digest} and digest is not None
+    older = {**saved, "unfinished_symmetries": digest}  # the format before session 32: one digest
+    (older_file := tmp_path / "older.json").write_text(json.dumps(older))
+    _, unfinished = generalisation.saved_results(str(older_file), saved["settings"], tmp_path / "data")
+    assert unfinished[sphere].symmetries == digest and list(unfinished[sphere].errors[4]) == evaluated
 
-    shutil.rmtree(test_set)
-    monkeypatch.setattr(generalisation.protocol, "per_query_errors", interrupted)
-    assert generalisation.main(args) == black  # not rendered again to find it unchanged
+    def counted(predictor, objects, *rest, **kwargs):
+        evaluated.append(objects[0].name)
+        return evaluate(predictor, objects, *rest, **kwargs)
+
+    (test_sets["procedural_sphere_test"] / "models_info.json").write_text("{}")
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", counted)
+    finished = generalisation.main([*args, "--only", sphere])[sphere]
+    assert evaluated.count(evaluated[0]) == 2 and len(evaluated) == 1 + finished["objects"]  # computed again
+
+    shutil.rmtree(test_sets["procedural_test"])
+    evaluated.clear()
+    assert generalisation.main(args) == black and not evaluated  # not rendered again to find it unchanged
     with pytest.raises(ValueError, match="`--merge` reuses and writes the results of `--out-json`: give it"):
         generalisation.main([a for a in args if a not in ("--out-json", str(out), "--resume")] + ["--merge", str(side)])
+    saved = json.loads(out.read_text())
     saved["settings"]["extra"] = 1
     out.write_text(json.dumps(saved))
     with pytest.raises(ValueError, match=r"other settings \(extra\)"):  # a key only the file has is named too

@@ -32,7 +32,8 @@ import ml_collections
 
 from effgrot_jax.configs import general_grey
 
-SHIPPED_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")  # this config's model
+# this config's model, where it ships (to be frozen as pretrained/general_v7 if a later stage replaces it)
+STAGE_7_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
 
 TRAINING_DATA = ",".join(f"~/.cache/effgrot_jax/data/{name}" for name in ("v2_train360", "v1_train300", "v3_train300"))
 

@@ -3,7 +3,7 @@ general_machined.py's three folders plus a second folder of data_gen version 3's
 on caches encoded behind the segmenter the default ships behind (segmenter_machined.py; stage 7's caches came
 from segmenter_grey.py's). The dev-mesh rows miss their targets and gained most from the machined objects
 (session 28); this doubles them. Changes to general_machined.py: ``init.checkpoint``, ``segmenter.path``,
-``data.path``; the recipe (3,000 steps at peak rate 3e-5, 30% grey objects) is stage 5-7's.
+``data.path``; the recipe is stage 7's (3,000 steps at peak rate 3e-5 as from stage 5, 30% grey objects as from stage 6).
 
     python -m data_gen render --out ~/.cache/effgrot_jax/data/v3_train300_seed41 --procedural-version 3 \\
         --procedural 300 --views 100 --size 64 --seed 41 --sphere-fraction 0.4 --workers 2
@@ -12,6 +12,9 @@ from segmenter_grey.py's). The dev-mesh rows miss their targets and gained most 
     python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_machined_more /tmp/stage8
     python -m effgrot_jax.predictor attach-segmenter /tmp/stage8 src/effgrot_jax/pretrained/segmenter_machined \\
         ~/.cache/effgrot_jax/models/general_machined_more --symmetries 8
+    python -m effgrot_jax.predictor configure ~/.cache/effgrot_jax/models/general_machined_more \\
+        ~/.cache/effgrot_jax/models/general_machined_more --estimate checked_regression --inplane-aug auto \\
+        --flag-threshold 57.4 --adapt-steps 200 --adapt-learning-rate 1e-4
 
 (the other folders and the clutter pool as in general_machined.py.)
 """
@@ -25,7 +28,7 @@ TRAINING_DATA = general_machined.TRAINING_DATA + ",~/.cache/effgrot_jax/data/v3_
 
 def get_config() -> ml_collections.ConfigDict:
     config = general_machined.get_config()
-    config.init.checkpoint = general_machined.SHIPPED_MODEL
+    config.init.checkpoint = general_machined.STAGE_7_MODEL
     config.segmenter.path = segmenter_machined.SEGMENTER
     config.data.path = TRAINING_DATA
     return config
