@@ -14,12 +14,12 @@ was fine-tuned on the same three folders, at 8 symmetries. Changes to general_gr
     python -m effgrot_jax.predictor attach-segmenter /tmp/stage7 ~/.cache/effgrot_jax/runs/segmenter_machined/segmenter \\
         src/effgrot_jax/pretrained/general --symmetries 8
     python -m effgrot_jax.predictor configure src/effgrot_jax/pretrained/general src/effgrot_jax/pretrained/general \\
-        --estimate checked_regression --inplane-aug auto --flag-threshold 57.4 --adapt-steps 200 --adapt-learning-rate 1e-4
+        --estimate checked_regression --inplane-aug auto --flag-threshold 53.7 --adapt-steps 200 --adapt-learning-rate 1e-4
 
 (versions 1 and 2's folders and the clutter pool as in general.py and general_clutter.py. Measured in session 28 on
 2 cores: the render 67 s, version 3's two caches 30 minutes, the 3,000 steps 24 minutes beside the segmenter's
 training, which took 92 minutes niced beside everything else. The flag threshold is the one trust_scores.py chose for
-the previous default, kept.) Acc@15 at K = 16 / 32 / 64 on experiments/generalisation.py's rows against the
+this model in session 32, 57.4 before; experiments/RESULTS.md, "Session 32".) Acc@15 at K = 16 / 32 / 64 on experiments/generalisation.py's rows against the
 previous default (pretrained/general_v5): dev meshes on black 57.1 / 74.9 / 84.0 (55.1 / 73.7 / 84.2), on photos
 40.2 / 55.0 / 64.7 (36.1 / 52.2 / 60.8); procedural on black 83.9 / 97.6 / 99.8 (83.6 / 97.2 / 99.7), on photos
 75.6 / 92.6 / 97.0 (75.4 / 92.1 / 96.6); over the whole sphere on black 53.1 / 80.2 / 97.1 (51.9 / 79.9 / 97.0);

@@ -14,7 +14,7 @@ from segmenter_grey.py's). The dev-mesh rows miss their targets and gained most 
         ~/.cache/effgrot_jax/models/general_machined_more --symmetries 8
     python -m effgrot_jax.predictor configure ~/.cache/effgrot_jax/models/general_machined_more \\
         ~/.cache/effgrot_jax/models/general_machined_more --estimate checked_regression --inplane-aug auto \\
-        --flag-threshold 57.4 --adapt-steps 200 --adapt-learning-rate 1e-4
+        --flag-threshold 53.7 --adapt-steps 200 --adapt-learning-rate 1e-4
 
 (the other folders and the clutter pool as in general_machined.py.)
 """
