@@ -263,10 +263,17 @@ def reused_results(args, settings: dict) -> tuple[dict, dict]:
                 continue
             known = unfinished.setdefault(label, Unfinished(found.symmetries, {}))
             if known.symmetries != found.symmetries:
-                raise ValueError(f"{label!r} is unfinished in {unfinished_in[label]} and {path} on other symmetries")
+                raise ValueError(
+                    f"{label!r} is unfinished in {unfinished_in[label]} and {path} on other symmetries: "
+                    "merge only the one scored on the test set as it is now"
+                )
             unfinished_in.setdefault(label, path)
             for k, by_object in found.errors.items():
-                known.errors.setdefault(k, {}).update(by_object)
+                merged = known.errors.setdefault(k, {})
+                for name, errors in by_object.items():
+                    if name in merged and _lists(merged[name]) != _lists(errors):
+                        raise ValueError(f"{label!r}: {name} has other errors in {unfinished_in[label]} and {path}")
+                    merged[name] = errors
     return done, unfinished
 
 
@@ -279,7 +286,10 @@ def saved_results(path: str, settings: dict, root: Path) -> tuple[dict, dict]:
     saved_settings = saved.get("settings", {})
     if saved_settings != settings:
         changed = sorted(k for k in {*settings, *saved_settings} if saved_settings.get(k) != settings.get(k))
-        raise ValueError(f"`{path}` holds results of other settings ({', '.join(changed)}): not reused")
+        raise ValueError(
+            f"`{path}` holds results of other settings ({', '.join(changed)}): not reused "
+            "(move it, or write this run to another --out-json)"
+        )
     digests = saved.get("unfinished_symmetries", {})
     if not isinstance(digests, dict):  # files written before session 32: one unfinished condition, one digest
         digests = dict.fromkeys(saved.get("unfinished", {}), digests)

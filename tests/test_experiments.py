@@ -697,8 +697,28 @@ def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(works
     finished = generalisation.main([*args, "--only", sphere])[sphere]
     assert evaluated.count(evaluated[0]) == 2 and len(evaluated) == 1 + finished["objects"]  # computed again
 
-    shutil.rmtree(test_sets["procedural_test"])
+    side_record = json.loads(side.read_text())
+    elsewhere = ["--out-json", str(tmp_path / "new.json")]
+    other_digest = tmp_path / "other_digest.json"
+    other_digest.write_text(json.dumps({**side_record, "unfinished_symmetries": {sphere: "another"}}))
+    with pytest.raises(ValueError, match="on other symmetries"):
+        generalisation.main([*args, *elsewhere, "--merge", str(side), str(other_digest)])
+    other_errors = json.loads(side.read_text())
+    (entry,) = other_errors["unfinished"][sphere]["4"].values()
+    entry["model"][0] += 1.0
+    (other_errors_file := tmp_path / "other_errors.json").write_text(json.dumps(other_errors))
+    with pytest.raises(ValueError, match="has other errors"):
+        generalisation.main([*args, *elsewhere, "--merge", str(side), str(other_errors_file)])
     evaluated.clear()
+    both = generalisation.main(
+        [*args, "--only", "procedural, tabletop, black; roll +-30, black", "--merge", str(other_digest)]
+    )
+    assert both[sphere] == finished and not evaluated  # finished in --out-json: the stale copy is not looked at
+
+    manifest = test_sets["procedural_test"] / "manifest.json"
+    manifest.write_text(json.dumps({**json.loads(manifest.read_text()), "complete": False}))
+    assert generalisation.main(args) == black and not evaluated  # a half-rendered set cannot be checked: kept
+    shutil.rmtree(test_sets["procedural_test"])
     assert generalisation.main(args) == black and not evaluated  # not rendered again to find it unchanged
     with pytest.raises(ValueError, match="`--merge` reuses and writes the results of `--out-json`: give it"):
         generalisation.main([a for a in args if a not in ("--out-json", str(out), "--resume")] + ["--merge", str(side)])

@@ -16,7 +16,9 @@ from segmenter_grey.py's). The dev-mesh rows miss their targets and gained most 
         ~/.cache/effgrot_jax/models/general_machined_more --estimate checked_regression --inplane-aug auto \\
         --flag-threshold 53.7 --adapt-steps 200 --adapt-learning-rate 1e-4
 
-(the other folders and the clutter pool as in general_machined.py.)
+(the other folders and the clutter pool as in general_machined.py; 53.7 is stage 7's flag threshold, to be chosen again
+for stage 8 by experiments/trust_scores.py. Should stage 8 ship, copy pretrained/general to pretrained/general_v7 and
+point general_machined.STAGE_7_MODEL there first, so this config does not start from its own result.)
 """
 
 import ml_collections
