@@ -301,14 +301,13 @@ def saved_results(path: str, settings: dict, root: Path) -> tuple[dict, dict]:
     for condition in CONDITIONS:
         if condition.label not in saved["conditions"]:
             continue
-        folder = root / condition.data
+        folder, kept = root / condition.data, saved["conditions"][condition.label]
         if not test_set_complete(folder):
             print(f"{condition.label}: its test set {folder} is not complete here, saved results kept", file=sys.stderr)
-            done[condition.label] = saved["conditions"][condition.label]
-        elif saved["conditions"][condition.label].get("symmetries") == symmetries_digest(folder):
-            done[condition.label] = saved["conditions"][condition.label]
-        else:
+        elif kept.get("symmetries") != symmetries_digest(folder):
             print(f"{condition.label}: its test set's symmetries changed, computed again", file=sys.stderr)
+            continue
+        done[condition.label] = kept
     return done, unfinished
 
 

@@ -620,30 +620,32 @@ def test_generalisation_merges_rows_run_side_by_side_into_one_file(workspace, tr
         generalisation.main([*args, "--merge", str(tmp_path / "0.json"), str(tmp_path / "other.json")])
 
 
+def recorded(evaluate, evaluated: list, killed_after: int | None = None):
+    """``evaluate`` (protocol.per_query_errors, one object a call) appending each object's name to
+    ``evaluated``; with ``killed_after``, a KeyboardInterrupt once it holds that many (a killed run)."""
+
+    def evaluate_and_record(predictor, objects, *rest, **kwargs):
+        if killed_after is not None and len(evaluated) >= killed_after:
+            raise KeyboardInterrupt
+        evaluated.append(objects[0].name)
+        return evaluate(predictor, objects, *rest, **kwargs)
+
+    return evaluate_and_record
+
+
 def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, trained, tmp_path, monkeypatch):
     generalisation = script("generalisation")
     args, out = resumed_run_args(workspace, trained, tmp_path, "4,8")
     whole = generalisation.main([a for a in args if a != "--resume"])
     out.unlink()
     evaluate, evaluated = generalisation.protocol.per_query_errors, []
-
-    def killed_after_one(predictor, objects, *rest, **kwargs):
-        if evaluated:
-            raise KeyboardInterrupt
-        evaluated.append(objects[0].name)
-        return evaluate(predictor, objects, *rest, **kwargs)
-
-    monkeypatch.setattr(generalisation.protocol, "per_query_errors", killed_after_one)
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated, killed_after=1))
     with pytest.raises(KeyboardInterrupt):
         generalisation.main(args)
     saved = json.loads(out.read_text())
     assert saved["conditions"] == {} and list(saved["unfinished"]["procedural, tabletop, black"]["4"]) == evaluated
 
-    def counted(predictor, objects, *rest, **kwargs):
-        evaluated.append(objects[0].name)
-        return evaluate(predictor, objects, *rest, **kwargs)
-
-    monkeypatch.setattr(generalisation.protocol, "per_query_errors", counted)
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated))
     assert generalisation.main(args) == whole
     assert len(evaluated) == whole["procedural, tabletop, black"]["objects"] > 1
     assert len(set(evaluated)) == len(evaluated)
@@ -665,15 +667,8 @@ def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(works
         (folder / "models_info.json").write_text(json.dumps({first: {"symmetries_continuous": []}}))
     sphere = "procedural, whole sphere, roll +-30, black"
     evaluate, evaluated = generalisation.protocol.per_query_errors, []
-
-    def killed_after_one(predictor, objects, *rest, **kwargs):
-        if evaluated:
-            raise KeyboardInterrupt
-        evaluated.append(objects[0].name)
-        return evaluate(predictor, objects, *rest, **kwargs)
-
     side = tmp_path / "sphere.json"
-    monkeypatch.setattr(generalisation.protocol, "per_query_errors", killed_after_one)
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated, killed_after=1))
     with pytest.raises(KeyboardInterrupt):
         generalisation.main([*args, "--only", sphere, "--out-json", str(side)])
     monkeypatch.setattr(generalisation.protocol, "per_query_errors", evaluate)
@@ -688,12 +683,8 @@ def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(works
     _, unfinished = generalisation.saved_results(str(older_file), saved["settings"], tmp_path / "data")
     assert unfinished[sphere].symmetries == digest and list(unfinished[sphere].errors[4]) == evaluated
 
-    def counted(predictor, objects, *rest, **kwargs):
-        evaluated.append(objects[0].name)
-        return evaluate(predictor, objects, *rest, **kwargs)
-
     (test_sets["procedural_sphere_test"] / "models_info.json").write_text("{}")
-    monkeypatch.setattr(generalisation.protocol, "per_query_errors", counted)
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated))
     finished = generalisation.main([*args, "--only", sphere])[sphere]
     assert evaluated.count(evaluated[0]) == 2 and len(evaluated) == 1 + finished["objects"]  # computed again
 
