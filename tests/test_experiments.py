@@ -620,6 +620,33 @@ def test_generalisation_merges_rows_run_side_by_side_into_one_file(workspace, tr
         generalisation.main([*args, "--merge", str(tmp_path / "0.json"), str(tmp_path / "other.json")])
 
 
+def test_compare_results_pairs_the_objects_both_files_scored(tmp_path, capsys):
+    def errors(values: dict) -> dict:
+        return {
+            k: {name: {m: np.asarray(e, np.float64) for m in protocol.METHODS} for name, e in v.items()}
+            for k, v in values.items()
+        }
+
+    label = "procedural, tabletop, black"
+    first = {
+        "settings": {},
+        "conditions": {label: {"refs": protocol.summarize(errors({4: {"a": [1, 20], "b": [30, 40], "c": [1, 1]}}))}},
+    }
+    second = {"settings": {}, "conditions": {}, "unfinished": {label: errors({4: {"a": [1, 2], "b": [30, 50]}})}}
+    for name, record in (("first.json", first), ("second.json", second)):
+        (tmp_path / name).write_text(json.dumps(record, default=lambda a: a.tolist()))
+    paths = [str(tmp_path / "first.json"), str(tmp_path / "second.json")]
+    rows = script("compare_results").main([*paths, "--per-object"])
+    assert rows[0] == [label, 4, 2, 25.0, 50.0, "+25.0", "1 / 0"]  # c is only in the first file
+    assert [row[2] for row in rows[1:]] == ["a", "b"] and rows[1][3:6] == [50.0, 100.0, "+50.0"]
+    assert "| procedural, tabletop, black | 4 | 2 | 25.0 | 50.0 | +25.0 | 1 / 0 |" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="share no scored object"):
+        script("compare_results").main([*paths, "--only", "whole sphere"])
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a generalisation.py --out-json file"):
+        script("compare_results").main([paths[0], str(tmp_path / "other.json")])
+
+
 def recorded(evaluate, evaluated: list, killed_after: int | None = None):
     """``evaluate`` (protocol.per_query_errors, one object a call) appending each object's name to
     ``evaluated``; with ``killed_after``, a KeyboardInterrupt once it holds that many (a killed run)."""

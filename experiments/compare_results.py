@@ -1,0 +1,78 @@
+"""Two ``generalisation.py --out-json`` files object by object: on the objects both hold (finished
+conditions, and the finished objects of unfinished ones), each condition's and K's mean of one
+metric for either file, their difference, and on how many objects the second is ahead or behind.
+
+    python experiments/compare_results.py experiments/results/general_machined.json ~/runs/stage8.json
+
+``--per-object`` also lists every object; ``--only`` picks conditions as generalisation.py's does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import common
+import numpy as np
+
+from effgrot_jax import protocol
+
+
+def per_object(path: str, method: str, metric: str) -> dict:
+    """``{condition: {k: {object: value}}}`` of one results file, finished or not."""
+    saved = json.loads(Path(path).read_text())
+    if "conditions" not in saved:
+        raise ValueError(f"`{path}` is not a generalisation.py --out-json file (no 'conditions')")
+    found = {}
+    parts = [(label, entry["refs"]) for label, entry in saved["conditions"].items()]
+    parts += [(label, protocol.summarize(by_k)) for label, by_k in saved.get("unfinished", {}).items()]
+    for label, refs in parts:
+        for k, entry in refs.items():
+            values = found.setdefault(label, {}).setdefault(int(k), {})
+            values.update({name: o[method][metric] for name, o in entry["per_object"].items() if method in o})
+    return found
+
+
+def comparison_rows(first: dict, second: dict, only: str | None, per_object_rows: bool) -> list[list]:
+    """One row per condition and K with objects in both (and one per object with ``per_object_rows``)."""
+    wanted = [s.strip() for s in only.split(";")] if only else None
+    rows = []
+    for label in first:
+        if label not in second or (wanted and not any(w in label for w in wanted)):
+            continue
+        for k in sorted(set(first[label]) & set(second[label])):
+            names = sorted(set(first[label][k]) & set(second[label][k]))
+            if not names:
+                continue
+            a = np.array([first[label][k][n] for n in names])
+            b = np.array([second[label][k][n] for n in names])
+            ahead, behind = int(np.sum(b > a)), int(np.sum(b < a))
+            difference = f"{b.mean() - a.mean():+.1f}"
+            rows.append([label, k, len(names), float(a.mean()), float(b.mean()), difference, f"{ahead} / {behind}"])
+            if per_object_rows:
+                rows += [["", k, n, float(x), float(y), f"{y - x:+.1f}", ""] for n, x, y in zip(names, a, b)]
+    return rows
+
+
+def main(argv: list[str]) -> list[list]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("first", help="generalisation.py --out-json file")
+    parser.add_argument("second", help="the file compared with it")
+    parser.add_argument("--method", choices=protocol.ALL_METHODS, default="model")
+    parser.add_argument("--metric", choices=protocol.METRICS, default="acc15")
+    parser.add_argument("--only", default=None, help="semicolon-separated substrings of the conditions' labels")
+    parser.add_argument("--per-object", action="store_true", help="also a row per object")
+    args = parser.parse_args(argv)
+    first, second = (per_object(p, args.method, args.metric) for p in (args.first, args.second))
+    rows = comparison_rows(first, second, args.only, args.per_object)
+    if not rows:
+        raise ValueError(f"`{args.first}` and `{args.second}` share no scored object of the chosen conditions")
+    header = ["condition", "K", "objects", "first", "second", "second - first", "second ahead / behind"]
+    print(f"{args.method} {args.metric}: first {args.first}, second {args.second}\n")
+    print(common.markdown_table(header, rows))
+    return rows
+
+
+if __name__ == "__main__":
+    common.run_main(main)
