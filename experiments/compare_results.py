@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 import common
+import generalisation
 import numpy as np
 
 from effgrot_jax import protocol
@@ -36,10 +37,9 @@ def per_object(path: str, method: str, metric: str) -> dict:
 
 def comparison_rows(first: dict, second: dict, only: str | None, per_object_rows: bool) -> list[list]:
     """One row per condition and K with objects in both (and one per object with ``per_object_rows``)."""
-    wanted = [s.strip() for s in only.split(";")] if only else None
     rows = []
-    for label in first:
-        if label not in second or (wanted and not any(w in label for w in wanted)):
+    for label in [c.label for c in generalisation.select_conditions(only)]:
+        if label not in first or label not in second:
             continue
         for k in sorted(set(first[label]) & set(second[label])):
             names = sorted(set(first[label][k]) & set(second[label][k]))
