@@ -19,6 +19,8 @@ Rows run side by side (``--only``, each into its own ``--out-json``) come togeth
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json \
         --merge ~/runs/black.json ~/runs/photos.json
+
+Two such files (two checkpoints) are compared object by object by ``compare_results.py``.
 """
 
 from __future__ import annotations
