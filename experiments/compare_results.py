@@ -1,6 +1,7 @@
 """Two ``generalisation.py --out-json`` files object by object: on the objects both hold (finished
 conditions, and the finished objects of unfinished ones), each condition's and K's mean of one
 metric for either file, their difference, and on how many objects the second is ahead or behind.
+The two must have been scored on the same views (:data:`VIEW_SETTINGS`); the models may differ.
 
     python experiments/compare_results.py experiments/results/general_machined.json ~/runs/stage8.json
 
@@ -19,12 +20,29 @@ import numpy as np
 
 from effgrot_jax import protocol
 
+# the settings that make the views: two files must agree on them for their objects to pair up
+VIEW_SETTINGS = ("query_jitter", "seed", "photo_split")
 
-def per_object(path: str, method: str, metric: str) -> dict:
-    """``{condition: {k: {object: value}}}`` of one results file, finished or not."""
+
+def read_results(path: str) -> dict:
+    if not Path(path).is_file():
+        raise ValueError(f"`{path}` not found")
     saved = json.loads(Path(path).read_text())
     if "conditions" not in saved:
         raise ValueError(f"`{path}` is not a generalisation.py --out-json file (no 'conditions')")
+    return saved
+
+
+def check_same_views(first: dict, second: dict) -> None:
+    """Raises where the two files' queries were cropped or composited differently (:data:`VIEW_SETTINGS`)."""
+    a, b = first.get("settings", {}), second.get("settings", {})
+    changed = [key for key in VIEW_SETTINGS if a.get(key) != b.get(key)]
+    if changed:
+        raise ValueError(f"the two files were scored on other views ({', '.join(changed)} differ): not comparable")
+
+
+def per_object(saved: dict, method: str, metric: str) -> dict:
+    """``{condition: {k: {object: value}}}`` of one results file, finished or not."""
     found = {}
     parts = [(label, entry["refs"]) for label, entry in saved["conditions"].items()]
     parts += [(label, protocol.summarize(by_k)) for label, by_k in saved.get("unfinished", {}).items()]
@@ -64,7 +82,9 @@ def main(argv: list[str]) -> list[list]:
     parser.add_argument("--only", default=None, help="semicolon-separated substrings of the conditions' labels")
     parser.add_argument("--per-object", action="store_true", help="also a row per object")
     args = parser.parse_args(argv)
-    first, second = (per_object(p, args.method, args.metric) for p in (args.first, args.second))
+    saved = [read_results(path) for path in (args.first, args.second)]
+    check_same_views(*saved)
+    first, second = (per_object(results, args.method, args.metric) for results in saved)
     rows = comparison_rows(first, second, args.only, args.per_object)
     if not rows:
         raise ValueError(f"`{args.first}` and `{args.second}` share no scored object of the chosen conditions")

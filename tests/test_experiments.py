@@ -645,6 +645,11 @@ def test_compare_results_pairs_the_objects_both_files_scored(tmp_path, capsys):
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(ValueError, match="not a generalisation.py --out-json file"):
         script("compare_results").main([paths[0], str(tmp_path / "other.json")])
+    with pytest.raises(ValueError, match="nowhere.json. not found"):
+        script("compare_results").main([paths[0], "nowhere.json"])
+    (tmp_path / "seed.json").write_text(json.dumps({**first, "settings": {"seed": 1}}))
+    with pytest.raises(ValueError, match=r"other views \(seed differ\)"):
+        script("compare_results").main([paths[0], str(tmp_path / "seed.json")])
 
 
 def recorded(evaluate, evaluated: list, killed_after: int | None = None):
