@@ -486,9 +486,10 @@ class Predictor:
         return load(path, encoder)
 
 
-# The shipped models: ``general`` (the default since session 30: trained for backgrounds, detector boxes
-# and any viewpoint; configs/general_machined.py's net behind configs/segmenter_machined.py's segmenter at
-# 8 symmetries), from ``general_v5`` (the default in sessions 10-29: configs/general_resegmented.py's net,
+# The shipped models: ``general`` (the default since session 35: trained for backgrounds, detector boxes
+# and any viewpoint; configs/general_machined_more.py's net behind configs/segmenter_machined.py's segmenter
+# at 8 symmetries), from ``general_v7`` (the default in sessions 30-34: configs/general_machined.py's net
+# behind the same segmenter), from ``general_v5`` (the default in sessions 10-29: configs/general_resegmented.py's net,
 # behind configs/segmenter_grey.py's segmenter at 8 symmetries since session 23), from
 # ``general_v4`` (configs/general_segmented.py, behind configs/segmenter.py's segmenter), from
 # ``general_v3``, which is configs/general_clutter.py with that segmenter attached, from

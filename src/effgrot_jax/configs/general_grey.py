@@ -19,7 +19,7 @@ the four new caches 54 minutes, 2.2-2.9 s per object and cache; the 3,000 steps 
 rows of experiments/generalisation.py it moved the dev meshes +0.2 to +0.9 points Acc@15, within a 15-object row's
 noise, and cost the procedural photo row 1.0 / 0.8 / 0.3: not shipped; experiments/RESULTS.md, "Session 26".)
 
-Stage 7 (session 28, the default since session 30) is this config with data_gen version 3's machined objects as a
+Stage 7 (session 28, the default in sessions 30-34) is this config with data_gen version 3's machined objects as a
 third folder: configs/general_machined.py, with its commands and numbers.
 """
 

@@ -1,9 +1,10 @@
-"""Stage 7, the shipped default since session 30 (pretrained/general): general_grey.py (stage 5's net,
-pretrained/general_v5, fine-tuned on caches where 30% of the objects are grey, behind the grey segmenter)
-with data_gen version 3's machined objects (bars, drums, brackets carrying pins, axles, plates and blocks
-at right angles) as a third training folder; shipped behind segmenter_machined.py's segmenter, which
-was fine-tuned on the same three folders, at 8 symmetries. Changes to general_grey.py: ``data.path``.
-(The shipped predictor.json records its start model as pretrained/general: where stage 5 was when it trained.)
+"""Stage 7, the shipped default in sessions 30-34 (pretrained/general_v7; general_machined_more.py's stage 8
+replaced it): general_grey.py (stage 5's net, pretrained/general_v5, fine-tuned on caches where 30% of the
+objects are grey, behind the grey segmenter) with data_gen version 3's machined objects (bars, drums, brackets
+carrying pins, axles, plates and blocks at right angles) as a third training folder; shipped behind
+segmenter_machined.py's segmenter, which was fine-tuned on the same three folders, at 8 symmetries.
+Changes to general_grey.py: ``data.path``. (Its predictor.json records its start model as pretrained/general:
+where stage 5 was when it trained.)
 
     python -m data_gen render --out ~/.cache/effgrot_jax/data/v3_train300 --procedural-version 3 --procedural 300 \\
         --views 100 --size 64 --seed 40 --sphere-fraction 0.4 --workers 2
@@ -12,8 +13,8 @@ was fine-tuned on the same three folders, at 8 symmetries. Changes to general_gr
         --workdir ~/.cache/effgrot_jax/runs/segmenter_machined
     python -m effgrot_jax.predictor export ~/.cache/effgrot_jax/runs/general_machined /tmp/stage7
     python -m effgrot_jax.predictor attach-segmenter /tmp/stage7 ~/.cache/effgrot_jax/runs/segmenter_machined/segmenter \\
-        src/effgrot_jax/pretrained/general --symmetries 8
-    python -m effgrot_jax.predictor configure src/effgrot_jax/pretrained/general src/effgrot_jax/pretrained/general \\
+        src/effgrot_jax/pretrained/general_v7 --symmetries 8
+    python -m effgrot_jax.predictor configure src/effgrot_jax/pretrained/general_v7 src/effgrot_jax/pretrained/general_v7 \\
         --estimate checked_regression --inplane-aug auto --flag-threshold 53.7 --adapt-steps 200 --adapt-learning-rate 1e-4
 
 (versions 1 and 2's folders and the clutter pool as in general.py and general_clutter.py. Measured in session 28 on
@@ -32,8 +33,8 @@ import ml_collections
 
 from effgrot_jax.configs import general_grey
 
-# this config's model, where it ships (to be frozen as pretrained/general_v7 if a later stage replaces it)
-STAGE_7_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general")
+# this config's model (pretrained/general until session 35), the start of general_machined_more.py
+STAGE_7_MODEL = str(Path(__file__).resolve().parent.parent / "pretrained" / "general_v7")
 
 TRAINING_DATA = ",".join(f"~/.cache/effgrot_jax/data/{name}" for name in ("v2_train360", "v1_train300", "v3_train300"))
 
