@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import functools
+import hashlib
 import importlib
 import json
 import os
@@ -19,10 +20,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from data_gen import api as data_gen_api
-from effgrot_jax import checkpoint, datasets, predictor, protocol, rotations, train
+from effgrot_jax import checkpoint, datasets, model, predictor, protocol, rotations, train
 from effgrot_jax.datasets import renders
 from effgrot_jax.validation import parse_counts
 
@@ -143,6 +145,19 @@ def load_checkpoint(path, estimate: str | None = None) -> predictor.Predictor:
         raise ValueError(f"`--checkpoint` {path} does not exist")
     loaded = predictor.load(path)
     return loaded if estimate is None else loaded.with_estimate(estimate)
+
+
+def model_digest(bundle: predictor.Predictor) -> str:
+    """SHA-256 of what the model computes with: its net's fields and variables and its image encoder's
+    fingerprint (encoder weights, segmenter and its settings; the queries' too where they differ).
+    The same files anywhere give the same digest."""
+    digest = hashlib.sha256(json.dumps(model.net_fields(bundle.net), sort_keys=True).encode())
+    digest.update(bundle.image_encoder.fingerprint.encode())
+    if bundle.encodes_queries_apart:
+        digest.update(bundle.query_encoder.fingerprint.encode())
+    for leaf in jax.tree.leaves(bundle.variables):
+        digest.update(np.asarray(leaf).tobytes())
+    return digest.hexdigest()
 
 
 def load_test_objects(data: str, split: str, crop_size: int, max_objects: int | None) -> tuple:

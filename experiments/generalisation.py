@@ -10,7 +10,7 @@ dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of
 with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition, and
 every finished object of every unfinished one, is saved at once; ``--resume`` reuses them, so a
 killed run goes on where it stopped (at the object), from a copy of the checkpoint or the file
-elsewhere too (the model is matched by its contents, :func:`model_digest`):
+elsewhere too (the model is matched by its contents, ``common.model_digest``):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
 
@@ -34,10 +34,9 @@ from pathlib import Path
 from typing import NamedTuple
 
 import common
-import jax
 import numpy as np
 
-from effgrot_jax import augment, estimates, files, inplane, model, photos, protocol
+from effgrot_jax import augment, estimates, files, inplane, photos, protocol
 from effgrot_jax.datasets import renders
 
 NAME = "generalisation"
@@ -189,24 +188,11 @@ def select_conditions(only: str | None) -> list[Condition]:
     return [c for c in CONDITIONS if only is None or any(s.strip() in c.label for s in only.split(";"))]
 
 
-def model_digest(predictor) -> str:
-    """SHA-256 of what the model computes with: its net's fields and variables and its image encoder's
-    fingerprint (encoder weights, segmenter and its settings; the queries' too where they differ).
-    The same files anywhere give the same digest."""
-    digest = hashlib.sha256(json.dumps(model.net_fields(predictor.net), sort_keys=True).encode())
-    digest.update(predictor.image_encoder.fingerprint.encode())
-    if predictor.encodes_queries_apart:
-        digest.update(predictor.query_encoder.fingerprint.encode())
-    for leaf in jax.tree.leaves(predictor.variables):
-        digest.update(np.asarray(leaf).tobytes())
-    return digest.hexdigest()
-
-
 def run_settings(args, predictor, refs: list[int]) -> dict:
     """What a condition's results depend on besides its test set: a resumed run must match them. The
-    model is compared by :func:`model_digest`, so a run resumes from a copy of its checkpoint elsewhere."""
+    model is compared by :func:`common.model_digest`, so a run resumes from a copy of its checkpoint elsewhere."""
     return {
-        "model": model_digest(predictor),
+        "model": common.model_digest(predictor),
         "estimate": predictor.estimate,
         "inplane_aug": predictor.inplane_policy(args.inplane_aug),
         "adapt_steps": predictor.adapt_steps,

@@ -29,13 +29,14 @@ it flags too (good flagged), with the threshold-free AUROC beside. The model's o
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import common
 import numpy as np
 
-from effgrot_jax import confidence, inplane, protocol, rotations, viz
+from effgrot_jax import confidence, files, inplane, protocol, rotations, viz
 
 NAME = "trust_scores"
 BAD_DEG = 30.0
@@ -124,6 +125,24 @@ def cached_object_scores(
         np.savez(tmp, **{f"{label}/{name}": v for label, entry in scores.items() for name, v in entry.items()})
         tmp.replace(path)
     return scores
+
+
+def claim_cache(cache: Path, trained, checkpoint: str) -> None:
+    """Ties ``--cache`` to one model: its first run writes the model's digest (:func:`common.model_digest`)
+    into ``cache/model.json``; a run of another model stops before scoring anything (the cache's file names
+    carry the settings, not the model, so its scores would be read back as this model's)."""
+    digest = common.model_digest(trained)
+    claim = cache / "model.json"
+    if claim.is_file():
+        held = json.loads(claim.read_text())
+        if held["model"] != digest:
+            raise ValueError(
+                f"`--cache` {cache} holds the scores of another model ({held.get('checkpoint')}, digest "
+                f"{held['model'][:12]}), not of {checkpoint} (digest {digest[:12]}): give this model a cache folder of its own"
+            )
+        return
+    cache.mkdir(parents=True, exist_ok=True)
+    files.write_text_atomic(claim, json.dumps({"model": digest, "checkpoint": str(Path(checkpoint).resolve())}))
 
 
 def auroc(scores: np.ndarray, bad: np.ndarray) -> float:
@@ -235,7 +254,7 @@ def main(argv: list[str]) -> dict:
     parser.add_argument(
         "--cache",
         default=None,
-        help="folder keeping each object's scores (a subfolder per --data folder), reused by a rerun",
+        help="folder keeping one model's scores of each object (a subfolder per --data folder), reused by a rerun",
     )
     inplane.add_policy_argument(parser)
     args = parser.parse_args(argv)
@@ -251,6 +270,8 @@ def main(argv: list[str]) -> dict:
             raise ValueError(
                 f"`--calibration-objects` must be between 1 and {len(objects) - 1} for {folder}, got {n_calib[folder]}"
             )
+    if args.cache is not None:
+        claim_cache(Path(args.cache), trained, args.checkpoint)
     per_object, calibration, held_out = {}, [], {}
     for folder, objects in zip(folders, loaded):
         cache = None if args.cache is None else Path(args.cache) / folder.name

@@ -227,6 +227,12 @@ def test_trust_scores_onboard_as_the_model_does_and_cache_by_policy(workspace, t
     predictor.main(["configure", str(flagged_model), str(adapting), "--adapt-steps", "1"])
     script("trust_scores").main([*args, "--inplane-aug", "never", "--checkpoint", str(adapting)])
     assert len(list((tmp_path / "cache" / workspace["test"].name).glob("*_refs-never_adapt1-3e-05_*.npz"))) == 2
+    # the cache is the model's: its digest, not its settings or folder, decides (configure kept the net)
+    claim = json.loads((tmp_path / "cache" / "model.json").read_text())
+    assert claim["model"] == common.model_digest(predictor.load(adapting))
+    (tmp_path / "cache" / "model.json").write_text(json.dumps({**claim, "model": "0" * 64}))
+    with pytest.raises(ValueError, match="holds the scores of another model"):
+        script("trust_scores").main(args)
     section = common.read_section(workspace["results"], "trust_scores_flagged_test")
     assert "in-plane policy `always`" in section
     ((header, *rows),) = common.parse_markdown_tables(section)
@@ -242,7 +248,9 @@ def test_trust_scores_pool_the_calibration_objects_of_several_folders(workspace,
     single = script("trust_scores").main([*args, "--data", str(workspace["test"])])
     both = script("trust_scores").main([*args, "--data", f"{workspace['test']},{twin}"])
     assert {key.split("/")[0] for key in both["per_object"]} == {workspace["test"].name, "twin"}
-    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == sorted([workspace["test"].name, "twin"])
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir() if p.is_dir()) == sorted(
+        [workspace["test"].name, "twin"]
+    )
     # Twice the same calibration objects choose the same thresholds as once.
     assert both["thresholds"] == pytest.approx(single["thresholds"])
     section = common.read_section(workspace["results"], f"trust_scores_{trained.name}_{workspace['test'].name}+twin")
