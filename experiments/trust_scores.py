@@ -7,6 +7,9 @@ in-plane-rotated copies of the query.
     python experiments/trust_scores.py --checkpoint src/effgrot_jax/pretrained/cpu \
         --data ~/.cache/effgrot_jax/data/procedural_test --max-objects 20 [--inplane] [--cache DIR]
 
+``--cache DIR`` keeps each object's scores, so a killed run resumes at the object; the folder holds one model's scores
+(its digest in ``DIR/model.json``), and another model's run stops with an error.
+
 ``--data`` takes several folders, comma-separated: the thresholds are then chosen on the calibration
 objects of all of them pooled (how ``pretrained/general``'s flag threshold was chosen, over the
 tabletop and whole-sphere test sets) and reported per folder and pooled.
