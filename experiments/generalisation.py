@@ -10,7 +10,7 @@ dev meshes come from ``python experiments/dev_meshes.py``. Writes its section of
 with ``--readme``, the same table into README.md. With ``--out-json``, every finished condition, and
 every finished object of every unfinished one, is saved at once; ``--resume`` reuses them, so a
 killed run goes on where it stopped (at the object), from a copy of the checkpoint or the file
-elsewhere too (the model is matched by its contents, ``common.model_digest``):
+elsewhere too (the model is matched by its contents, :func:`common.model_digest`):
 
     python experiments/generalisation.py --checkpoint CKPT --out-json ~/runs/general.json --resume
 

@@ -16,9 +16,10 @@ objects (session 28); this doubles them. Changes to general_machined.py: ``init.
     python -m effgrot_jax.predictor configure src/effgrot_jax/pretrained/general src/effgrot_jax/pretrained/general \\
         --estimate checked_regression --inplane-aug auto --flag-threshold 53.7 --adapt-steps 200 --adapt-learning-rate 1e-4
 
-(the other folders and the clutter pool as in general_machined.py; 53.7 is stage 7's flag threshold: trust_scores.py chose
-53.8 for stage 8 in session 35, and 53.7 did as well on the held-out objects. Measured on 2 cores: the render 3 minutes (session 32), the last of the caches
-46 minutes, resumed from session 32's, and the 3,000 steps 29 minutes (session 33).) Acc@15 at K = 16 / 32 / 64 on experiments/generalisation.py's rows against stage 7
+(the other folders and the clutter pool as in general_machined.py; 53.7 is stage 7's flag threshold:
+trust_scores.py chose 53.8 for stage 8 in session 35, and 53.7 did as well on the held-out objects. Measured on
+2 cores: the render 3 minutes (session 32), the last of the caches 46 minutes, resumed from session 32's, and the
+3,000 steps 29 minutes (session 33).) Acc@15 at K = 16 / 32 / 64 on experiments/generalisation.py's rows against stage 7
 (experiments/results/general_machined_more.json and general_machined.json): dev meshes on black 58.6 / 75.8 / 84.9
 (57.1 / 74.9 / 84.0), on photos 41.3 / 55.9 / 65.6 (40.2 / 55.0 / 64.7); procedural on black 83.4 / 97.2 / 99.7
 (83.9 / 97.6 / 99.8), on photos 76.4 / 92.8 / 97.1 (75.6 / 92.6 / 97.0); over the whole sphere on black 53.0 / 80.3 /
