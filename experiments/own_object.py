@@ -1,8 +1,10 @@
 """The README's "Your own object" example, end to end through the two command lines: a mug mesh is
 onboarded with the shipped model, held-back photos of it (full renders with masks, ground truth in
-a JSON table) are predicted, and ``predict --show`` draws the check picture.
+a JSON table) are predicted, and ``predict --show`` draws the check picture. Then the same photos as
+a user's camera and detector give them: each over a crop of a test-split photo (``effgrot_jax.photos``,
+never used in training), cut at the mask's box with no mask.
 
-    python experiments/own_object.py [--out /tmp/own_object] [--refs 64] [--photos 8]
+    python experiments/own_object.py [--out /tmp/own_object] [--refs 64] [--photos 8] [--model DIR]
 
 Writes ``docs/own_object_check.png`` (``--figure``) and the section ``own_object`` of RESULTS.md.
 """
@@ -17,10 +19,11 @@ import common
 import cv2
 import numpy as np
 
-from effgrot_jax import confidence, onboard, predict
+from effgrot_jax import backgrounds, confidence, onboard, photos, predict
 
 RENDER_SIZE = 128
-FIGURE = Path(__file__).resolve().parent.parent / "docs" / "own_object_check.png"
+REPOSITORY = Path(__file__).resolve().parent.parent
+FIGURE = REPOSITORY / "docs" / "own_object_check.png"
 
 
 def write_mug(path) -> Path:
@@ -68,18 +71,68 @@ def write_photos(mesh, folder, num_views: int, seed: int, elevation=(0.0, 60.0))
     return R, t, K
 
 
+def write_photos_on_backgrounds(folder, seed: int, photo_split: str = "test") -> Path:
+    """``write_photos``' photos in ``folder`` over random crops of the ``photo_split`` photos, in
+    ``folder/on_photos``, and their table ``folder/poses_on_photos.json``: the mask's box
+    (``x0 y0 x1 y1`` pixel edges) in place of the mask, as a detector gives it; returns the table."""
+    folder = Path(folder)
+    table = json.loads((folder / "poses.json").read_text())
+    pool = backgrounds.load_backgrounds(photos.folder(photo_split))
+    crops = backgrounds.random_crops(np.random.default_rng(seed), pool, len(table), RENDER_SIZE)
+    (folder / "on_photos").mkdir(exist_ok=True)
+    boxed = []
+    for row, background in zip(table, crops, strict=True):
+        rgb = cv2.imread(str(folder / row["image"]))[..., ::-1]
+        mask = cv2.imread(str(folder / row["mask"]), cv2.IMREAD_GRAYSCALE) > 127
+        image = f"on_photos/{Path(row['image']).name}"
+        cv2.imwrite(str(folder / image), backgrounds.composite(rgb[None], mask[None], background[None])[0][..., ::-1])
+        ys, xs = np.nonzero(mask)
+        box = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
+        boxed.append({"image": image, "R": row["R"], "box": box, "K": row["K"]})
+    path = folder / "poses_on_photos.json"
+    path.write_text(json.dumps(boxed, indent=1))
+    return path
+
+
+def _shown(path) -> str:
+    """``path`` relative to the repository where it lies inside it."""
+    resolved = Path(path).resolve()
+    return str(resolved.relative_to(REPOSITORY)) if resolved.is_relative_to(REPOSITORY) else str(path)
+
+
+def _prediction_table(lines) -> tuple[np.ndarray, np.ndarray, str]:
+    """(errors, trusted, markdown table) of ``predict --photos``' lines."""
+    errors = np.array([line["error_deg"] for line in lines])
+    trusted = np.array([line["confidence"]["trusted"] for line in lines])
+    rows = [
+        [
+            line["image"].rsplit("/", 1)[1],
+            line["error_deg"],
+            line["confidence"]["value"],
+            "yes" if line["confidence"]["trusted"] else "no",
+            line["time_ms"],
+        ]
+        for line in lines
+    ]
+    header = ["photo", "error (deg)", f"confidence score ({confidence.FLAG_SCORE})", "trusted", "ms"]
+    return errors, trusted, common.markdown_table(header, rows)
+
+
 def main(argv: list[str]) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", default="/tmp/own_object", help="working folder (mesh, object, photos)")
     parser.add_argument("--refs", type=int, default=64)
     parser.add_argument("--photos", type=int, default=8, help="held-back photos to predict")
+    parser.add_argument("--model", default=str(onboard.DEFAULT_MODEL), help="trained model (default: onboard's)")
     parser.add_argument("--figure", default=str(FIGURE))
     parser.add_argument("--results", default=str(common.DEFAULT_RESULTS))
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     mesh = write_mug(out / "mug.ply")
-    object_dir = onboard.main(["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs)])
+    object_dir = onboard.main(
+        ["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs), "--model", args.model]
+    )
     write_photos(mesh, out / "photos", args.photos, seed=123)
     lines = predict.main(
         [
@@ -93,27 +146,21 @@ def main(argv: list[str]) -> dict:
             args.figure,
         ]
     )
-    errors = np.array([line["error_deg"] for line in lines])
-    trusted = np.array([line["confidence"]["trusted"] for line in lines])
-    rows = [
-        [
-            line["image"].rsplit("/", 1)[1],
-            line["error_deg"],
-            line["confidence"]["value"],
-            "yes" if line["confidence"]["trusted"] else "no",
-            line["time_ms"],
-        ]
-        for line in lines
-    ]
-    table = common.markdown_table(
-        ["photo", "error (deg)", f"confidence score ({confidence.FLAG_SCORE})", "trusted", "ms"], rows
+    errors, trusted, table = _prediction_table(lines)
+    on_photos = write_photos_on_backgrounds(out / "photos", seed=456)
+    lines_on_photos = predict.main(
+        ["--object", str(object_dir), "--photos", str(on_photos), "--out", str(out / "poses_on_photos.jsonl")]
     )
+    errors_on_photos, trusted_on_photos, table_on_photos = _prediction_table(lines_on_photos)
     body = (
-        f"A mug mesh onboarded with {args.refs} rendered references (shipped model), {args.photos} held-back "
+        f"A mug mesh onboarded with {args.refs} rendered references (model `{_shown(args.model)}`), {args.photos} held-back "
         f"photos (elevation 0..60, ground truth in a JSON table). Median error {np.median(errors):.1f} deg; "
         f"{int(trusted.sum())} of {len(trusted)} trusted. `time_ms` is its batch's time (cropping, encoding, "
         f"prediction, first call compiling) over the batch size.\n\n{table}\n\n"
         + common.figure_markdown(Path(args.figure), args.results, "predict --show")
+        + "\n\nThe same photos over crops of the test-split photos (never used in training), each cut at its "
+        f"mask's box with no mask, as a detector gives it: median error {np.median(errors_on_photos):.1f} deg; "
+        f"{int(trusted_on_photos.sum())} of {len(trusted_on_photos)} trusted.\n\n{table_on_photos}"
     )
     common.write_section(
         args.results,
@@ -123,7 +170,8 @@ def main(argv: list[str]) -> dict:
         common.command_line("own_object", argv),
     )
     print(table)
-    return {"errors": errors, "lines": lines}
+    print(table_on_photos)
+    return {"errors": errors, "lines": lines, "errors_on_photos": errors_on_photos}
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -95,12 +96,29 @@ def test_onboard_from_colmap_model_then_predict(mug, tmp_path):
             str(tmp_path / "mug_colmap"),
             "--refs",
             "32",
+            "--adapt-steps",
+            "0",  # reading COLMAP, not adaptation (the mesh test above adapts)
         ]
     )
     assert onboard.load_object(object_dir).info["source"]["format"] == "colmap"
     R_true, _, _ = own_object.write_photos(mug, tmp_path / "held_back", 6, seed=321)
     errors = _predict_errors(object_dir, tmp_path / "held_back", R_true, tmp_path)
     assert np.median(errors) < 25.0, errors
+
+
+def test_photos_on_backgrounds_keep_the_object_and_give_its_box_in_place_of_its_mask(mug, tmp_path):
+    R, _, _ = own_object.write_photos(mug, tmp_path, 3, seed=5)
+    table = json.loads(own_object.write_photos_on_backgrounds(tmp_path, seed=0).read_text())
+    assert [set(row) for row in table] == [{"image", "R", "box", "K"}] * 3
+    for v, row in enumerate(table):
+        original = cv2.imread(str(tmp_path / "images" / f"{v:03d}.png"))
+        mask = cv2.imread(str(tmp_path / "masks" / f"{v:03d}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        on_photo = cv2.imread(str(tmp_path / row["image"]))
+        np.testing.assert_array_equal(on_photo[mask], original[mask])
+        assert original[~mask].mean() < 1 and on_photo[~mask].mean() > 10  # black behind it before, a photo now
+        ys, xs = np.nonzero(mask)
+        assert row["box"] == [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
+        np.testing.assert_allclose(row["R"], R[v])
 
 
 def test_predict_refuses_a_missing_image_before_any_work(tmp_path, capsys):
@@ -135,7 +153,7 @@ def test_onboard_a_symmetric_object_labels_its_references_by_their_canonical_equ
     (tmp_path / "none.json").write_text("{}")
     with pytest.raises(SystemExit, match="neither"):
         onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--symmetries", str(tmp_path / "none.json")])
-    args = ["--mesh", str(mug), "--refs", "8"]
+    args = ["--mesh", str(mug), "--refs", "8", "--adapt-steps", "0"]  # labels, not adaptation
     object_dir = onboard.main([*args, "--out", str(tmp_path / "mug"), "--symmetries", str(tmp_path / "sym.json")])
     loaded = onboard.load_object(object_dir)
     assert loaded.info["symmetries"] == about_z

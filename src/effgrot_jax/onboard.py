@@ -3,8 +3,9 @@
     python -m effgrot_jax.onboard --mesh mug.obj --out mug [--refs 64] [--up-axis z] [--elevation -10 80]
     python -m effgrot_jax.onboard --photos scene_or_model_or_table --out mug [--format bop|colmap|table]
         [--obj-id N] [--images DIR] [--masks DIR] [--table-convention opencv] [--refs 64]
-    ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json; pretrained/cpu: never)
-    ... [--adapt-steps 100]                 # fine-tune the net on these references first (adapt.py; default: the model's)
+    ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json)
+    ... [--model DIR] [--adapt-steps 200]   # the trained model (default: the shipped one, pretrained/general) and
+                                            # its fine-tune on these references (adapt.py; default: the model's)
     ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
@@ -48,7 +49,7 @@ from effgrot_jax.files import write_bytes_atomic, write_text_atomic
 OBJECT_FORMAT, OBJECT_FORMAT_VERSION = "effgrot-object", 1
 OBJECT_JSON, CROPS = "object.json", "reference_crops"
 CANDIDATES_PER_REFERENCE = 50
-DEFAULT_MODEL = predictor.BLACK_BACKGROUND_MODEL
+DEFAULT_MODEL = predictor.DEFAULT_MODEL
 
 
 class OnboardedObject(NamedTuple):

@@ -497,7 +497,6 @@ class Predictor:
 # (black backgrounds only, configs/cpu.py; the start of general_v1's training).
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 DEFAULT_MODEL = PRETRAINED_DIR / "general"
-BLACK_BACKGROUND_MODEL = PRETRAINED_DIR / "cpu"  # trained on black backgrounds only (onboard's default)
 
 
 def _read_metadata(directory: Path) -> dict:
