@@ -1,5 +1,5 @@
 """The README's "Your own object" example, end to end through the two command lines: a mug mesh is
-onboarded with the shipped model, held-back photos of it (full renders with masks, ground truth in
+onboarded with ``--model`` (default: onboard's, the shipped default), held-back photos of it (full renders with masks, ground truth in
 a JSON table) are predicted, and ``predict --show`` draws the check picture. Then the same photos as
 a user's camera and detector give them: each over a crop of a test-split photo (``effgrot_jax.photos``,
 never used in training), cut at the mask's box with no mask.
@@ -74,7 +74,7 @@ def write_photos(mesh, folder, num_views: int, seed: int, elevation=(0.0, 60.0))
 def write_photos_on_backgrounds(folder, seed: int, photo_split: str = "test") -> Path:
     """``write_photos``' photos in ``folder`` over random crops of the ``photo_split`` photos, in
     ``folder/on_photos``, and their table ``folder/poses_on_photos.json``: the mask's box
-    (``x0 y0 x1 y1`` pixel edges) in place of the mask, as a detector gives it; returns the table."""
+    (``x0 y0 x1 y1`` pixel edges) in place of the mask, as a detector gives it; returns the table's path."""
     folder = Path(folder)
     table = json.loads((folder / "poses.json").read_text())
     pool = backgrounds.load_backgrounds(photos.folder(photo_split))
@@ -147,9 +147,9 @@ def main(argv: list[str]) -> dict:
         ]
     )
     errors, trusted, table = _prediction_table(lines)
-    on_photos = write_photos_on_backgrounds(out / "photos", seed=456)
+    on_photos_table = write_photos_on_backgrounds(out / "photos", seed=456)
     lines_on_photos = predict.main(
-        ["--object", str(object_dir), "--photos", str(on_photos), "--out", str(out / "poses_on_photos.jsonl")]
+        ["--object", str(object_dir), "--photos", str(on_photos_table), "--out", str(out / "poses_on_photos.jsonl")]
     )
     errors_on_photos, trusted_on_photos, table_on_photos = _prediction_table(lines_on_photos)
     body = (

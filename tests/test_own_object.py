@@ -6,11 +6,11 @@ import json
 import sys
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 from effgrot_jax import conventions, onboard, predict, predictor, rotations, symmetry
+from effgrot_jax.datasets import posed
 
 pytest.importorskip("pyrender")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
@@ -108,17 +108,18 @@ def test_onboard_from_colmap_model_then_predict(mug, tmp_path):
 
 def test_photos_on_backgrounds_keep_the_object_and_give_its_box_in_place_of_its_mask(mug, tmp_path):
     R, _, _ = own_object.write_photos(mug, tmp_path, 3, seed=5)
-    table = json.loads(own_object.write_photos_on_backgrounds(tmp_path, seed=0).read_text())
-    assert [set(row) for row in table] == [{"image", "R", "box", "K"}] * 3
-    for v, row in enumerate(table):
-        original = cv2.imread(str(tmp_path / "images" / f"{v:03d}.png"))
-        mask = cv2.imread(str(tmp_path / "masks" / f"{v:03d}.png"), cv2.IMREAD_GRAYSCALE) > 127
-        on_photo = cv2.imread(str(tmp_path / row["image"]))
-        np.testing.assert_array_equal(on_photo[mask], original[mask])
-        assert original[~mask].mean() < 1 and on_photo[~mask].mean() > 10  # black behind it before, a photo now
-        ys, xs = np.nonzero(mask)
-        assert row["box"] == [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]
-        np.testing.assert_allclose(row["R"], R[v])
+    boxed = posed.read_table(own_object.write_photos_on_backgrounds(tmp_path, seed=0))
+    masked = posed.read_table(tmp_path / "poses.json")
+    assert [photo.mask for photo in boxed] == [None] * 3
+    size = own_object.RENDER_SIZE
+    for v, (photo, original) in enumerate(zip(boxed, masked, strict=True)):
+        mask = posed.read_mask(original.mask, original.source)
+        rgb, on_photo = (posed.read_rgb(p.image, p.source) for p in (original, photo))
+        np.testing.assert_array_equal(on_photo[mask], rgb[mask])
+        assert rgb[~mask].mean() < 1 and on_photo[~mask].mean() > 10  # black behind it before, a photo now
+        # the crop is cut where the mask would have put it
+        assert posed.object_box(photo, size, size, None) == posed.object_box(original, size, size, mask)
+        np.testing.assert_allclose(photo.rotation, R[v], atol=1e-6)
 
 
 def test_predict_refuses_a_missing_image_before_any_work(tmp_path, capsys):

@@ -462,7 +462,7 @@ def object_box(photo: PosedPhoto, width: int, height: int, mask: np.ndarray | No
 
 def cut_crop(photo: PosedPhoto, crop_size: int, margin: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """The square crop (crop_size, crop_size, 3) uint8 of the photo's object, on black where it has
-    a mask (the model was trained on black backgrounds), and its ``R_ray`` (3, 3).
+    a mask (as the default's segmenter would set it), and its ``R_ray`` (3, 3).
 
     The crop is the *crop camera's* view (``crop_camera.cut_view``, perspective-warped): an
     off-centre box is seen as a camera turned onto the ray through its centre would see it, so its
