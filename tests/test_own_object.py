@@ -59,7 +59,20 @@ def _predict_errors(object_dir, photos_dir, R_true, tmp_path, convention="opencv
 @pytest.mark.usefixtures("real_taef2")
 def test_onboard_from_mesh_then_predict_held_back_views(mug, tmp_path):
     object_dir = onboard.main(
-        ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "48", "--elevation", "0", "60"]
+        # no adaptation: its own test is below, and 200 steps would cost CI a minute
+        [
+            "--mesh",
+            str(mug),
+            "--out",
+            str(tmp_path / "mug"),
+            "--refs",
+            "48",
+            "--elevation",
+            "0",
+            "60",
+            "--adapt-steps",
+            "0",
+        ]
     )
     loaded = onboard.load_object(object_dir)
     assert loaded.onboarded.num_references == 48 and loaded.crops.shape == (48, 64, 64, 3)
@@ -97,7 +110,7 @@ def test_onboard_from_colmap_model_then_predict(mug, tmp_path):
             "--refs",
             "32",
             "--adapt-steps",
-            "0",  # reading COLMAP, not adaptation (the mesh test above adapts)
+            "0",  # reading COLMAP, not adaptation
         ]
     )
     assert onboard.load_object(object_dir).info["source"]["format"] == "colmap"
