@@ -1,8 +1,8 @@
 """The README's "Your own object" example, end to end through the two command lines: a mug mesh is
-onboarded with ``--model`` (default: onboard's, the shipped default), held-back photos of it (full renders with masks, ground truth in
-a JSON table) are predicted, and ``predict --show`` draws the check picture. Then the same photos as
-a user's camera and detector give them: each over a crop of a test-split photo (``effgrot_jax.photos``,
-never used in training), cut at the mask's box with no mask.
+onboarded with ``--model`` (default: onboard's, the shipped default), held-back photos of it (full
+renders with masks, ground truth in a JSON table) are predicted, and ``predict --show`` draws the
+check picture. Then the same photos as a user's camera and detector give them: each over a crop of a
+test-split photo (``effgrot_jax.photos``, never used in training), cut at the mask's box with no mask.
 
     python experiments/own_object.py [--out /tmp/own_object] [--refs 64] [--photos 8] [--model DIR]
 
@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from effgrot_jax import backgrounds, confidence, onboard, photos, predict
+from effgrot_jax.datasets import crops
 
 RENDER_SIZE = 128
 REPOSITORY = Path(__file__).resolve().parent.parent
@@ -78,17 +79,16 @@ def write_photos_on_backgrounds(folder, seed: int, photo_split: str = "test") ->
     folder = Path(folder)
     table = json.loads((folder / "poses.json").read_text())
     pool = backgrounds.load_backgrounds(photos.folder(photo_split))
-    crops = backgrounds.random_crops(np.random.default_rng(seed), pool, len(table), RENDER_SIZE)
+    behind = backgrounds.random_crops(np.random.default_rng(seed), pool, len(table), RENDER_SIZE)
     (folder / "on_photos").mkdir(exist_ok=True)
     boxed = []
-    for row, background in zip(table, crops, strict=True):
+    for row, background in zip(table, behind, strict=True):
         rgb = cv2.imread(str(folder / row["image"]))[..., ::-1]
         mask = cv2.imread(str(folder / row["mask"]), cv2.IMREAD_GRAYSCALE) > 127
         image = f"on_photos/{Path(row['image']).name}"
         cv2.imwrite(str(folder / image), backgrounds.composite(rgb[None], mask[None], background[None])[0][..., ::-1])
-        ys, xs = np.nonzero(mask)
-        box = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
-        boxed.append({"image": image, "R": row["R"], "box": box, "K": row["K"]})
+        x, y, w, h = (int(v) for v in crops.mask_box(mask))
+        boxed.append({"image": image, "R": row["R"], "box": [x, y, x + w, y + h], "K": row["K"]})
     path = folder / "poses_on_photos.json"
     path.write_text(json.dumps(boxed, indent=1))
     return path
