@@ -172,11 +172,20 @@ def add_test_set_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="override the rate of those steps (default: the model's)",
     )
+    parser.add_argument(
+        "--segmenter-adapt-steps",
+        type=int,
+        default=None,
+        help="override the model's segmenter adaptation: steps on each object's references and their masks "
+        "(adapt.adapt_segmenter; 0: none)",
+    )
 
 
 def load_predictor(args):
     """The ``--checkpoint``'s predictor with the ``--estimate`` and adaptation overrides of :func:`add_test_set_args`."""
     loaded = common.load_checkpoint(args.checkpoint, args.estimate)
+    if args.segmenter_adapt_steps is not None:
+        loaded = loaded.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
     if args.adapt_steps is None and args.adapt_learning_rate is None:
         return loaded
     steps = loaded.adapt_steps if args.adapt_steps is None else args.adapt_steps
@@ -203,6 +212,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         "seed": args.seed,
         "photo_split": args.photo_split,
         **({"onboard_symmetries": True} if args.onboard_symmetries else {}),  # absent: earlier files resume
+        **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
     }
 
 
@@ -426,9 +436,15 @@ def main(argv: list[str]) -> dict:
         "test": "test split of `effgrot_jax.photos` (never used in training),",
         "train": "training split of `effgrot_jax.photos` (the photos training saw),",
     }[args.photo_split]
+    segmenter_words = ""
+    if predictor.segmenter_adapt_steps:
+        segmenter_words = (
+            f"; segmenter adaptation: {predictor.segmenter_adapt_steps} steps on the references and their masks"
+        )
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
-        f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"
+        f"{segmenter_words}); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
         f"behind references and queries; queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
@@ -446,6 +462,9 @@ def main(argv: list[str]) -> dict:
         section, title = f"{section}_adapt_rate_{rate}", title + f", adaptation at rate {rate}"
     if args.onboard_symmetries:
         section, title = f"{section}_onboard_symmetries", title + ", symmetric objects onboarded with their symmetries"
+    if args.segmenter_adapt_steps is not None:
+        steps = args.segmenter_adapt_steps
+        section, title = f"{section}_segmenter_adapt_{steps}", title + f", the segmenter adapted {steps} steps"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

@@ -4,9 +4,9 @@ import chex
 import jax
 import numpy as np
 import pytest
-from test_predictor import _encoder, _images, _predictor
+from test_predictor import CROP, _encoder, _images, _predictor
 
-from effgrot_jax import adapt, inplane, rotations
+from effgrot_jax import adapt, augment, inplane, rotations, segmenter
 from effgrot_jax.predictor import load_onboarded
 
 
@@ -123,3 +123,84 @@ def test_the_adaptation_rate_is_a_setting_of_the_model_that_it_saves(tmp_path):
     assert load_onboarded(tmp_path / "model", _encoder())[0].adapt_learning_rate == 1e-3
     with pytest.raises(ValueError, match="learning_rate"):
         plain.with_adapt_steps(3, learning_rate=0.0)
+
+
+WIDTHS = (4, 8)
+
+
+def _plain_backgrounds(rng, n, size):
+    return np.broadcast_to(rng.integers(0, 256, (n, 1, 1, 3), dtype=np.uint8), (n, size, size, 3)).copy()
+
+
+@pytest.fixture
+def plain_segmenter_views(monkeypatch):
+    """Segmenter adaptation on plain-colour backgrounds without corruption: no photos needed."""
+    views = (_plain_backgrounds, augment.Corruption(shift=0.0, scale=0.0, photometric=False))
+    monkeypatch.setattr(adapt, "segmenter_views", lambda: views)
+
+
+def _discs(n, size=CROP, seed=0):
+    """Images (n, S, S, 3) uint8 of one grey-blue disc each on black, and their masks (n, S, S) bool."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:size, :size]
+    centres = rng.uniform(0.35 * size, 0.65 * size, (n, 2))
+    masks = np.stack([(yy - cy) ** 2 + (xx - cx) ** 2 < (0.3 * size) ** 2 for cy, cx in centres])
+    return (masks[..., None] * np.array([90, 110, 160], np.uint8)).astype(np.uint8), masks
+
+
+def test_segmenter_adaptation_fits_the_object_and_is_deterministic(plain_segmenter_views):
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP), symmetries=2)
+    images, masks = _discs(8)
+    config = adapt.SegmenterAdaptConfig(steps=30, learning_rate=1e-2, batch_size=8)
+    adapted, losses = adapt.adapt_segmenter(seg, images, masks, config)
+    again, same_losses = adapt.adapt_segmenter(seg, images, masks, config)
+    chex.assert_trees_all_equal(adapted.variables, again.variables)
+    np.testing.assert_array_equal(losses, same_losses)
+    chex.assert_shape(losses, (30,))
+    assert losses[-5:].mean() < 0.7 * losses[:5].mean()
+    assert adapted._replace(variables=None) == seg._replace(variables=None)  # its settings kept
+    chex.assert_trees_all_equal_structs(adapted.variables, seg.variables)
+    other, _ = adapt.adapt_segmenter(seg, images, masks, config._replace(seed=1))
+    assert not np.allclose(
+        np.asarray(other.variables["params"]["Conv_0"]["kernel"]), adapted.variables["params"]["Conv_0"]["kernel"]
+    )
+
+
+@pytest.mark.parametrize(
+    "images, masks, message",
+    [
+        (np.zeros((2, CROP, CROP, 3), np.float32), np.ones((2, CROP, CROP), bool), "uint8"),
+        (np.zeros((2, CROP, CROP, 3), np.uint8), np.ones((2, CROP, CROP // 2), bool), "masks"),
+        (np.zeros((2, CROP, CROP, 3), np.uint8), np.zeros((2, CROP, CROP), bool), "empty"),
+    ],
+)
+def test_segmenter_adaptation_rejects_bad_references(images, masks, message):
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    with pytest.raises(ValueError, match=message):
+        adapt.adapt_segmenter(seg, images, masks, adapt.SegmenterAdaptConfig(steps=1))
+
+
+def test_onboarding_with_masks_adapts_the_segmenter_for_references_and_queries(tmp_path, plain_segmenter_views):
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    plain = _predictor().with_segmenter(seg)
+    adapting = plain.with_segmenter_adapt_steps(3)
+    images, masks = _discs(6)
+    ref_R, queries = _rotations(6), _discs(3, seed=5)[0]
+    assert adapting.onboard(images, ref_R).segmenter is None  # no masks: the model's segmenter
+    obj = adapting.onboard(images, ref_R, masks=masks)
+    direct, _ = adapt.adapt_segmenter(seg, images, masks, adapting.segmenter_adapt_config)
+    chex.assert_trees_all_close(obj.segmenter, direct.variables, atol=1e-6)
+    behind = plain.with_segmenter(direct)  # the same as a model whose segmenter is the adapted one
+    np.testing.assert_allclose(obj.latents, behind.encode(images), atol=1e-5)
+    np.testing.assert_allclose(adapting.encode_queries(queries, obj), behind.encode_queries(queries), atol=1e-5)
+    expected = behind.predict(behind.onboard(images, ref_R), queries)
+    np.testing.assert_allclose(adapting.predict(obj, queries), expected, atol=1e-5)
+    adapting.save(tmp_path / "obj", obj)
+    loaded, loaded_obj = load_onboarded(tmp_path / "obj", _encoder())
+    assert loaded.segmenter_adapt_steps == 3
+    chex.assert_trees_all_close(loaded_obj.segmenter, jax.tree.map(np.asarray, obj.segmenter), atol=0)
+    np.testing.assert_allclose(loaded.predict(loaded_obj, queries), expected, atol=1e-5)
+    with pytest.raises(ValueError, match="has none"):
+        _predictor().with_segmenter_adapt_steps(3)
+    with pytest.raises(ValueError, match="masks"):
+        adapting.onboard(images, ref_R, masks=masks[:4])

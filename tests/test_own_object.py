@@ -145,17 +145,23 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
     with pytest.raises(SystemExit, match="steps"):
         onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--adapt-steps", "-1"])
     assert not (tmp_path / "bad").exists()
-    object_dir = onboard.main(
-        ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "12", "--adapt-steps", "2"]
-    )
+    with pytest.raises(SystemExit, match="which a `--mesh` gives"):
+        onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--segmenter-adapt-steps", "2"])
+    args = ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "12", "--adapt-steps", "2"]
+    object_dir = onboard.main([*args, "--segmenter-adapt-steps", "2"])
     loaded = onboard.load_object(object_dir)
     assert loaded.predictor.adapt_steps == 2 and loaded.onboarded.params is not None
-    shipped = predictor.load(onboard.DEFAULT_MODEL).variables["params"]
+    shipped_model = predictor.load(onboard.DEFAULT_MODEL)
+    shipped = shipped_model.variables["params"]
     assert not np.allclose(loaded.onboarded.params["head_fc2"]["kernel"], shipped["head_fc2"]["kernel"])
+    assert loaded.info["segmenter_adapted"] and loaded.predictor.segmenter_adapt_steps == 2
+    kernel = lambda variables: np.asarray(variables["params"]["Conv_0"]["kernel"])  # noqa: E731
+    assert not np.allclose(kernel(loaded.onboarded.segmenter), kernel(shipped_model.segmenter.variables))
     predictor.main(["configure", str(object_dir), str(object_dir), "--flag-threshold", "50"])
     again = onboard.load_object(object_dir)
     for key in ("head_fc2", "latent_proj"):
         np.testing.assert_array_equal(again.onboarded.params[key]["kernel"], loaded.onboarded.params[key]["kernel"])
+    np.testing.assert_array_equal(kernel(again.onboarded.segmenter), kernel(loaded.onboarded.segmenter))
 
 
 @pytest.mark.usefixtures("real_taef2")
@@ -172,7 +178,7 @@ def test_onboard_a_symmetric_object_labels_its_references_by_their_canonical_equ
     loaded = onboard.load_object(object_dir)
     assert loaded.info["symmetries"] == about_z
     model = predictor.load(onboard.DEFAULT_MODEL)
-    _, R = onboard.mesh_references(mug, model.crop_size, 8)
+    _, R, _ = onboard.mesh_references(mug, model.crop_size, 8)
     canonical = symmetry.canonical_rotations(R, symmetry.symmetry_rotations(about_z))
     np.testing.assert_allclose(loaded.onboarded.rotations, canonical, atol=1e-5)
     # The mug's handle breaks the symmetry its body has: nothing is found, the labels are as rendered.

@@ -15,6 +15,14 @@ RESULTS.md, "Session 16").
 
 Measured on unseen objects in experiments/RESULTS.md ("Session 15: test-time adaptation"); ``Predictor.onboard``
 applies it where the model's ``adapt_steps`` is above zero.
+
+:func:`adapt_segmenter` does the same for a segmenter where the references come with their masks (rendered
+from a mesh, or photos with masks): each step cuts ``batch_size`` of them out by their masks, puts them on the
+backgrounds and corruption the shipped segmenter was trained with (:func:`segmenter_views`) and takes an AdamW
+step on the segmenter's loss (``train_segmenter.loss_fn``). The object's own thin parts and colours are then
+its training data ("Session 37" in experiments/RESULTS.md).
+
+    seg = adapt.adapt_segmenter(seg, ref_images, ref_masks, adapt.SegmenterAdaptConfig(steps=100))[0]
 """
 
 from __future__ import annotations
@@ -27,7 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from effgrot_jax import confidence, objective
+from effgrot_jax import augment, confidence, objective, train_segmenter
+from effgrot_jax import segmenter as seg_lib
 
 
 class AdaptConfig(NamedTuple):
@@ -44,12 +53,16 @@ class AdaptConfig(NamedTuple):
     all_copies: bool = True
 
 
+def _check_steps_and_rate(what: str, steps, learning_rate) -> None:
+    if int(steps) != steps or steps < 0:
+        raise ValueError(f"{what} `steps` must be an integer >= 0, got {steps}")
+    if not (learning_rate > 0 and np.isfinite(learning_rate)):
+        raise ValueError(f"{what} `learning_rate` must be a positive number, got {learning_rate}")
+
+
 def check_config(config: AdaptConfig) -> None:
     """Raises ValueError for settings that cannot run, before any step."""
-    if int(config.steps) != config.steps or config.steps < 0:
-        raise ValueError(f"adaptation `steps` must be an integer >= 0, got {config.steps}")
-    if not (config.learning_rate > 0 and np.isfinite(config.learning_rate)):
-        raise ValueError(f"adaptation `learning_rate` must be a positive number, got {config.learning_rate}")
+    _check_steps_and_rate("adaptation", config.steps, config.learning_rate)
     if config.splits < 1:
         raise ValueError(f"adaptation `splits` must be >= 1, got {config.splits}")
     if not 0 < config.held_out < 1:
@@ -125,3 +138,68 @@ def adapt_params(net, variables: dict, ref_latents, ref_rotations, config: Adapt
         )
         losses.append(loss)
     return params, np.asarray(jax.device_get(losses), np.float32)
+
+
+class SegmenterAdaptConfig(NamedTuple):
+    """``steps`` AdamW steps at ``learning_rate`` (weight decay 1e-4, as in segmenter training), each on
+    ``batch_size`` references drawn with a numpy Generator seeded by (``seed``, step)."""
+
+    steps: int = 100
+    learning_rate: float = 3e-4
+    batch_size: int = 32
+    seed: int = 0
+
+
+def check_segmenter_config(config: SegmenterAdaptConfig) -> None:
+    """Raises ValueError for settings that cannot run, before any step."""
+    _check_steps_and_rate("segmenter adaptation", config.steps, config.learning_rate)
+    if config.batch_size < 1:
+        raise ValueError(f"segmenter adaptation `batch_size` must be >= 1, got {config.batch_size}")
+
+
+@functools.lru_cache(maxsize=1)
+def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
+    """The backgrounds and corruption of the shipped segmenter's training (configs/segmenter_machined.py),
+    without its clutter (which pastes the views of a training folder's objects)."""
+    from effgrot_jax.configs import segmenter_machined  # configs import nothing of this package's models
+
+    config = segmenter_machined.get_config().data
+    mix = augment.BackgroundMix(**{**config.background_mix.to_dict(), "clutter": 0.0, "clutter_views": None})
+    return mix.source(), augment.Corruption(**config.corruption.to_dict())
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _segmenter_step(widths, learning_rate, variables, opt_state, images, masks):
+    optimizer = optax.adamw(learning_rate, weight_decay=1e-4)
+    loss, grads = jax.value_and_grad(lambda v: train_segmenter.loss_fn(widths, v, images, masks))(variables)
+    updates, opt_state = optimizer.update(grads, opt_state, variables)
+    return optax.apply_updates(variables, updates), opt_state, loss
+
+
+def adapt_segmenter(seg: seg_lib.Segmenter, images, masks, config: SegmenterAdaptConfig | None = None):
+    """``seg`` after ``config.steps`` steps on one object's references: images (K, S, S, 3) uint8 and
+    their masks (K, S, S) bool (the object's pixels). Returns ``(segmenter, losses (steps,) numpy)``; the
+    segmenter keeps ``seg``'s settings. Deterministic for a given ``config.seed``."""
+    config = SegmenterAdaptConfig() if config is None else config
+    check_segmenter_config(config)
+    images, masks = np.asarray(images), np.asarray(masks)
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"adapt_segmenter: `images` must be uint8 (K, S, S, 3), got {images.dtype} {images.shape}")
+    if masks.shape != images.shape[:3]:
+        raise ValueError(f"adapt_segmenter: `masks` must be (K, S, S) = {images.shape[:3]}, got {masks.shape}")
+    masks = masks.astype(bool)
+    if not masks.any(axis=(1, 2)).all():
+        raise ValueError("adapt_segmenter: every reference's mask must hold some of the object; one is empty")
+    source, corruption = segmenter_views()
+    views = train_segmenter.Views(images * masks[..., None].astype(np.uint8), masks)
+    widths, variables = tuple(seg.widths), seg.variables
+    opt_state = optax.adamw(config.learning_rate, weight_decay=1e-4).init(variables)
+    losses = []
+    for step in range(config.steps):
+        rng = np.random.default_rng([config.seed, step])
+        batch, batch_masks = train_segmenter.batch(views, rng, config.batch_size, corruption, source)
+        variables, opt_state, loss = _segmenter_step(
+            widths, config.learning_rate, variables, opt_state, batch, batch_masks
+        )
+        losses.append(loss)
+    return seg._replace(variables=variables), np.asarray(jax.device_get(losses), np.float32)

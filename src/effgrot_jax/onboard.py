@@ -6,6 +6,8 @@
     ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json)
     ... [--model DIR] [--adapt-steps 200]   # the trained model (default: the shipped one, pretrained/general) and
                                             # its fine-tune on these references (adapt.py; default: the model's)
+    ... [--segmenter-adapt-steps 100]       # mesh: also fine-tune the segmenter on the references' renders and
+                                            # masks over training photos (adapt.adapt_segmenter; default: the model's)
     ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
@@ -22,7 +24,9 @@ the in-plane policy (``effgrot_jax.inplane``) rolls the references, the rolled c
 references and crops too. Mesh references are rendered upright, so ``auto`` leaves them as they
 are; ``--inplane-aug always`` is for queries that will be seen with camera roll. With
 ``--adapt-steps N`` the net is fine-tuned N steps on the references (``effgrot_jax.adapt``) and the
-folder keeps the adapted parameters with the references. A symmetric object (a brick, a can)
+folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
+references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
+folder keeps it too. A symmetric object (a brick, a can)
 looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's
 models_info.json, ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a
 mesh, ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels
@@ -61,9 +65,9 @@ class OnboardedObject(NamedTuple):
 
 def mesh_references(
     mesh, crop_size: int, refs: int = 64, up_axis: str = "z", elevation=(-10.0, 80.0), seed: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rendered reference crops (refs, S, S, 3) uint8 on black and their rotations (refs, 3, 3)
-    float32 (object-to-OpenCV-camera, in the mesh file's axes) of a mesh file."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rendered reference crops (refs, S, S, 3) uint8 on black, their rotations (refs, 3, 3)
+    float32 (object-to-OpenCV-camera, in the mesh file's axes) and masks (refs, S, S) bool of a mesh file."""
     from data_gen import api, cameras, meshes, render
     from data_gen.job import Settings
 
@@ -81,7 +85,7 @@ def mesh_references(
     chosen = rotations.farthest_point_sampling(R, refs)
     render.choose_gl_platform()
     crops = api.render_crops(geometry, R[chosen], t[chosen], crop_size, rng, settings)
-    return np.ascontiguousarray(crops[..., :3]), R[chosen].astype(np.float32)
+    return np.ascontiguousarray(crops[..., :3]), R[chosen].astype(np.float32), crops[..., 3] > 127
 
 
 def photo_references(path, crop_size: int, refs: int | None = None, margin: float = 0.1, **read_options):
@@ -125,15 +129,25 @@ def read_symmetries(path) -> dict:
 
 
 def write_object(
-    out, model: predictor.Predictor, crops: np.ndarray, ref_rotations: np.ndarray, source: dict, symmetries=None
+    out,
+    model: predictor.Predictor,
+    crops: np.ndarray,
+    ref_rotations: np.ndarray,
+    source: dict,
+    symmetries=None,
+    masks: np.ndarray | None = None,
 ) -> Path:
     """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
     where the model's in-plane policy rolls them, the rolled copies are references and crops too.
-    ``symmetries``: a models_info.json entry of the object's symmetries, or None."""
+    ``symmetries``: a models_info.json entry of the object's symmetries, or None; ``masks`` (K, S, S)
+    bool: the object's pixels, which a model with ``segmenter_adapt_steps`` adapts its segmenter on."""
     out = Path(out)
+    if masks is not None:  # rolled as the crops are, as images
+        mask_images = np.repeat(np.asarray(masks, np.uint8)[..., None] * 255, 3, axis=-1)
+        masks = model.reference_views(mask_images, ref_rotations)[0][..., 0] > 127
     crops, ref_rotations = model.reference_views(crops, ref_rotations)
     group = None if symmetries is None else symmetry.group_or_none(symmetries)
-    onboarded = model.onboard(crops, ref_rotations, inplane_aug="never", symmetries=group)
+    onboarded = model.onboard(crops, ref_rotations, inplane_aug="never", symmetries=group, masks=masks)
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)
     for i, crop in enumerate(crops):
@@ -145,6 +159,7 @@ def write_object(
         "num_references": len(crops),
         "crop_size": model.crop_size,
         "source": source,
+        "segmenter_adapted": onboarded.segmenter is not None,
         **({"symmetries": symmetries} if symmetries is not None else {}),
     }
     write_text_atomic(out / OBJECT_JSON, json.dumps(info, indent=2))
@@ -218,6 +233,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=None,
         help="fine-tune the net this many steps on the references (adapt.py; 0: none; default: the model's)",
     )
+    parser.add_argument(
+        "--segmenter-adapt-steps",
+        type=int,
+        default=None,
+        help="mesh: fine-tune the segmenter this many steps on the references' renders and masks first "
+        "(adapt.adapt_segmenter; 0: none; default: the model's)",
+    )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
     mesh.add_argument(
@@ -238,14 +260,19 @@ def run(args: argparse.Namespace) -> Path:
         raise ValueError(f"`--refs` must be at least 2, got {args.refs}")
     if args.find_symmetries and args.mesh is None:
         raise ValueError("`--find-symmetries` renders the mesh: give `--mesh` (photos: `--symmetries FILE`)")
+    if args.segmenter_adapt_steps and args.mesh is None:
+        raise ValueError("`--segmenter-adapt-steps` fine-tunes on the references' masks, which a `--mesh` gives")
     symmetries = None if args.symmetries is None else read_symmetries(args.symmetries)
     model = predictor.load(args.model)
     model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
     model = model if args.adapt_steps is None else model.with_adapt_steps(args.adapt_steps)
+    if args.segmenter_adapt_steps is not None:
+        model = model.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
+    masks = None
     if args.mesh is not None:
         if not Path(args.mesh).is_file():
             raise ValueError(f"`--mesh` {args.mesh} does not exist")
-        crops, ref_rotations = mesh_references(
+        crops, ref_rotations, masks = mesh_references(
             args.mesh, model.crop_size, args.refs, args.up_axis, args.elevation, args.seed
         )
         source = {
@@ -267,7 +294,7 @@ def run(args: argparse.Namespace) -> Path:
     if args.find_symmetries:
         symmetries = mesh_symmetries(args.mesh, model.crop_size, args.up_axis, args.seed)
         print(f"symmetries found: {symmetries or 'none'}", file=sys.stderr)
-    out = write_object(args.out, model, crops, ref_rotations, source, symmetries)
+    out = write_object(args.out, model, crops, ref_rotations, source, symmetries, masks)
     print(
         f"onboarded {len(crops)} views as {json.loads((out / OBJECT_JSON).read_text())['num_references']} references -> {out}",
         file=sys.stderr,

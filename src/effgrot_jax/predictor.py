@@ -12,6 +12,8 @@ CLIs) goes through it.
     predictor.estimate                                  # how predict combines regression and retrieval (estimates.py)
     predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
     predictor.adapt_steps                               # onboard fine-tunes the net on the references (adapt.py)
+    obj = predictor.onboard(ref_images, ref_rotations, masks=ref_masks)  # masks (K, H, W): with segmenter_adapt_steps,
+                                                        # the segmenter is fine-tuned on them first (adapt.adapt_segmenter)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
@@ -26,14 +28,17 @@ cameras (``crop_camera.cut_views``: perspective crops, labels ``R_ray^T R`` in, 
 On-disk format (``FORMAT`` version ``FORMAT_VERSION``), one folder for a shipped model and for an
 onboarded object: ``variables.safetensors`` (params and latent_stats, flattened with ``/``),
 ``references.safetensors`` (only with an onboarded object: its cached tokens/keys/values, latents and
-reference rotations, and an adapted object's net parameters under ``params/``), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
+reference rotations, an adapted object's net parameters under ``params/`` and its adapted segmenter under
+``segmenter/``), ``segmenter.safetensors`` and ``segmenter.json`` (only with a segmenter) and
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
-``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``), each written atomically, ``predictor.json`` last.
+``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``,
+``segmenter_adapt_steps``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT [--symmetries 8 --query-symmetries 1]
-    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N --adapt-learning-rate R
+    python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N --adapt-learning-rate R \
+        --segmenter-adapt-steps N
 """
 
 from __future__ import annotations
@@ -73,6 +78,7 @@ FORMAT = "effgrot-predictor"
 FORMAT_VERSION = 2
 METADATA, VARIABLES, REFERENCES = "predictor.json", "variables.safetensors", "references.safetensors"
 ADAPTED = "params"  # prefix of an adapted object's net parameters in REFERENCES
+ADAPTED_SEGMENTER = "segmenter"  # prefix of an adapted object's segmenter variables in REFERENCES
 BATCH_SIZE = 64  # images encoded (and queries predicted) per call: bounds activation memory
 
 
@@ -80,12 +86,15 @@ class Onboarded(NamedTuple):
     """One object's onboarded references: ``references`` the net's cached pytree, ``rotations`` (K, 3, 3),
     ``latents`` (K, h, w, C) their encoder latents (the latent scores of a net without a retrieval head,
     estimates.py; None in objects saved before they were kept); ``params``: the net's parameters
-    adapted to this object (adapt.py), which ``predict`` uses instead of the model's; None: not adapted."""
+    adapted to this object (adapt.py), which ``predict`` uses instead of the model's; None: not adapted;
+    ``segmenter``: the variables of the model's segmenter adapted to this object (adapt.adapt_segmenter),
+    which its references were encoded through and its queries are; None: the model's segmenter."""
 
     references: model.References
     rotations: np.ndarray
     latents: jax.Array | None = None
     params: dict | None = None
+    segmenter: dict | None = None
 
     @property
     def num_references(self) -> int:
@@ -138,7 +147,9 @@ class Predictor:
     flag); chosen per model by experiments/trust_scores.py, the default is the one chosen for ``pretrained/cpu``.
     ``adapt_steps``: above zero, :meth:`onboard` fine-tunes the net that many steps on the object's
     references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters;
-    ``adapt_learning_rate``: the rate of those steps; both are read from :attr:`adapt_config` (adapt.AdaptConfig)."""
+    ``adapt_learning_rate``: the rate of those steps; both are read from :attr:`adapt_config` (adapt.AdaptConfig).
+    ``segmenter_adapt_steps``: above zero, :meth:`onboard` given the references' masks first fine-tunes the
+    segmenter that many steps on them (adapt.adapt_segmenter, :attr:`segmenter_adapt_config`)."""
 
     def __init__(
         self,
@@ -154,10 +165,15 @@ class Predictor:
         flag_threshold: float = confidence.FLAG_THRESHOLD,
         adapt_steps: int = 0,
         adapt_learning_rate: float = adapt.AdaptConfig().learning_rate,
+        segmenter_adapt_steps: int = 0,
     ):
         estimates.check_estimate(estimate)
         adapt_config = adapt.AdaptConfig(steps=adapt_steps, learning_rate=adapt_learning_rate)
         adapt.check_config(adapt_config)
+        segmenter_adapt_config = adapt.SegmenterAdaptConfig(steps=segmenter_adapt_steps)
+        adapt.check_segmenter_config(segmenter_adapt_config)
+        if segmenter_adapt_steps and segmenter is None:
+            raise ValueError("`segmenter_adapt_steps` > 0 adapts a segmenter, and this model has none")
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -175,6 +191,7 @@ class Predictor:
         self.config, self.step, self.estimate, self.segmenter = config, step, estimate, segmenter
         self.inplane_aug, self.flag_threshold = inplane_aug, float(flag_threshold)
         self.adapt_config = adapt_config._replace(steps=int(adapt_steps), learning_rate=float(adapt_learning_rate))
+        self.segmenter_adapt_config = segmenter_adapt_config._replace(steps=int(segmenter_adapt_steps))
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
         self._query_encoder, self._encode_queries = self._image_encoder, self._encode
@@ -197,6 +214,7 @@ class Predictor:
             flag_threshold=self.flag_threshold,
             adapt_steps=self.adapt_steps,
             adapt_learning_rate=self.adapt_learning_rate,
+            segmenter_adapt_steps=self.segmenter_adapt_steps,
         )
         return Predictor(**{**fields, **changes})
 
@@ -218,9 +236,17 @@ class Predictor:
         rate = self.adapt_learning_rate if learning_rate is None else learning_rate
         return self._replace(adapt_steps=steps, adapt_learning_rate=rate)
 
+    def with_segmenter_adapt_steps(self, steps: int) -> Predictor:
+        """The same model, fine-tuning its segmenter ``steps`` steps on each object onboarded with masks (0: never)."""
+        return self._replace(segmenter_adapt_steps=steps)
+
     @property
     def adapt_steps(self) -> int:
         return self.adapt_config.steps
+
+    @property
+    def segmenter_adapt_steps(self) -> int:
+        return self.segmenter_adapt_config.steps
 
     @property
     def adapt_learning_rate(self) -> float:
@@ -322,9 +348,20 @@ class Predictor:
         """Latents (N, h, w, C) float32 of reference images (N, H, W, 3), uint8 or float in [0, 1]."""
         return self._encode(self._prepare(images, "images"))
 
-    def encode_queries(self, images) -> np.ndarray:
-        """:meth:`encode` for query images, through :attr:`query_encoder` (what :meth:`predict` encodes with)."""
-        return self._encode_queries(self._prepare(images, "images"))
+    def encode_queries(self, images, onboarded: Onboarded | None = None) -> np.ndarray:
+        """:meth:`encode` for query images, through :attr:`query_encoder` (what :meth:`predict` encodes with),
+        with ``onboarded``'s adapted segmenter where it has one."""
+        images = self._prepare(images, "images")
+        if onboarded is None or onboarded.segmenter is None:
+            return self._encode_queries(images)
+        return encoders.make_batched_encode(self._with_segmenter_variables(self._query_encoder, onboarded.segmenter))(
+            images
+        )
+
+    def _with_segmenter_variables(self, encoder: encoders.Encoder, variables: dict) -> encoders.Encoder:
+        """``encoder`` (one of this model's, with its segmenter in front) with other segmenter variables:
+        the same jitted function, so nothing compiles again."""
+        return encoder._replace(params=(variables, self.encoder.params))
 
     def onboard_latents(self, latents, ref_rotations, symmetries=None) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
@@ -345,9 +382,11 @@ class Predictor:
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
 
-    def onboard(self, images, ref_rotations, inplane_aug: str | None = None, symmetries=None) -> Onboarded:
+    def onboard(self, images, ref_rotations, inplane_aug: str | None = None, symmetries=None, masks=None) -> Onboarded:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3); ``symmetries``: see
-        :meth:`onboard_latents`.
+        :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
+        :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
+        (adapt.adapt_segmenter); the references and later queries go through it.
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
@@ -357,8 +396,24 @@ class Predictor:
         images = self._prepare(images, "images")
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
+        adapted = self._adapted_segmenter(images, masks)
         images, ref_rotations = self.reference_views(images, ref_rotations, inplane_aug)
-        return self.onboard_latents(self._encode(images), ref_rotations, symmetries)
+        if adapted is None:
+            return self.onboard_latents(self._encode(images), ref_rotations, symmetries)
+        encode = encoders.make_batched_encode(self._with_segmenter_variables(self._image_encoder, adapted), BATCH_SIZE)
+        return self.onboard_latents(encode(images), ref_rotations, symmetries)._replace(segmenter=adapted)
+
+    def _adapted_segmenter(self, images, masks) -> dict | None:
+        """The segmenter's variables fine-tuned on prepared images (K, S, S, 3) and ``masks`` (K, H, W),
+        or None where there are no masks or no segmenter adaptation."""
+        if masks is None or not self.segmenter_adapt_steps:
+            return None
+        masks = np.asarray(masks)
+        if masks.ndim != 3 or len(masks) != len(images):
+            raise ValueError(f"`masks` must be (K, H, W) with K = {len(images)} images, got shape {masks.shape}")
+        masks = encoders.resize_square(np.repeat(masks.astype(np.float32)[..., None], 3, -1), self.crop_size)[..., 0]
+        views = np.round(images * 255.0).astype(np.uint8)
+        return adapt.adapt_segmenter(self.segmenter, views, masks > 0.5, self.segmenter_adapt_config)[0].variables
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):
@@ -400,11 +455,14 @@ class Predictor:
         Encoding and prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
         self._check_onboarded(onboarded, return_scores)
         images = self._prepare(images, "images")
+        query_encoder = self._query_encoder
+        if onboarded.segmenter is not None:
+            query_encoder = self._with_segmenter_variables(query_encoder, onboarded.segmenter)
         predict = functools.partial(
             _predict_images,
             self.net,
-            self._query_encoder.apply,
-            self._query_encoder.params,
+            query_encoder.apply,
+            query_encoder.params,
             self.adapted_variables(onboarded),
             onboarded,
         )
@@ -454,6 +512,8 @@ class Predictor:
             }
             if onboarded.params is not None:
                 arrays.update(traverse_util.flatten_dict({ADAPTED: onboarded.params}, sep="/"))
+            if onboarded.segmenter is not None:
+                arrays.update(traverse_util.flatten_dict({ADAPTED_SEGMENTER: onboarded.segmenter}, sep="/"))
             write_safetensors_atomic(directory / REFERENCES, {k: v for k, v in arrays.items() if v is not None})
         meta = {
             "format": FORMAT,
@@ -474,6 +534,7 @@ class Predictor:
             "flag_threshold": self.flag_threshold,
             "adapt_steps": self.adapt_steps,
             "adapt_learning_rate": self.adapt_learning_rate,
+            "segmenter_adapt_steps": self.segmenter_adapt_steps,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -575,8 +636,21 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     flag = meta.get("flag_threshold", confidence.FLAG_THRESHOLD)  # written since session 13; before it, the constant
     steps = meta.get("adapt_steps", 0)  # written since session 15; before it, no adaptation
     rate = meta.get("adapt_learning_rate", adapt.AdaptConfig().learning_rate)  # written since session 17
+    seg_steps = meta.get("segmenter_adapt_steps", 0)  # written since session 37
     predictor = Predictor(
-        net, variables, encoder, meta["crop_size"], config, meta["step"], estimate, seg, policy, flag, steps, rate
+        net,
+        variables,
+        encoder,
+        meta["crop_size"],
+        config,
+        meta["step"],
+        estimate,
+        seg,
+        policy,
+        flag,
+        steps,
+        rate,
+        seg_steps,
     )
     if meta["num_references"] is None:
         return predictor, None
@@ -585,9 +659,14 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
         tokens=arrays["tokens"], keys=arrays.get("keys"), values=arrays.get("values"), retrieval=arrays.get("retrieval")
     )
     latents = arrays.get("latents")  # written since session 11
-    adapted = {k: v for k, v in arrays.items() if k.startswith(ADAPTED + "/")}
-    params = traverse_util.unflatten_dict(adapted, sep="/")[ADAPTED] if adapted else None
-    return predictor, Onboarded(references, np.asarray(arrays["rotations"]), latents, params)
+    params, segmenter = (_prefixed(arrays, prefix) for prefix in (ADAPTED, ADAPTED_SEGMENTER))
+    return predictor, Onboarded(references, np.asarray(arrays["rotations"]), latents, params, segmenter)
+
+
+def _prefixed(arrays: dict, prefix: str) -> dict | None:
+    """The pytree saved under ``prefix/`` in a flattened dict, or None where there is none."""
+    found = {k: v for k, v in arrays.items() if k.startswith(prefix + "/")}
+    return traverse_util.unflatten_dict(found, sep="/")[prefix] if found else None
 
 
 def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
@@ -667,6 +746,11 @@ def main(argv=None) -> None:
         "--adapt-steps", type=int, help="onboard fine-tunes the net this many steps on the references (0: never)"
     )
     configure.add_argument("--adapt-learning-rate", type=float, help="the rate of those steps (default: MODEL's)")
+    configure.add_argument(
+        "--segmenter-adapt-steps",
+        type=int,
+        help="onboard with masks fine-tunes the segmenter this many steps on the references (0: never)",
+    )
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -690,10 +774,12 @@ def main(argv=None) -> None:
         configured = configured.with_adapt_steps(
             configured.adapt_steps if args.adapt_steps is None else args.adapt_steps, args.adapt_learning_rate
         )
+        if args.segmenter_adapt_steps is not None:
+            configured = configured.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
-            f" flag threshold {configured.flag_threshold:g} and {configured.adapt_steps} adaptation steps"
-            f" at rate {configured.adapt_learning_rate:g}"
+            f" flag threshold {configured.flag_threshold:g}, {configured.adapt_steps} adaptation steps"
+            f" at rate {configured.adapt_learning_rate:g} and {configured.segmenter_adapt_steps} segmenter adaptation steps"
             f" -> {configured.save(args.out, onboarded)}"
         )
     else:

@@ -29,9 +29,14 @@ group, for ``model``, ``latent_nn`` and for the symmetry-aware ``oracle`` (the r
 under that distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without symmetries it is
 the plain error.
 
+A predictor that adapts its segmenter (``segmenter_adapt_steps``) onboards each object's references with
+their masks, where the views have them (:func:`adapts_segmenter`): its references and queries are then
+encoded behind the segmenter fine-tuned on those K references (``adapt.adapt_segmenter``), per object and K.
+
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
 ``encode``, ``encode_queries``, ``encodes_queries_apart``, ``onboard_latents``, ``predict_latents``,
-``latent_stats``, ``encoder_name``) and records.
+``latent_stats``, ``encoder_name``, and for segmenter adaptation ``segmenter_adapt_steps``, ``onboard``,
+``reference_views``) and records.
 """
 
 from __future__ import annotations
@@ -101,6 +106,14 @@ def pool_and_queries(obj):
     if isinstance(obj, EvalObject):
         return obj.name, obj.references, obj.queries
     return obj.name, obj, None
+
+
+def adapts_segmenter(predictor, obj) -> bool:
+    """Whether ``predictor`` onboards ``obj`` (ObjectViews or EvalObject) with a segmenter adapted to its
+    references: it adapts one (``segmenter_adapt_steps``) and the reference pool has images and masks."""
+    _, pool, _ = pool_and_queries(obj)
+    steps = getattr(predictor, "segmenter_adapt_steps", 0)
+    return bool(steps) and pool.images is not None and pool.masks is not None
 
 
 def object_symmetries(obj) -> np.ndarray | None:
@@ -192,19 +205,33 @@ def object_predictions(
     ``inplane_aug`` (a policy, see the module docstring) rolls the references.
     """
     obj_name, pool, queries = pool_and_queries(obj)
-    pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
+    symmetries = object_symmetries(obj) if onboard_symmetries else None
     if queries is None:
         ref_idx, query_idx = split_references(pool.rotations, k)
-        view_query_latents = pool_latents if query_latents is None else query_latents
-        query_latents, query_rotations = view_query_latents[query_idx], pool.rotations[query_idx]
+        query_rotations = pool.rotations[query_idx]
     else:
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
-    ref_latents, ref_rotations = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
     query_rotations = np.asarray(query_rotations, np.float32)
+    if adapts_segmenter(predictor, obj):
+        onboarded = predictor.onboard(
+            pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug, symmetries, masks=pool.masks[ref_idx]
+        )
+        ref_latents = onboarded.latents
+        _, ref_rotations = predictor.reference_views(pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug)
+        ref_rotations = np.asarray(ref_rotations, np.float32)
+        if queries is None:
+            query_images = (pool.images if pool.query_images is None else pool.query_images)[query_idx]
+        else:
+            query_images = queries.images
+        query_latents = predictor.encode_queries(query_images, onboarded)
+    else:
+        pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
+        if queries is None:
+            query_latents = (pool_latents if query_latents is None else query_latents)[query_idx]
+        ref_latents, ref_rotations = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
+        onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries)
     stats = predictor.latent_stats
-    symmetries = object_symmetries(obj) if onboard_symmetries else None
-    onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries)
     out = {
         "ref_rotations": ref_rotations,
         "query_rotations": query_rotations,
@@ -243,7 +270,10 @@ def per_query_errors(
     errors = {k: {} for k in refs_list}
     for number, obj in enumerate(objects):
         name = pool_and_queries(obj)[0]
-        object_latents = encode_object(predictor, obj) if latents is None else latents[number]
+        if latents is not None:
+            object_latents = latents[number]
+        else:  # an adapted segmenter encodes the object again for each K
+            object_latents = None if adapts_segmenter(predictor, obj) else encode_object(predictor, obj)
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries)
             errors[k][name] = {
