@@ -1,12 +1,15 @@
 """Onboarding cost: seconds to onboard K references, without and with test-time adaptation (adapt.py).
 
-    python experiments/onboard_cost.py --checkpoint src/effgrot_jax/pretrained/general --refs 16,32,64
+    python experiments/onboard_cost.py --checkpoint src/effgrot_jax/pretrained/general --refs 16,32,64 \
+        [--segmenter-adapt-steps N] [--layout "tabletop, upright"]
 
 Two layouts of K references, each through ``Predictor.onboard`` as a user calls it (the model's
 in-plane policy and segmenter included): a tabletop capture (upright cameras, elevations 0-60 deg),
 and views over the whole sphere with camera roll up to +-30 deg, which the ``auto`` policy rolls
 into 5K references. Images are random (the cost does not depend on them). Each time is the median of
 ``--repeats`` onboardings after one to compile. Queries cost the same either way (benchmark.py).
+``--segmenter-adapt-steps N`` adds a third column: the same adaptation after N steps of segmenter adaptation
+on the references and their masks (a centred disc each; adapt.adapt_segmenter), in a section of its own.
 """
 
 from __future__ import annotations
@@ -38,6 +41,10 @@ def main(argv: list[str]) -> list[list]:
     parser.add_argument("--checkpoint", required=True, help="shipped model folder, training workdir or checkpoint")
     parser.add_argument("--refs", default="16,32,64", help="reference counts")
     parser.add_argument("--adapt-steps", type=int, default=None, help="adaptation steps (default: the model's)")
+    parser.add_argument(
+        "--segmenter-adapt-steps", type=int, default=0, help="also time onboarding with segmenter adaptation"
+    )
+    parser.add_argument("--layout", choices=sorted(LAYOUTS), default=None, help="one layout only (default: both)")
     parser.add_argument("--repeats", type=int, default=3, help="timed onboardings per setting (median)")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
@@ -49,27 +56,44 @@ def main(argv: list[str]) -> list[list]:
     if steps < 1:
         raise ValueError(f"the model adapts 0 steps: give `--adapt-steps N` (N >= 1) to compare, got {steps}")
     plain, adapted = predictor.with_adapt_steps(0), predictor.with_adapt_steps(steps)
+    segmenter_steps = args.segmenter_adapt_steps
+    both = adapted.with_segmenter_adapt_steps(segmenter_steps) if segmenter_steps else None
+    size = predictor.crop_size
+    yy, xx = np.mgrid[:size, :size] - (size - 1) / 2.0
+    disc = np.hypot(yy, xx) < 0.35 * size
     rng = np.random.default_rng(0)
     rows = []
     for layout, (elevation_deg, roll_deg) in LAYOUTS.items():
+        if args.layout not in (None, layout):
+            continue
         for k in refs:
             ref_rotations = reference_rotations(k, elevation_deg, roll_deg, seed=k)
-            images = rng.random((k, predictor.crop_size, predictor.crop_size, 3), np.float32)
+            images = rng.random((k, size, size, 3), np.float32)
             onboarded = len(plain.reference_views(images, ref_rotations)[1])
             calls = [functools.partial(p.onboard, images, ref_rotations) for p in (plain, adapted)]
+            if both is not None:
+                calls.append(functools.partial(both.onboard, images, ref_rotations, masks=np.repeat(disc[None], k, 0)))
             seconds = [np.median(ms) / 1e3 for ms in benchmark.interleaved_ms(calls, args.repeats, 1, 1)]
-            rows.append([layout, k, onboarded, f"{seconds[0]:.2f}", f"{seconds[1]:.2f}"])
+            rows.append([layout, k, onboarded, *(f"{s:.2f}" for s in seconds)])
             print(rows[-1], flush=True)
     header = ["references", "K", "onboarded (with rolled copies)", "s, no adaptation", f"s, {steps} adaptation steps"]
+    if both is not None:
+        header.append(f"s, {steps} adaptation steps after {segmenter_steps} segmenter steps")
     body = (
         f"Checkpoint `{args.checkpoint}` (in-plane policy {predictor.inplane_aug}), on {os.cpu_count()} CPU cores,"
         f" median of {args.repeats} onboardings after one to compile, random images.\n\n"
         + common.markdown_table(header, rows)
     )
+    section, title = NAME, "Onboarding cost, without and with test-time adaptation"
+    if both is not None:
+        section, title = (
+            f"{NAME}_segmenter_adapt_{segmenter_steps}",
+            title + f", and with {segmenter_steps} segmenter steps",
+        )
     common.write_section(
         args.results,
-        NAME,
-        "Onboarding cost, without and with test-time adaptation",
+        section,
+        title,
         body,
         common.command_line(NAME, argv),
     )

@@ -4,7 +4,8 @@ renders with masks, ground truth in a JSON table) are predicted, and ``predict -
 check picture. Then the same photos as a user's camera and detector give them: each over a crop of a
 test-split photo (``effgrot_jax.photos``, never used in training), cut at the mask's box with no mask.
 
-    python experiments/own_object.py [--out /tmp/own_object] [--refs 64] [--photos 8] [--model DIR]
+    python experiments/own_object.py [--out /tmp/own_object] [--refs 64] [--photos 8] [--model DIR] \
+        [--segmenter-adapt-steps N]
 
 Writes ``docs/own_object_check.png`` (``--figure``) and the section ``own_object`` of RESULTS.md.
 """
@@ -124,14 +125,18 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--refs", type=int, default=64)
     parser.add_argument("--photos", type=int, default=8, help="held-back photos to predict")
     parser.add_argument("--model", default=str(onboard.DEFAULT_MODEL), help="trained model (default: onboard's)")
+    parser.add_argument(
+        "--segmenter-adapt-steps", type=int, default=None, help="onboard's option (default: the model's)"
+    )
     parser.add_argument("--figure", default=str(FIGURE))
     parser.add_argument("--results", default=str(common.DEFAULT_RESULTS))
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     mesh = write_mug(out / "mug.ply")
+    options = [] if args.segmenter_adapt_steps is None else ["--segmenter-adapt-steps", str(args.segmenter_adapt_steps)]
     object_dir = onboard.main(
-        ["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs), "--model", args.model]
+        ["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs), "--model", args.model, *options]
     )
     write_photos(mesh, out / "photos", args.photos, seed=123)
     lines = predict.main(
@@ -153,7 +158,9 @@ def main(argv: list[str]) -> dict:
     )
     errors_on_photos, trusted_on_photos, table_on_photos = _prediction_table(lines_on_photos)
     body = (
-        f"A mug mesh onboarded with {args.refs} rendered references (model `{_shown(args.model)}`), {args.photos} held-back "
+        f"A mug mesh onboarded with {args.refs} rendered references (model `{_shown(args.model)}`"
+        + (f", the segmenter adapted {args.segmenter_adapt_steps} steps" if args.segmenter_adapt_steps else "")
+        + f"), {args.photos} held-back "
         f"photos (elevation 0..60, ground truth in a JSON table). Median error {np.median(errors):.1f} deg; "
         f"{int(trusted.sum())} of {len(trusted)} trusted. `time_ms` is its batch's time (cropping, encoding, "
         f"prediction, first call compiling) over the batch size.\n\n{table}\n\n"

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from test_predictor import CROP, _encoder, _images, _predictor
 
-from effgrot_jax import adapt, augment, inplane, rotations, segmenter
+from effgrot_jax import adapt, augment, inplane, protocol, rotations, segmenter
+from effgrot_jax.datasets.types import ObjectViews
 from effgrot_jax.predictor import load_onboarded
 
 
@@ -204,3 +205,19 @@ def test_onboarding_with_masks_adapts_the_segmenter_for_references_and_queries(t
         _predictor().with_segmenter_adapt_steps(3)
     with pytest.raises(ValueError, match="masks"):
         adapting.onboard(images, ref_R, masks=masks[:4])
+
+
+def test_the_protocol_onboards_views_with_masks_through_the_adapted_segmenter(plain_segmenter_views):
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    adapting = _predictor().with_segmenter(seg).with_segmenter_adapt_steps(2)
+    images, masks = _discs(10)
+    obj = ObjectViews("disc", images, _rotations(10), masks)
+    assert protocol.adapts_segmenter(adapting, obj) and not protocol.adapts_segmenter(
+        adapting.with_segmenter_adapt_steps(0), obj
+    )
+    assert not protocol.adapts_segmenter(adapting, obj._replace(masks=None))
+    errors = protocol.per_query_errors(adapting, [obj], [4])[4]["disc"]
+    ref_idx, query_idx = protocol.split_references(obj.rotations, 4)
+    onboarded = adapting.onboard(images[ref_idx], obj.rotations[ref_idx], masks=masks[ref_idx])
+    expected = rotations.geodesic_angle_deg(adapting.predict(onboarded, images[query_idx]), obj.rotations[query_idx])
+    np.testing.assert_allclose(errors["model"], expected, atol=1e-3)

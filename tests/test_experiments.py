@@ -769,6 +769,8 @@ def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, 
     assert all(float(seconds) > 0 for row in rows for seconds in row[3:])
     ((header, *table),) = section_tables(workspace, "onboard_cost")
     assert header[-1] == "s, 2 adaptation steps" and len(table) == 2
+    with pytest.raises(ValueError, match="this model has none"):  # segmenter adaptation needs a segmenter
+        script("onboard_cost").main([*args, "--adapt-steps", "2", "--segmenter-adapt-steps", "2"])
 
 
 def test_onboard_cost_rotations_are_upright_only_on_the_tabletop():
