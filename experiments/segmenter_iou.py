@@ -19,7 +19,7 @@ import common
 import generalisation
 import numpy as np
 
-from effgrot_jax import train_segmenter
+from effgrot_jax import segmenter_objective
 
 NAME = "segmenter_iou"
 TEST_SETS = ("procedural_test", "procedural_sphere_test", generalisation.DEV_MESHES)
@@ -32,7 +32,7 @@ def mask_errors(probabilities: np.ndarray, masks: np.ndarray) -> dict:
     predicted, truth = probabilities > 0.5, masks > 0.5
     area = max(int(truth.sum()), 1)
     return {
-        "iou": train_segmenter.iou(probabilities, masks),
+        "iou": segmenter_objective.iou(probabilities, masks),
         "missed": float((~predicted & truth).sum() / area),
         "kept": float((predicted & ~truth).sum() / area),
     }

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import make_stub_encoder
 
-from effgrot_jax import augment, segmenter, train_segmenter
+from effgrot_jax import augment, segmenter, segmenter_objective, train_segmenter
 from effgrot_jax.configs import segmenter as segmenter_config
 
 WIDTHS = (4, 8)
@@ -211,11 +211,11 @@ def test_thin_parts_are_the_rods_an_opening_removes():
     masks = np.zeros((1, 32, 32), np.float32)
     masks[0, 8:24, 8:24] = 1.0  # a 16 px block
     masks[0, 15:17, 24:31] = 1.0  # a 2 px rod out of its side
-    thin = np.asarray(train_segmenter.thin_parts(masks))
+    thin = np.asarray(segmenter_objective.thin_parts(masks))
     chex.assert_shape(thin, masks.shape)
     assert thin[0, 15:17, 24:31].all() and thin[0, 8:24, 8:24].sum() == 0 == thin[0, :15].sum()
     with pytest.raises(ValueError, match="odd width"):
-        train_segmenter.thin_parts(masks, 4)
+        segmenter_objective.thin_parts(masks, 4)
 
 
 def test_thin_weight_raises_the_loss_where_the_rods_are_missed(seg):
@@ -225,7 +225,7 @@ def test_thin_weight_raises_the_loss_where_the_rods_are_missed(seg):
     masks[:, 7:9, 12:16] = 1.0
     background_only = _with_output_bias(seg, -1.0)
     plain, weighted = (
-        float(train_segmenter.loss_fn(WIDTHS, background_only.variables, images, masks, w)) for w in (0.0, 4.0)
+        float(segmenter_objective.loss_fn(WIDTHS, background_only.variables, images, masks, w)) for w in (0.0, 4.0)
     )
     assert weighted > plain
     logits = segmenter.logits(WIDTHS, background_only.variables, images)

@@ -19,7 +19,7 @@ applies it where the model's ``adapt_steps`` is above zero.
 :func:`adapt_segmenter` does the same for a segmenter where the references come with their masks (rendered
 from a mesh, or photos with masks): each step cuts ``batch_size`` of them out by their masks, puts them on the
 backgrounds and corruption the shipped segmenter was trained with (:func:`segmenter_views`) and takes an AdamW
-step on the segmenter's loss (``train_segmenter.loss_fn``). The object's own thin parts and colours are then
+step on the segmenter's loss (``segmenter_objective.loss_fn``). The object's own thin parts and colours are then
 its training data ("Session 37" in experiments/RESULTS.md).
 
     seg = adapt.adapt_segmenter(seg, ref_images, ref_masks, adapt.SegmenterAdaptConfig(steps=100))[0]
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from effgrot_jax import augment, confidence, objective, train_segmenter
+from effgrot_jax import augment, confidence, objective, segmenter_objective
 from effgrot_jax import segmenter as seg_lib
 
 
@@ -171,7 +171,7 @@ def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
 @functools.partial(jax.jit, static_argnums=(0, 1))
 def _segmenter_step(widths, learning_rate, variables, opt_state, images, masks):
     optimizer = optax.adamw(learning_rate, weight_decay=1e-4)
-    loss, grads = jax.value_and_grad(lambda v: train_segmenter.loss_fn(widths, v, images, masks))(variables)
+    loss, grads = jax.value_and_grad(lambda v: segmenter_objective.loss_fn(widths, v, images, masks))(variables)
     updates, opt_state = optimizer.update(grads, opt_state, variables)
     return optax.apply_updates(variables, updates), opt_state, loss
 
@@ -191,13 +191,13 @@ def adapt_segmenter(seg: seg_lib.Segmenter, images, masks, config: SegmenterAdap
     if not masks.any(axis=(1, 2)).all():
         raise ValueError("adapt_segmenter: every reference's mask must hold some of the object; one is empty")
     source, corruption = segmenter_views()
-    views = train_segmenter.Views(images * masks[..., None].astype(np.uint8), masks)
+    views = segmenter_objective.Views(images * masks[..., None].astype(np.uint8), masks)
     widths, variables = tuple(seg.widths), seg.variables
     opt_state = optax.adamw(config.learning_rate, weight_decay=1e-4).init(variables)
     losses = []
     for step in range(config.steps):
         rng = np.random.default_rng([config.seed, step])
-        batch, batch_masks = train_segmenter.batch(views, rng, config.batch_size, corruption, source)
+        batch, batch_masks = segmenter_objective.batch(views, rng, config.batch_size, corruption, source)
         variables, opt_state, loss = _segmenter_step(
             widths, config.learning_rate, variables, opt_state, batch, batch_masks
         )

@@ -44,6 +44,6 @@ def get_config() -> ml_collections.ConfigDict:
     config.train.lr = 2e-3
     config.train.end_lr = 2e-5
     config.train.warmup_steps = 100
-    config.train.thin_weight = 0.0  # extra weight of thin parts' pixels in the loss (train_segmenter.thin_parts)
+    config.train.thin_weight = 0.0  # extra weight of thin parts' pixels in the loss (segmenter_objective.thin_parts)
     config.train.every_steps = 250  # log, validate and checkpoint
     return config

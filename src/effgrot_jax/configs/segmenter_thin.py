@@ -1,5 +1,5 @@
 """The shipped segmenter (segmenter_machined.py's, pretrained/segmenter_machined) fine-tuned 1,500 more steps with
-the cross-entropy of thin parts' pixels (narrower than ``train_segmenter.THIN_PX``) weighted 5 times, the rest as
+the cross-entropy of thin parts' pixels (narrower than ``segmenter_objective.THIN_PX``) weighted 5 times, the rest as
 segmenter_machined.py (the parts the session-27 look found were 2-6 px across; this weights those under 5 px):
 
     python -m effgrot_jax.train_segmenter --config configs/segmenter_thin.py \\
