@@ -172,20 +172,11 @@ def add_test_set_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="override the rate of those steps (default: the model's)",
     )
-    parser.add_argument(
-        "--segmenter-adapt-steps",
-        type=int,
-        default=None,
-        help="override the model's segmenter adaptation: steps on each object's references and their masks "
-        "(adapt.adapt_segmenter; 0: none)",
-    )
 
 
 def load_predictor(args):
     """The ``--checkpoint``'s predictor with the ``--estimate`` and adaptation overrides of :func:`add_test_set_args`."""
     loaded = common.load_checkpoint(args.checkpoint, args.estimate)
-    if args.segmenter_adapt_steps is not None:
-        loaded = loaded.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
     if args.adapt_steps is None and args.adapt_learning_rate is None:
         return loaded
     steps = loaded.adapt_steps if args.adapt_steps is None else args.adapt_steps
@@ -370,12 +361,21 @@ def main(argv: list[str]) -> dict:
         action="store_true",
         help="onboard symmetric objects (the test set's models_info.json) with their symmetries; own section",
     )
+    parser.add_argument(
+        "--segmenter-adapt-steps",
+        type=int,
+        default=None,
+        help="override the model's segmenter adaptation: steps on each object's references and their masks "
+        "(adapt.adapt_segmenter; 0: none); own section",
+    )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
     refs = common.parse_counts(args.refs, "--refs")
     root = Path(args.data_root).expanduser()
     predictor = load_predictor(args)
+    if args.segmenter_adapt_steps is not None:
+        predictor = predictor.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
     conditions = select_conditions(args.only)
     settings, paths = run_settings(args, predictor, refs), run_paths(args)
     done, unfinished = reused_results(args, settings)

@@ -90,6 +90,8 @@ def main(argv: list[str]) -> list[list]:
             f"{NAME}_segmenter_adapt_{segmenter_steps}",
             title + f", and with {segmenter_steps} segmenter steps",
         )
+    if args.layout is not None:
+        section, title = f"{section}_{args.layout.split(',')[0].replace(' ', '_')}", title + f", {args.layout} only"
     common.write_section(
         args.results,
         section,

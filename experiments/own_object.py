@@ -7,7 +7,8 @@ test-split photo (``effgrot_jax.photos``, never used in training), cut at the ma
     python experiments/own_object.py [--out /tmp/own_object] [--refs 64] [--photos 8] [--model DIR] \
         [--segmenter-adapt-steps N]
 
-Writes ``docs/own_object_check.png`` (``--figure``) and the section ``own_object`` of RESULTS.md.
+Writes ``docs/own_object_check.png`` (``--figure``) and the section ``own_object`` of RESULTS.md
+(``own_object_segmenter_adapt_N`` with ``--segmenter-adapt-steps N``: give it its own ``--figure``).
 """
 
 from __future__ import annotations
@@ -169,10 +170,14 @@ def main(argv: list[str]) -> dict:
         f"mask's box with no mask, as a detector gives it: median error {np.median(errors_on_photos):.1f} deg; "
         f"{int(trusted_on_photos.sum())} of {len(trusted_on_photos)} trusted.\n\n{table_on_photos}"
     )
+    section, title = "own_object", "Your own object: a mug through onboard and predict"
+    if args.segmenter_adapt_steps is not None:
+        section = f"{section}_segmenter_adapt_{args.segmenter_adapt_steps}"
+        title += f", the segmenter adapted {args.segmenter_adapt_steps} steps"
     common.write_section(
         args.results,
-        "own_object",
-        "Your own object: a mug through onboard and predict",
+        section,
+        title,
         body,
         common.command_line("own_object", argv),
     )

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_predictor import CROP, _encoder, _images, _predictor
 
-from effgrot_jax import adapt, augment, inplane, protocol, rotations, segmenter
+from effgrot_jax import adapt, augment, inplane, protocol, rotations, segmenter, segmenter_objective
 from effgrot_jax.datasets.types import ObjectViews
 from effgrot_jax.predictor import load_onboarded
 
@@ -205,6 +205,22 @@ def test_onboarding_with_masks_adapts_the_segmenter_for_references_and_queries(t
         _predictor().with_segmenter_adapt_steps(3)
     with pytest.raises(ValueError, match="masks"):
         adapting.onboard(images, ref_R, masks=masks[:4])
+    with pytest.raises(ValueError, match="as the images"):
+        adapting.onboard(images, ref_R, masks=masks[:, :8])
+    with pytest.raises(ValueError, match="onboarded with an adapted segmenter"):
+        adapting.with_segmenter_adapt_steps(0).with_segmenter(None).predict(obj, queries)
+    wider = segmenter.Segmenter((4, 16), segmenter.init_variables(jax.random.key(0), (4, 16), CROP))
+    with pytest.raises(ValueError, match="onboarded with an adapted segmenter"):
+        adapting.with_segmenter(wider).encode_queries(queries, obj)
+
+
+def test_segmenter_adaptation_puts_references_where_the_shipped_segmenter_was_trained():
+    from effgrot_jax.configs import segmenter_machined
+
+    data = segmenter_machined.get_config().data
+    shipped_mix = {**data.background_mix.to_dict(), "clutter": 0.0, "clutter_views": None}
+    assert segmenter_objective.SHIPPED_BACKGROUNDS == augment.BackgroundMix(**shipped_mix)
+    assert segmenter_objective.SHIPPED_CORRUPTION == augment.Corruption(**data.corruption.to_dict())
 
 
 def test_the_protocol_onboards_views_with_masks_through_the_adapted_segmenter(plain_segmenter_views):
@@ -215,7 +231,8 @@ def test_the_protocol_onboards_views_with_masks_through_the_adapted_segmenter(pl
     assert protocol.adapts_segmenter(adapting, obj) and not protocol.adapts_segmenter(
         adapting.with_segmenter_adapt_steps(0), obj
     )
-    assert not protocol.adapts_segmenter(adapting, obj._replace(masks=None))
+    with pytest.raises(ValueError, match="images and masks"):
+        protocol.adapts_segmenter(adapting, obj._replace(masks=None))
     errors = protocol.per_query_errors(adapting, [obj], [4])[4]["disc"]
     ref_idx, query_idx = protocol.split_references(obj.rotations, 4)
     onboarded = adapting.onboard(images[ref_idx], obj.rotations[ref_idx], masks=masks[ref_idx])

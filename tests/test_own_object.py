@@ -154,7 +154,7 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
     shipped_model = predictor.load(onboard.DEFAULT_MODEL)
     shipped = shipped_model.variables["params"]
     assert not np.allclose(loaded.onboarded.params["head_fc2"]["kernel"], shipped["head_fc2"]["kernel"])
-    assert loaded.info["segmenter_adapted"] and loaded.predictor.segmenter_adapt_steps == 2
+    assert loaded.onboarded.segmenter is not None and loaded.predictor.segmenter_adapt_steps == 2
     kernel = lambda variables: np.asarray(variables["params"]["Conv_0"]["kernel"])  # noqa: E731
     assert not np.allclose(kernel(loaded.onboarded.segmenter), kernel(shipped_model.segmenter.variables))
     predictor.main(["configure", str(object_dir), str(object_dir), "--flag-threshold", "50"])

@@ -159,13 +159,9 @@ def check_segmenter_config(config: SegmenterAdaptConfig) -> None:
 
 @functools.lru_cache(maxsize=1)
 def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
-    """The backgrounds and corruption of the shipped segmenter's training (configs/segmenter_machined.py),
-    without its clutter (which pastes the views of a training folder's objects)."""
-    from effgrot_jax.configs import segmenter_machined  # configs import nothing of this package's models
-
-    config = segmenter_machined.get_config().data
-    mix = augment.BackgroundMix(**{**config.background_mix.to_dict(), "clutter": 0.0, "clutter_views": None})
-    return mix.source(), augment.Corruption(**config.corruption.to_dict())
+    """What :func:`adapt_segmenter` puts the references on: ``segmenter_objective.SHIPPED_BACKGROUNDS``
+    (photos loaded once a process) and ``segmenter_objective.SHIPPED_CORRUPTION``."""
+    return segmenter_objective.SHIPPED_BACKGROUNDS.source(), segmenter_objective.SHIPPED_CORRUPTION
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))

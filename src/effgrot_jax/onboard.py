@@ -142,12 +142,9 @@ def write_object(
     ``symmetries``: a models_info.json entry of the object's symmetries, or None; ``masks`` (K, S, S)
     bool: the object's pixels, which a model with ``segmenter_adapt_steps`` adapts its segmenter on."""
     out = Path(out)
-    if masks is not None:  # rolled as the crops are, as images
-        mask_images = np.repeat(np.asarray(masks, np.uint8)[..., None] * 255, 3, axis=-1)
-        masks = model.reference_views(mask_images, ref_rotations)[0][..., 0] > 127
-    crops, ref_rotations = model.reference_views(crops, ref_rotations)
     group = None if symmetries is None else symmetry.group_or_none(symmetries)
-    onboarded = model.onboard(crops, ref_rotations, inplane_aug="never", symmetries=group, masks=masks)
+    onboarded = model.onboard(crops, ref_rotations, symmetries=group, masks=masks)
+    crops = model.reference_views(crops, ref_rotations)[0]  # one crop per reference, rolled copies included
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)
     for i, crop in enumerate(crops):
@@ -159,7 +156,6 @@ def write_object(
         "num_references": len(crops),
         "crop_size": model.crop_size,
         "source": source,
-        "segmenter_adapted": onboarded.segmenter is not None,
         **({"symmetries": symmetries} if symmetries is not None else {}),
     }
     write_text_atomic(out / OBJECT_JSON, json.dumps(info, indent=2))

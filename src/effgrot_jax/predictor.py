@@ -173,7 +173,10 @@ class Predictor:
         segmenter_adapt_config = adapt.SegmenterAdaptConfig(steps=segmenter_adapt_steps)
         adapt.check_segmenter_config(segmenter_adapt_config)
         if segmenter_adapt_steps and segmenter is None:
-            raise ValueError("`segmenter_adapt_steps` > 0 adapts a segmenter, and this model has none")
+            raise ValueError(
+                "`segmenter_adapt_steps` > 0 adapts a segmenter, and this model has none "
+                "(with_segmenter_adapt_steps(0), or `configure --segmenter-adapt-steps 0`)"
+            )
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -350,18 +353,31 @@ class Predictor:
 
     def encode_queries(self, images, onboarded: Onboarded | None = None) -> np.ndarray:
         """:meth:`encode` for query images, through :attr:`query_encoder` (what :meth:`predict` encodes with),
-        with ``onboarded``'s adapted segmenter where it has one."""
+        with ``onboarded``'s adapted segmenter where it has one: pass the object whose latents these are
+        for :meth:`predict_latents`, or an adapted object's queries go through the model's segmenter."""
         images = self._prepare(images, "images")
         if onboarded is None or onboarded.segmenter is None:
             return self._encode_queries(images)
-        return encoders.make_batched_encode(self._with_segmenter_variables(self._query_encoder, onboarded.segmenter))(
-            images
-        )
+        self._check_segmenter_fits(onboarded)
+        encoder = self._with_segmenter_variables(self._query_encoder, onboarded.segmenter)
+        return encoders.make_batched_encode(encoder, BATCH_SIZE)(images)
 
     def _with_segmenter_variables(self, encoder: encoders.Encoder, variables: dict) -> encoders.Encoder:
         """``encoder`` (one of this model's, with its segmenter in front) with other segmenter variables:
-        the same jitted function, so nothing compiles again."""
+        the same jitted function, so nothing compiles again. It keeps ``encoder``'s fingerprint, so it
+        must never key a latent cache."""
         return encoder._replace(params=(variables, self.encoder.params))
+
+    def _check_segmenter_fits(self, onboarded: Onboarded) -> None:
+        """Raises ValueError where ``onboarded`` carries an adapted segmenter this model cannot run."""
+        if onboarded.segmenter is None:
+            return
+        shapes = lambda tree: jax.tree.map(np.shape, tree)  # noqa: E731
+        if self.segmenter is None or shapes(onboarded.segmenter) != shapes(self.segmenter.variables):
+            raise ValueError(
+                "this object was onboarded with an adapted segmenter, and this model has no segmenter of its "
+                "shape: predict with the model it was onboarded with, or onboard it again"
+            )
 
     def onboard_latents(self, latents, ref_rotations, symmetries=None) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
@@ -386,31 +402,34 @@ class Predictor:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3); ``symmetries``: see
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
-        (adapt.adapt_segmenter); the references and later queries go through it.
+        (adapt.adapt_segmenter, on the K views as given); the references (rolled copies included) and
+        later queries go through it.
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
         (image and rotation together, paper 4.1): 5x the references, for queries seen with camera
         roll (each query then costs more).
         """
+        image_shape = np.shape(images)
         images = self._prepare(images, "images")
         validation.check_same_count(images, np.asarray(ref_rotations), "images", "rotations")
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
-        adapted = self._adapted_segmenter(images, masks)
-        images, ref_rotations = self.reference_views(images, ref_rotations, inplane_aug)
+        if symmetries is not None:
+            rotations.check_rotations(symmetries, "symmetries")
+        if masks is not None and np.shape(masks) != image_shape[:3]:
+            raise ValueError(f"`masks` must be (K, H, W) = {image_shape[:3]}, as the images, got {np.shape(masks)}")
+        views, view_rotations = self.reference_views(images, ref_rotations, inplane_aug)
+        adapted = self._adapted_segmenter(images, masks)  # on the views as given, not their rolled copies
         if adapted is None:
-            return self.onboard_latents(self._encode(images), ref_rotations, symmetries)
+            return self.onboard_latents(self._encode(views), view_rotations, symmetries)
         encode = encoders.make_batched_encode(self._with_segmenter_variables(self._image_encoder, adapted), BATCH_SIZE)
-        return self.onboard_latents(encode(images), ref_rotations, symmetries)._replace(segmenter=adapted)
+        return self.onboard_latents(encode(views), view_rotations, symmetries)._replace(segmenter=adapted)
 
     def _adapted_segmenter(self, images, masks) -> dict | None:
         """The segmenter's variables fine-tuned on prepared images (K, S, S, 3) and ``masks`` (K, H, W),
         or None where there are no masks or no segmenter adaptation."""
         if masks is None or not self.segmenter_adapt_steps:
             return None
-        masks = np.asarray(masks)
-        if masks.ndim != 3 or len(masks) != len(images):
-            raise ValueError(f"`masks` must be (K, H, W) with K = {len(images)} images, got shape {masks.shape}")
         masks = encoders.resize_square(np.repeat(masks.astype(np.float32)[..., None], 3, -1), self.crop_size)[..., 0]
         views = np.round(images * 255.0).astype(np.uint8)
         return adapt.adapt_segmenter(self.segmenter, views, masks > 0.5, self.segmenter_adapt_config)[0].variables
@@ -421,6 +440,7 @@ class Predictor:
                 "Predictor.predict: no references; call `onboard(images, rotations)` first and pass "
                 f"its result, got {type(onboarded).__name__}"
             )
+        self._check_segmenter_fits(onboarded)
         scored = return_scores or estimates.uses_scores(self.estimate)
         if scored and not self.net.retrieval_dim and onboarded.latents is None:
             why = "scores" if return_scores else f"the scores of estimate {self.estimate!r}"

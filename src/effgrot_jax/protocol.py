@@ -110,10 +110,14 @@ def pool_and_queries(obj):
 
 def adapts_segmenter(predictor, obj) -> bool:
     """Whether ``predictor`` onboards ``obj`` (ObjectViews or EvalObject) with a segmenter adapted to its
-    references: it adapts one (``segmenter_adapt_steps``) and the reference pool has images and masks."""
-    _, pool, _ = pool_and_queries(obj)
-    steps = getattr(predictor, "segmenter_adapt_steps", 0)
-    return bool(steps) and pool.images is not None and pool.masks is not None
+    references (``segmenter_adapt_steps`` above zero); raises ValueError where it would and the reference
+    pool has no images or no masks to adapt on."""
+    name, pool, _ = pool_and_queries(obj)
+    if not getattr(predictor, "segmenter_adapt_steps", 0):
+        return False
+    if pool.images is None or pool.masks is None:
+        raise ValueError(f"object {name!r}: segmenter adaptation needs its views' images and masks")
+    return True
 
 
 def object_symmetries(obj) -> np.ndarray | None:
@@ -199,7 +203,8 @@ def object_predictions(
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
     ``(pool latents, query latents or None)`` (:func:`encode_object` when None);
     ``onboard_symmetries``: a symmetric object is onboarded with its symmetries
-    (``Predictor.onboard_latents``), as a user who knows them would. Returns
+    (``Predictor.onboard_latents``), as a user who knows them would. A predictor that adapts its
+    segmenter (:func:`adapts_segmenter`) encodes the object again behind it, ignoring ``latents``. Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3)}``
     (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references.

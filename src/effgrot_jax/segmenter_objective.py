@@ -14,6 +14,13 @@ import optax
 
 from effgrot_jax import augment, segmenter
 
+# The backgrounds and corruption of the shipped segmenter's training (configs/segmenter_machined.py, tested
+# equal) without its clutter, which pastes the views of a training folder's objects.
+SHIPPED_BACKGROUNDS = augment.BackgroundMix(
+    black=0.1, plain=0.05, builtin=0.15, photo=0.4, photo_colour_prob=0.5, photo_grey_prob=0.3
+)
+SHIPPED_CORRUPTION = augment.Corruption(shift=0.1, scale=0.1, photometric=True, occluder_prob=0.2, clean_prob=0.1)
+
 
 class Views(NamedTuple):
     images: np.ndarray  # (N, S, S, 3) uint8, object on black
