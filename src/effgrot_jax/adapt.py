@@ -4,10 +4,10 @@ The K references a user onboards are labelled views of exactly the object the qu
 Each step holds out a share of them, predicts the held-out ones from the rest with the training
 objective (:func:`objective.object_loss`, every rotation right-multiplied by one random rotation as
 in training, :func:`objective.augment_rotations`), and takes an AdamW step. The encoder (and a
-segmenter) stay frozen; only the net's parameters move, so the result is one set of parameters per
-object. In-plane rolled copies of a view (inplane.py) are one viewpoint (:func:`confidence.viewpoints`):
-adaptation sees every copy, the copies of a held-out view held out together, so no view is predicted
-from its own rolled copy; the net then adapts on the same reference set it predicts from. Without
+segmenter, unless :func:`adapt_segmenter` below adapts it) stay frozen; only the net's parameters move,
+so the result is one set of parameters per object. In-plane rolled copies of a view (inplane.py) are
+one viewpoint (:func:`confidence.viewpoints`): adaptation sees every copy, the copies of a held-out view
+held out together, so no view is predicted from its own rolled copy; the net then adapts on the same reference set it predicts from. Without
 ``all_copies`` it sees the first copy of each only (5x fewer tokens per step, and measured worse:
 RESULTS.md, "Session 16").
 

@@ -754,7 +754,7 @@ def main(argv=None) -> None:
     )
     configure = sub.add_parser(
         "configure",
-        help="write MODEL with another estimate, in-plane policy and/or flag threshold "
+        help="write MODEL with another estimate, in-plane policy, flag threshold and/or adaptation "
         "(an onboarded object's folder keeps its references as they were onboarded)",
     )
     configure.add_argument("model", help="predictor folder, workdir or checkpoint")
