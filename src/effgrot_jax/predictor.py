@@ -358,9 +358,14 @@ class Predictor:
         images = self._prepare(images, "images")
         if onboarded is None or onboarded.segmenter is None:
             return self._encode_queries(images)
+        return encoders.make_batched_encode(self._query_encoder_for(onboarded), BATCH_SIZE)(images)
+
+    def _query_encoder_for(self, onboarded: Onboarded) -> encoders.Encoder:
+        """:attr:`query_encoder`, behind ``onboarded``'s adapted segmenter where it has one (checked to fit)."""
         self._check_segmenter_fits(onboarded)
-        encoder = self._with_segmenter_variables(self._query_encoder, onboarded.segmenter)
-        return encoders.make_batched_encode(encoder, BATCH_SIZE)(images)
+        if onboarded.segmenter is None:
+            return self._query_encoder
+        return self._with_segmenter_variables(self._query_encoder, onboarded.segmenter)
 
     def _with_segmenter_variables(self, encoder: encoders.Encoder, variables: dict) -> encoders.Encoder:
         """``encoder`` (one of this model's, with its segmenter in front) with other segmenter variables:
@@ -430,7 +435,8 @@ class Predictor:
         or None where there are no masks or no segmenter adaptation."""
         if masks is None or not self.segmenter_adapt_steps:
             return None
-        masks = encoders.resize_square(np.repeat(masks.astype(np.float32)[..., None], 3, -1), self.crop_size)[..., 0]
+        masks = np.asarray(masks, np.float32)
+        masks = encoders.resize_square(np.repeat(masks[..., None], 3, -1), self.crop_size)[..., 0]
         views = np.round(images * 255.0).astype(np.uint8)
         return adapt.adapt_segmenter(self.segmenter, views, masks > 0.5, self.segmenter_adapt_config)[0].variables
 
@@ -475,9 +481,7 @@ class Predictor:
         Encoding and prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
         self._check_onboarded(onboarded, return_scores)
         images = self._prepare(images, "images")
-        query_encoder = self._query_encoder
-        if onboarded.segmenter is not None:
-            query_encoder = self._with_segmenter_variables(query_encoder, onboarded.segmenter)
+        query_encoder = self._query_encoder_for(onboarded)
         predict = functools.partial(
             _predict_images,
             self.net,
