@@ -93,12 +93,19 @@ def symmetries_digest(folder: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
-def condition_objects(objects, with_photos: bool, query_jitter: float, seed: int, photo_split: str = "test") -> list:
+def condition_objects(
+    objects,
+    with_photos: bool,
+    query_jitter: float,
+    seed: int,
+    photo_split: str = "test",
+    references_on_black: bool = False,
+) -> list:
     """The objects as the condition shows them (see :func:`augment.detector_views`)."""
     if not with_photos:
         return list(objects)
     backgrounds = str(photos.photo_dir(photo_split))
-    return augment.detector_views(objects, backgrounds, query_jitter, seed)
+    return augment.detector_views(objects, backgrounds, query_jitter, seed, references_on_black)
 
 
 def table(results: dict, refs: list[int]) -> str:
@@ -203,6 +210,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         "seed": args.seed,
         "photo_split": args.photo_split,
         **({"onboard_symmetries": True} if args.onboard_symmetries else {}),  # absent: earlier files resume
+        **({"references_on_black": True} if args.references_on_black else {}),
         **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
     }
 
@@ -368,6 +376,12 @@ def main(argv: list[str]) -> dict:
         help="override the model's segmenter adaptation: steps on each object's references and their masks "
         "(adapt.adapt_segmenter; 0: none); own section",
     )
+    parser.add_argument(
+        "--references-on-black",
+        action="store_true",
+        help="photo rows: references on their black background, as rendered from a mesh (onboard --mesh); "
+        "the queries as without; own section",
+    )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
@@ -405,7 +419,9 @@ def main(argv: list[str]) -> dict:
             del unfinished[condition.label]
             resumed = None
         objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
-        objects = condition_objects(objects, condition.photos, args.query_jitter, args.seed, args.photo_split)
+        objects = condition_objects(
+            objects, condition.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black
+        )
 
         def save(errors, label=condition.label, symmetries=symmetries):
             unfinished[label] = Unfinished(symmetries, errors)
@@ -446,7 +462,8 @@ def main(argv: list[str]) -> dict:
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"
         f"{segmenter_words}); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
-        f"behind references and queries; queries cropped with a box shifted and "
+        f"behind {'the queries (references on black)' if args.references_on_black else 'references and queries'}; "
+        "queries cropped with a box shifted and "
         f"scaled by up to {args.query_jitter:.0%}.\n\n{table(results, refs)}"
     )
     command = common.command_line(NAME, argv)
@@ -465,6 +482,8 @@ def main(argv: list[str]) -> dict:
     if args.segmenter_adapt_steps is not None:
         steps = args.segmenter_adapt_steps
         section, title = f"{section}_segmenter_adapt_{steps}", title + f", the segmenter adapted {steps} steps"
+    if args.references_on_black:
+        section, title = f"{section}_references_on_black", title + ", references on black (as from a mesh)"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

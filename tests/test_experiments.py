@@ -806,6 +806,17 @@ def test_generalisation_photo_split_picks_the_photos_behind_the_views(workspace)
     )
 
 
+def test_references_on_black_keep_their_renders_and_the_queries_of_the_photo_row(workspace):
+    objects = common.load_test_objects(str(workspace["test"]), "test", 32, 2)
+    generalisation = script("generalisation")
+    on_photos = generalisation.condition_objects(objects, True, 0.1, 0)
+    from_mesh = generalisation.condition_objects(objects, True, 0.1, 0, references_on_black=True)
+    for obj, photo, mesh in zip(objects, on_photos, from_mesh):
+        np.testing.assert_array_equal(mesh.images, obj.images)
+        np.testing.assert_array_equal(mesh.query_images, photo.query_images)
+        assert not np.array_equal(photo.images, obj.images)
+
+
 def test_test_time_options_average_crops_and_rolls_snap_to_references_and_write_their_table(
     workspace, trained, tmp_path
 ):

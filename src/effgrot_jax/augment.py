@@ -334,10 +334,14 @@ class BackgroundMix:
         return draw
 
 
-def detector_views(objects, backgrounds: str | Path, query_jitter: float, seed: int) -> list:
+def detector_views(
+    objects, backgrounds: str | Path, query_jitter: float, seed: int, references_on_black: bool = False
+) -> list:
     """Evaluation views as a detector would give them: every view of every object put on a random
     crop of a photo from ``backgrounds``; the views' query copies (``query_images``) also cropped
-    with a box shifted and scaled by up to ``query_jitter``. References keep the ground-truth box.
+    with a box shifted and scaled by up to ``query_jitter``. References keep the ground-truth box;
+    with ``references_on_black`` they keep their own black background too (references rendered
+    from a mesh, as ``onboard --mesh`` makes them), and the queries are the same as without.
 
     ``objects``: ObjectViews with masks. Deterministic in ``seed`` and the objects' order.
     """
@@ -349,7 +353,7 @@ def detector_views(objects, backgrounds: str | Path, query_jitter: float, seed: 
         if obj.masks is None:
             raise ValueError(f"detector_views: object {obj.name!r} has no masks to composite with")
         rng = np.random.default_rng([seed, number])
-        references = corrupt_views(obj.images, obj.masks, rng, NONE, source)
+        references = corrupt_views(obj.images, obj.masks, rng, NONE, source)  # drawn either way: same queries
         queries = corrupt_views(obj.images, obj.masks, rng, jitter, source)
-        out.append(obj._replace(images=references, query_images=queries))
+        out.append(obj._replace(images=obj.images if references_on_black else references, query_images=queries))
     return out

@@ -117,18 +117,20 @@ def run(args: argparse.Namespace) -> dict:
         f"model: {found} (step {trained.step}, encoder {trained.encoder_name}); {len(objects)} unseen objects",
         file=sys.stderr,
     )
+    k = refs_list[len(refs_list) // 2]
+    shown = {}
     results = {
         "checkpoint": str(found),
         "data": str(test_dir),
         "format": "renders",
         "split": "test",
-        **protocol.evaluate_objects(trained, objects, refs_list, progress=True),
+        **protocol.evaluate_objects(
+            trained, objects, refs_list, progress=True, on_predictions=keep_first(objects, k, shown)
+        ),
     }
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(protocol.format_table(results))
 
-    k = refs_list[len(refs_list) // 2]
-    shown = protocol.object_predictions(trained, objects[0], k)
     errors = np.asarray(protocol.angular_errors_deg(shown["model"], shown["query_rotations"]))
     figure = viz.plot_viewing_sphere(
         shown["ref_rotations"],
@@ -144,18 +146,30 @@ def run(args: argparse.Namespace) -> dict:
     return results
 
 
+def keep_first(objects, k: int, kept: dict):
+    """An ``on_predictions`` callback for :func:`protocol.evaluate_objects` that fills ``kept`` with the
+    first object's predictions at ``k`` references."""
+    first = protocol.pool_and_queries(objects[0])[0]
+
+    def keep(name, refs, predictions):
+        if name == first and refs == k:
+            kept.update(predictions)
+
+    return keep
+
+
 def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     """Step 4 of the module docstring: the table on photo backgrounds and the picture to check."""
     on_photos = augment.detector_views(objects, photos.photo_dir("test"), QUERY_JITTER, seed=0)
-    results = protocol.evaluate_objects(trained, on_photos, refs_list)
+    kept = {}
+    results = protocol.evaluate_objects(trained, on_photos, refs_list, on_predictions=keep_first(on_photos, k, kept))
     print(f"\non photos never seen in training, query crops jittered by up to {QUERY_JITTER:.0%}:")
     print(protocol.format_table(results))
     obj = on_photos[0]
     ref_idx, query_idx = protocol.split_references(obj.rotations, k)
-    ref_crops, ref_rotations = trained.reference_views(obj.images[ref_idx], obj.rotations[ref_idx])
-    onboarded = trained.onboard(ref_crops, ref_rotations, inplane_aug="never")  # one crop per reference, rolls included
+    ref_crops, _ = trained.reference_views(obj.images[ref_idx], obj.rotations[ref_idx])
     shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
-    predicted, attention = trained.predict(onboarded, obj.query_images[shown_idx], return_attention=True)
+    predicted, attention = trained.predict(kept["onboarded"], obj.query_images[shown_idx], return_attention=True)
     seen = trained.encoder_input(obj.query_images[shown_idx]) if trained.segmenter is not None else None
     shown = [
         dict(

@@ -28,6 +28,8 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
+from effgrot_jax import files
+
 
 class Photo(NamedTuple):
     """``member``: the file's path inside the installed package or its wheel (``requirement``)."""
@@ -145,9 +147,8 @@ def photo_dir(split: str, root: str | Path | None = None) -> Path:
         target = folder / f"{photo.name}.png"
         if target.exists():
             continue
-        tmp = target.with_name(f".{target.name}.tmp{os.getpid()}.png")
-        cv2.imwrite(str(tmp), _read(photo, root / "wheels"))
-        os.replace(tmp, target)
+        encoded = cv2.imencode(".png", _read(photo, root / "wheels"))[1].tobytes()
+        files.write_bytes_atomic(target, encoded)  # its temporary name is no image: readers never see it half written
     return folder
 
 

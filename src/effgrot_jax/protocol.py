@@ -171,12 +171,19 @@ def check_inputs(objects, refs_list) -> list[int]:
     return refs_list
 
 
+def query_images_of(obj) -> np.ndarray | None:
+    """The query crops of an ObjectViews or EvalObject: the separate queries' (Q, S, S, 3), or every
+    view's ``query_images`` (V, S, S, 3), or None where the pool's own images are the queries."""
+    _, pool, queries = pool_and_queries(obj)
+    return pool.query_images if queries is None else queries.images
+
+
 def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
     """(pool latents, query latents or None) of an ObjectViews or EvalObject: the query latents are
     those of the separate queries, or of every view's ``query_images``, or where the predictor encodes
     queries apart (``encodes_queries_apart``) of every view's image (None: the pool's latents serve)."""
-    _, pool, queries = pool_and_queries(obj)
-    query_images = pool.query_images if queries is None else queries.images
+    pool = pool_and_queries(obj)[1]
+    query_images = query_images_of(obj)
     if query_images is None and predictor.encodes_queries_apart:
         query_images = pool.images
     return predictor.encode(pool.images), None if query_images is None else predictor.encode_queries(query_images)
@@ -205,8 +212,9 @@ def object_predictions(
     ``onboard_symmetries``: a symmetric object is onboarded with its symmetries
     (``Predictor.onboard_latents``), as a user who knows them would. A predictor that adapts its
     segmenter (:func:`adapts_segmenter`) encodes the object again behind it, ignoring ``latents``. Returns
-    ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3)}``
-    (and "retrieval", see :func:`methods_of`) with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
+    ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3),
+    "onboarded"}`` (and "retrieval", see :func:`methods_of`), where "onboarded" is the predictor's
+    ``Onboarded`` object (to predict more queries without onboarding again), with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references.
     """
     obj_name, pool, queries = pool_and_queries(obj)
@@ -225,10 +233,11 @@ def object_predictions(
         ref_latents = onboarded.latents
         _, ref_rotations = predictor.reference_views(pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug)
         ref_rotations = np.asarray(ref_rotations, np.float32)
+        query_images = query_images_of(obj)
+        if query_images is None:
+            query_images = pool.images
         if queries is None:
-            query_images = (pool.images if pool.query_images is None else pool.query_images)[query_idx]
-        else:
-            query_images = queries.images
+            query_images = query_images[query_idx]
         query_latents = predictor.encode_queries(query_images, onboarded)
     else:
         pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
@@ -238,6 +247,7 @@ def object_predictions(
         onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries)
     stats = predictor.latent_stats
     out = {
+        "onboarded": onboarded,
         "ref_rotations": ref_rotations,
         "query_rotations": query_rotations,
         "oracle": np.asarray(_oracle(ref_rotations, query_rotations)),
@@ -259,6 +269,7 @@ def per_query_errors(
     progress: bool = False,
     latents=None,
     onboard_symmetries: bool = False,
+    on_predictions=None,
 ) -> dict:
     """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``; a
     symmetric object's entry also holds ``"symmetry_aware": {method: (Q,)}`` (:data:`SYMMETRY_AWARE`).
@@ -267,7 +278,9 @@ def per_query_errors(
     :class:`EvalObject` (separate reference pool and queries); ``inplane_aug``: the in-plane
     policy (None: the predictor's); ``latents``: optional precomputed ``(pool latents, query latents
     or None)`` per object (then ``images`` may be None, unless the references are rolled);
-    ``onboard_symmetries``: see :func:`object_predictions`.
+    ``onboard_symmetries``: see :func:`object_predictions`; ``on_predictions``: None or a callable
+    ``(object name, K, object_predictions output)``, called once per object and K (to keep what a
+    figure needs without predicting again).
     """
     refs_list = check_inputs(objects, refs_list)
     if latents is not None and len(latents) != len(objects):
@@ -281,6 +294,8 @@ def per_query_errors(
             object_latents = None if adapts_segmenter(predictor, obj) else encode_object(predictor, obj)
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries)
+            if on_predictions is not None:
+                on_predictions(name, k, out)
             errors[k][name] = {
                 m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64)
                 for m in methods_of(predictor)
@@ -318,12 +333,20 @@ def summarize(errors: dict) -> dict:
 
 
 def evaluate_objects(
-    predictor, objects, refs_list, inplane_aug: str | None = None, progress: bool = False, latents=None
+    predictor,
+    objects,
+    refs_list,
+    inplane_aug: str | None = None,
+    progress: bool = False,
+    latents=None,
+    on_predictions=None,
 ) -> dict:
-    """``{"encoder", "inplane_aug", "objects", "refs"}`` as in results.json (see ``effgrot_jax.evaluate``)."""
-    return results_of_errors(
-        predictor, per_query_errors(predictor, objects, refs_list, inplane_aug, progress, latents), inplane_aug
+    """``{"encoder", "inplane_aug", "objects", "refs"}`` as in results.json (see ``effgrot_jax.evaluate``);
+    ``on_predictions`` as in :func:`per_query_errors`."""
+    errors = per_query_errors(
+        predictor, objects, refs_list, inplane_aug, progress, latents, on_predictions=on_predictions
     )
+    return results_of_errors(predictor, errors, inplane_aug)
 
 
 def results_of_errors(predictor, errors: dict, inplane_aug: str | None = None) -> dict:
