@@ -1,6 +1,7 @@
 """Two ``generalisation.py --out-json`` files object by object: on the objects both hold (finished
 conditions, and the finished objects of unfinished ones), each condition's and K's mean of one
-metric for either file, their difference, and on how many objects the second is ahead or behind.
+metric for either file, their difference with its paired standard error (of the per-object differences: a
+difference several times it is more than the objects' spread), and on how many objects the second is ahead or behind.
 The two must have been scored on the same views (:data:`VIEW_SETTINGS`); the models may differ.
 
     python experiments/compare_results.py experiments/results/general_machined.json ~/runs/stage8.json
@@ -67,9 +68,12 @@ def comparison_rows(first: dict, second: dict, only: str | None, per_object_rows
             b = np.array([second[label][k][n] for n in names])
             ahead, behind = int(np.sum(b > a)), int(np.sum(b < a))
             difference = f"{b.mean() - a.mean():+.1f}"
-            rows.append([label, k, len(names), float(a.mean()), float(b.mean()), difference, f"{ahead} / {behind}"])
+            error = f"{np.std(b - a, ddof=1) / np.sqrt(len(names)):.1f}" if len(names) > 1 else "-"
+            rows.append(
+                [label, k, len(names), float(a.mean()), float(b.mean()), difference, error, f"{ahead} / {behind}"]
+            )
             if per_object_rows:
-                rows += [["", k, n, float(x), float(y), f"{y - x:+.1f}", ""] for n, x, y in zip(names, a, b)]
+                rows += [["", k, n, float(x), float(y), f"{y - x:+.1f}", "", ""] for n, x, y in zip(names, a, b)]
     return rows
 
 
@@ -88,7 +92,7 @@ def main(argv: list[str]) -> list[list]:
     rows = comparison_rows(first, second, args.only, args.per_object)
     if not rows:
         raise ValueError(f"`{args.first}` and `{args.second}` share no scored object of the chosen conditions")
-    header = ["condition", "K", "objects", "first", "second", "second - first", "second ahead / behind"]
+    header = ["condition", "K", "objects", "first", "second", "second - first", "paired SE", "second ahead / behind"]
     print(f"{args.method} {args.metric}: first {args.first}, second {args.second}\n")
     print(common.markdown_table(header, rows))
     return rows

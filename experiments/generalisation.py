@@ -380,7 +380,7 @@ def main(argv: list[str]) -> dict:
         "--references-on-black",
         action="store_true",
         help="photo rows: references on their black background, as rendered from a mesh (onboard --mesh); "
-        "the queries as without; own section",
+        "the queries as in the plain row; own section",
     )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)

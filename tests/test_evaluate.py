@@ -123,7 +123,13 @@ def test_evaluate_objects_schema_and_values(tiny_setup):
 
 def test_per_query_errors_match_oracle_definition(tiny_setup):
     trained, encoder, objects = tiny_setup
-    errors = protocol.per_query_errors(trained, objects[:1], [4])
+    seen = []
+    errors = protocol.per_query_errors(trained, objects[:1], [4], on_predictions=lambda *call: seen.append(call))
+    ((name, k, predictions),) = seen  # once per object and K, with what the errors were computed from
+    assert (name, k) == ("obj0", 4)
+    shown = protocol.angular_errors_deg(predictions["model"], predictions["query_rotations"])
+    np.testing.assert_allclose(shown, errors[4]["obj0"]["model"], atol=1e-4)
+    assert predictions["onboarded"].latents.shape[0] == len(predictions["ref_rotations"])
     obj = objects[0]
     ref_idx, query_idx = protocol.split_references(obj.rotations, 4)
     best = np.rad2deg(rotations.pairwise_angles_np(obj.rotations[query_idx], obj.rotations[ref_idx]).min(axis=1))

@@ -522,6 +522,13 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     assert section_tables(workspace, "generalisation") == [table]
     (other,) = section_tables(workspace, "generalisation_estimate_checked_regression")
     assert len(other) == 2
+    on_black = ["--only", "procedural, tabletop, photos", "--references-on-black"]  # a section of its own too
+    script("generalisation").main(
+        ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", *on_black, *outputs(workspace)]
+    )
+    (from_mesh,) = section_tables(workspace, "generalisation_references_on_black")
+    assert len(from_mesh) == 2 and from_mesh[1][0] == "procedural, tabletop, photos, jittered queries"
+    assert section_tables(workspace, "generalisation") == [table]
 
 
 def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str], Path]:
@@ -645,9 +652,10 @@ def test_compare_results_pairs_the_objects_both_files_scored(tmp_path, capsys):
         (tmp_path / name).write_text(json.dumps(record, default=lambda a: a.tolist()))
     paths = [str(tmp_path / "first.json"), str(tmp_path / "second.json")]
     rows = script("compare_results").main([*paths, "--per-object"])
-    assert rows[0] == [label, 4, 2, 25.0, 50.0, "+25.0", "1 / 0"]  # c is only in the first file
+    # c is only in the first file; the differences +50 and 0 have a paired standard error of 25
+    assert rows[0] == [label, 4, 2, 25.0, 50.0, "+25.0", "25.0", "1 / 0"]
     assert [row[2] for row in rows[1:]] == ["a", "b"] and rows[1][3:6] == [50.0, 100.0, "+50.0"]
-    assert "| procedural, tabletop, black | 4 | 2 | 25.0 | 50.0 | +25.0 | 1 / 0 |" in capsys.readouterr().out
+    assert "| procedural, tabletop, black | 4 | 2 | 25.0 | 50.0 | +25.0 | 25.0 | 1 / 0 |" in capsys.readouterr().out
     with pytest.raises(ValueError, match="share no scored object"):
         script("compare_results").main([*paths, "--only", "whole sphere"])
     (tmp_path / "other.json").write_text("{}")

@@ -59,13 +59,14 @@ def builtin_backgrounds(rng: np.random.Generator, n: int, size: int) -> np.ndarr
 
 
 def load_backgrounds(directory: str | Path, max_side: int = 512) -> list[np.ndarray]:
-    """Every image under ``directory`` (recursively), as RGB uint8 (H, W, 3), longer side at most
+    """Every image under ``directory`` (recursively, hidden files skipped), as RGB uint8 (H, W, 3), longer side at most
     ``max_side`` (downscaled to bound memory). Sorted by path. Raises ValueError if none."""
     directory = Path(directory)
     if not directory.is_dir():
         raise ValueError(f"load_backgrounds: {directory} is not a folder")
     images = []
-    for path in sorted(p for p in directory.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES):
+    found = (p for p in directory.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."))
+    for path in sorted(found):  # hidden files skipped: another process's files being written
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             continue  # unreadable file: not an image after all

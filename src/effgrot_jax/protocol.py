@@ -213,9 +213,9 @@ def object_predictions(
     (``Predictor.onboard_latents``), as a user who knows them would. A predictor that adapts its
     segmenter (:func:`adapts_segmenter`) encodes the object again behind it, ignoring ``latents``. Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3),
-    "onboarded"}`` (and "retrieval", see :func:`methods_of`), where "onboarded" is the predictor's
-    ``Onboarded`` object (to predict more queries without onboarding again), with K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
-    ``inplane_aug`` (a policy, see the module docstring) rolls the references.
+    "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
+    ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
+    predictor's ``Onboarded`` object, to predict more queries without onboarding again.
     """
     obj_name, pool, queries = pool_and_queries(obj)
     symmetries = object_symmetries(obj) if onboard_symmetries else None
