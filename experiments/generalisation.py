@@ -212,6 +212,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         **({"onboard_symmetries": True} if args.onboard_symmetries else {}),  # absent: earlier files resume
         **({"references_on_black": True} if args.references_on_black else {}),
         **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
+        **({"adapt_query_views": predictor.adapt_query_views} if predictor.adapt_query_views else {}),
     }
 
 
@@ -377,6 +378,13 @@ def main(argv: list[str]) -> dict:
         "(adapt.adapt_segmenter; 0: none); own section",
     )
     parser.add_argument(
+        "--adapt-query-views",
+        type=int,
+        default=None,
+        help="override the model's: net adaptation predicts each held-out reference from one of this many "
+        "query-like copies (adapt.query_views, from the references' masks; 0: from itself); own section",
+    )
+    parser.add_argument(
         "--references-on-black",
         action="store_true",
         help="photo rows: references on their black background, as rendered from a mesh (onboard --mesh); "
@@ -390,6 +398,8 @@ def main(argv: list[str]) -> dict:
     predictor = load_predictor(args)
     if args.segmenter_adapt_steps is not None:
         predictor = predictor.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
+    if args.adapt_query_views is not None:
+        predictor = predictor.with_adapt_query_views(args.adapt_query_views)
     conditions = select_conditions(args.only)
     settings, paths = run_settings(args, predictor, refs), run_paths(args)
     done, unfinished = reused_results(args, settings)
@@ -452,15 +462,19 @@ def main(argv: list[str]) -> dict:
         "test": "test split of `effgrot_jax.photos` (never used in training),",
         "train": "training split of `effgrot_jax.photos` (the photos training saw),",
     }[args.photo_split]
-    segmenter_words = ""
+    adaptation_words = ""
     if predictor.segmenter_adapt_steps:
-        segmenter_words = (
+        adaptation_words = (
             f"; segmenter adaptation: {predictor.segmenter_adapt_steps} steps on the references and their masks"
+        )
+    if predictor.adapt_query_views:
+        adaptation_words += (
+            f"; held-out references predicted from {predictor.adapt_query_views} query-like copies of each"
         )
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"
-        f"{segmenter_words}); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
+        f"{adaptation_words}); Acc@15 in percent at K = {', '.join(map(str, refs))} FPS references, "
         f"every other view a query, averaged over objects. Photos: the {photo_words} "
         f"behind {'the queries (references on black)' if args.references_on_black else 'references and queries'}; "
         "queries cropped with a box shifted and "
@@ -482,6 +496,9 @@ def main(argv: list[str]) -> dict:
     if args.segmenter_adapt_steps is not None:
         steps = args.segmenter_adapt_steps
         section, title = f"{section}_segmenter_adapt_{steps}", title + f", the segmenter adapted {steps} steps"
+    if args.adapt_query_views is not None:
+        copies = args.adapt_query_views
+        section, title = f"{section}_adapt_query_views_{copies}", title + f", adapted on {copies} query-like copies"
     if args.references_on_black:
         section, title = f"{section}_references_on_black", title + ", references on black (as from a mesh)"
     common.write_section(args.results, section, title, body, command)

@@ -228,13 +228,72 @@ def test_the_protocol_onboards_views_with_masks_through_the_adapted_segmenter(pl
     adapting = _predictor().with_segmenter(seg).with_segmenter_adapt_steps(2)
     images, masks = _discs(10)
     obj = ObjectViews("disc", images, _rotations(10), masks)
-    assert protocol.adapts_segmenter(adapting, obj) and not protocol.adapts_segmenter(
+    assert protocol.onboards_with_masks(adapting, obj) and not protocol.onboards_with_masks(
         adapting.with_segmenter_adapt_steps(0), obj
     )
     with pytest.raises(ValueError, match="images and masks"):
-        protocol.adapts_segmenter(adapting, obj._replace(masks=None))
+        protocol.onboards_with_masks(adapting, obj._replace(masks=None))
     errors = protocol.per_query_errors(adapting, [obj], [4])[4]["disc"]
     ref_idx, query_idx = protocol.split_references(obj.rotations, 4)
     onboarded = adapting.onboard(images[ref_idx], obj.rotations[ref_idx], masks=masks[ref_idx])
     expected = rotations.geodesic_angle_deg(adapting.predict(onboarded, images[query_idx]), obj.rotations[query_idx])
     np.testing.assert_allclose(errors["model"], expected, atol=1e-3)
+
+
+def test_query_views_put_each_reference_cut_out_by_its_mask_on_a_background(plain_segmenter_views):
+    images, masks = _discs(5)
+    images[~masks] = 255  # what lies outside the mask is not the object's and is cut away
+    copies = adapt.query_views(images, masks, 3, seed=0)
+    chex.assert_shape(copies, (3, 5, CROP, CROP, 3))
+    assert copies.dtype == np.uint8
+    np.testing.assert_array_equal(copies[:, masks], np.broadcast_to(images[masks], copies[:, masks].shape))
+    outside = copies[:, ~masks].astype(int)
+    assert (outside != 255).any(axis=-1).all()  # the plain backgrounds drawn here are never exactly white...
+    assert not np.array_equal(copies[0], copies[1])  # ... and differ between copies
+    np.testing.assert_array_equal(adapt.query_views(images, masks, 3, seed=0), copies)
+    assert not np.array_equal(adapt.query_views(images, masks, 3, seed=1), copies)
+    with pytest.raises(ValueError, match="copies"):
+        adapt.query_views(images, masks, 0)
+    with pytest.raises(ValueError, match="empty"):
+        adapt.query_views(images, np.zeros_like(masks), 2)
+
+
+def test_adaptation_predicts_held_out_views_from_their_query_copies():
+    predictor = _predictor()
+    latents, others = predictor.encode(_images(10)), predictor.encode(_images(10, seed=7))
+    ref_R, config = _rotations(10), adapt.AdaptConfig(steps=3, learning_rate=3e-3)
+    plain, plain_losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config)
+    same, same_losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, latents[None])
+    chex.assert_trees_all_close(same, plain, atol=1e-6)  # one copy that is the reference itself: no change
+    np.testing.assert_allclose(same_losses, plain_losses, atol=1e-6)
+    copies = np.stack([others, latents])
+    moved, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, copies)
+    assert not np.allclose(np.asarray(moved["head_fc2"]["kernel"]), np.asarray(plain["head_fc2"]["kernel"]))
+    with pytest.raises(ValueError, match="query_latents"):
+        adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, latents)
+
+
+def test_onboarding_with_masks_adapts_the_net_on_query_copies_encoded_as_queries(tmp_path, plain_segmenter_views):
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    adapting = _predictor().with_segmenter(seg).with_adapt_steps(3, 3e-3)
+    copying = adapting.with_adapt_query_views(2)
+    images, masks = _discs(6)
+    ref_R, queries = _rotations(6), _discs(3, seed=5)[0]
+    assert copying.uses_masks() and not adapting.uses_masks() and not copying.with_adapt_steps(0).uses_masks()
+    without_masks = copying.onboard(images, ref_R)
+    chex.assert_trees_all_close(without_masks.params, adapting.onboard(images, ref_R, masks=masks).params, atol=1e-6)
+    obj = copying.onboard(images, ref_R, masks=masks)
+    copies = adapt.query_views(images, masks, 2, copying.adapt_config.seed)
+    query_latents = np.stack([copying.encode_queries(c) for c in copies])
+    direct, _ = adapt.adapt_params(
+        copying.net, copying.variables, copying.encode(images), ref_R, copying.adapt_config, query_latents
+    )
+    chex.assert_trees_all_close(obj.params, direct, atol=1e-5)
+    assert not np.allclose(np.asarray(obj.params["head_fc2"]["kernel"]), without_masks.params["head_fc2"]["kernel"])
+    assert protocol.onboards_with_masks(copying, ObjectViews("disc", images, ref_R, masks))
+    copying.save(tmp_path / "obj", obj)
+    loaded, loaded_obj = load_onboarded(tmp_path / "obj", _encoder())
+    assert loaded.adapt_query_views == 2
+    np.testing.assert_allclose(loaded.predict(loaded_obj, queries), copying.predict(obj, queries), atol=1e-5)
+    with pytest.raises(ValueError, match="adapt_query_views"):
+        adapting.with_adapt_query_views(-1)

@@ -528,6 +528,12 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     )
     (from_mesh,) = section_tables(workspace, "generalisation_references_on_black")
     assert len(from_mesh) == 2 and from_mesh[1][0] == "procedural, tabletop, photos, jittered queries"
+    copying = ["--only", "procedural, tabletop, photos", "--adapt-steps", "1", "--adapt-query-views", "2"]
+    script("generalisation").main(
+        ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", *copying, *outputs(workspace)]
+    )
+    (copied,) = section_tables(workspace, "generalisation_adapt_1_adapt_query_views_2")
+    assert len(copied) == 2 and copied[1][0] == "procedural, tabletop, photos, jittered queries"
     assert section_tables(workspace, "generalisation") == [table]
 
 

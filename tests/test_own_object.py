@@ -147,10 +147,13 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
     assert not (tmp_path / "bad").exists()
     with pytest.raises(SystemExit, match="which a `--mesh` gives"):
         onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--segmenter-adapt-steps", "2"])
+    with pytest.raises(SystemExit, match="adapt-query-views.*which a `--mesh` gives"):
+        onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--adapt-query-views", "2"])
     args = ["--mesh", str(mug), "--out", str(tmp_path / "mug"), "--refs", "12", "--adapt-steps", "2"]
-    object_dir = onboard.main([*args, "--segmenter-adapt-steps", "2"])
+    object_dir = onboard.main([*args, "--segmenter-adapt-steps", "2", "--adapt-query-views", "2"])
     loaded = onboard.load_object(object_dir)
     assert loaded.predictor.adapt_steps == 2 and loaded.onboarded.params is not None
+    assert loaded.predictor.adapt_query_views == 2
     shipped_model = predictor.load(onboard.DEFAULT_MODEL)
     shipped = shipped_model.variables["params"]
     assert not np.allclose(loaded.onboarded.params["head_fc2"]["kernel"], shipped["head_fc2"]["kernel"])
@@ -159,6 +162,7 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
     assert not np.allclose(kernel(loaded.onboarded.segmenter), kernel(shipped_model.segmenter.variables))
     predictor.main(["configure", str(object_dir), str(object_dir), "--flag-threshold", "50"])
     again = onboard.load_object(object_dir)
+    assert again.predictor.adapt_query_views == 2
     for key in ("head_fc2", "latent_proj"):
         np.testing.assert_array_equal(again.onboarded.params[key]["kernel"], loaded.onboarded.params[key]["kernel"])
     np.testing.assert_array_equal(kernel(again.onboarded.segmenter), kernel(loaded.onboarded.segmenter))

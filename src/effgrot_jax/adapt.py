@@ -85,17 +85,34 @@ def make_optimizer(learning_rate: float) -> optax.GradientTransformation:
 
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _step(
-    net, learning_rate, held_groups, splits, params, opt_state, variables, ref_latents, ref_rotations, groups, key
+    net,
+    learning_rate,
+    held_groups,
+    splits,
+    params,
+    opt_state,
+    variables,
+    ref_latents,
+    ref_rotations,
+    groups,
+    key,
+    query_latents=None,
 ):
-    """One AdamW step on the mean loss of ``splits`` random splits; ``groups`` (G, s) as viewpoint_groups."""
+    """One AdamW step on the mean loss of ``splits`` random splits; ``groups`` (G, s) as viewpoint_groups;
+    ``query_latents`` (V, K, h, w, C) or None: see :func:`adapt_params`."""
 
     def split_loss(params, key):
         order_key, rotation_key = jax.random.split(key)
         order = groups[jax.random.permutation(order_key, groups.shape[0])]
         held, kept = order[:held_groups].reshape(-1), order[held_groups:].reshape(-1)
         refs, queries = objective.augment_rotations(rotation_key, ref_rotations[kept], ref_rotations[held])
+        if query_latents is None:
+            held_latents = ref_latents[held]
+        else:  # each held-out view as one of its query-like copies, drawn apart from the split's other keys
+            copy = jax.random.randint(jax.random.fold_in(key, 1), held.shape, 0, query_latents.shape[0])
+            held_latents = query_latents[copy, held]
         tuned = {**variables, "params": params}
-        return objective.object_loss(net, tuned, ref_latents[kept], refs, ref_latents[held], queries)[0]
+        return objective.object_loss(net, tuned, ref_latents[kept], refs, held_latents, queries)[0]
 
     keys = jax.random.split(key, splits)
     loss, grads = jax.value_and_grad(lambda p: jnp.mean(jax.vmap(lambda k: split_loss(p, k))(keys)))(params)
@@ -103,13 +120,26 @@ def _step(
     return optax.apply_updates(params, updates), opt_state, loss
 
 
-def adapt_params(net, variables: dict, ref_latents, ref_rotations, config: AdaptConfig | None = None):
+def adapt_params(
+    net, variables: dict, ref_latents, ref_rotations, config: AdaptConfig | None = None, query_latents=None
+):
     """The net's parameters after ``config.steps`` steps on one object's references: latents
     (K, h, w, C) and rotations (K, 3, 3). Returns ``(params, losses (steps,) numpy)``; ``variables``
-    is left as it is. Deterministic for a given ``config.seed``; ``config`` None: :class:`AdaptConfig`'s defaults."""
+    is left as it is. Deterministic for a given ``config.seed``; ``config`` None: :class:`AdaptConfig`'s defaults.
+
+    ``query_latents`` (V, K, h, w, C): V query-like copies of every reference (on a background, cropped
+    as a detector would: :func:`query_views`); each held-out view is then predicted from one of its copies,
+    drawn at random, while the kept references stay as they are. None: from the reference itself."""
     config = AdaptConfig() if config is None else config
     ref_rotations = np.asarray(ref_rotations, np.float32)
     check_config(config)
+    if query_latents is not None and (
+        np.ndim(query_latents) != 5 or np.shape(query_latents)[1:] != np.shape(ref_latents)
+    ):
+        raise ValueError(
+            f"adapt_params: `query_latents` must be (V, *ref_latents.shape) = (V, {np.shape(ref_latents)}), "
+            f"got {np.shape(query_latents)}"
+        )
     groups = viewpoint_groups(ref_rotations)
     groups = groups if config.all_copies else groups[:, :1]
     if config.steps and groups.shape[0] < 2:
@@ -121,6 +151,7 @@ def adapt_params(net, variables: dict, ref_latents, ref_rotations, config: Adapt
     params = variables["params"]
     opt_state = make_optimizer(config.learning_rate).init(params)
     latents, rots, groups = jnp.asarray(ref_latents, jnp.float32), jnp.asarray(ref_rotations), jnp.asarray(groups)
+    copies = None if query_latents is None else jnp.asarray(query_latents, jnp.float32)
     key, losses = jax.random.key(config.seed), []
     for step in range(config.steps):
         params, opt_state, loss = _step(
@@ -135,6 +166,7 @@ def adapt_params(net, variables: dict, ref_latents, ref_rotations, config: Adapt
             rots,
             groups,
             jax.random.fold_in(key, step),
+            copies,
         )
         losses.append(loss)
     return params, np.asarray(jax.device_get(losses), np.float32)
@@ -159,9 +191,36 @@ def check_segmenter_config(config: SegmenterAdaptConfig) -> None:
 
 @functools.lru_cache(maxsize=1)
 def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
-    """What :func:`adapt_segmenter` puts the references on: ``segmenter_objective.SHIPPED_BACKGROUNDS``
+    """What :func:`adapt_segmenter` and :func:`query_views` put the references on: ``segmenter_objective.SHIPPED_BACKGROUNDS``
     (photos loaded once a process) and ``segmenter_objective.SHIPPED_CORRUPTION``."""
     return segmenter_objective.SHIPPED_BACKGROUNDS.source(), segmenter_objective.SHIPPED_CORRUPTION
+
+
+def _checked_views(caller: str, images, masks) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 images (K, S, S, 3) and bool masks (K, S, S), or ValueError naming ``caller``."""
+    images, masks = np.asarray(images), np.asarray(masks)
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"{caller}: `images` must be uint8 (K, S, S, 3), got {images.dtype} {images.shape}")
+    if masks.shape != images.shape[:3]:
+        raise ValueError(f"{caller}: `masks` must be (K, S, S) = {images.shape[:3]}, got {masks.shape}")
+    masks = masks.astype(bool)
+    if not masks.any(axis=(1, 2)).all():
+        raise ValueError(f"{caller}: every reference's mask must hold some of the object; one is empty")
+    return images, masks
+
+
+def query_views(images, masks, copies: int, seed: int = 0) -> np.ndarray:
+    """``copies`` query-like copies (V, K, S, S, 3) uint8 of references, images (K, S, S, 3) uint8 with
+    their masks (K, S, S) bool: each cut out by its mask, put on a photo, cropped and corrupted as a
+    detector would, as the shipped segmenter was trained (:func:`segmenter_views`). A numpy Generator
+    seeded by (``seed``, 1) draws them."""
+    if int(copies) != copies or copies < 1:
+        raise ValueError(f"query_views: `copies` must be an integer >= 1, got {copies}")
+    images, masks = _checked_views("query_views", images, masks)
+    source, corruption = segmenter_views()
+    rng = np.random.default_rng([seed, 1])
+    objects = images * masks[..., None].astype(np.uint8)
+    return np.stack([augment.corrupt_views(objects, masks, rng, corruption, source) for _ in range(int(copies))])
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))
@@ -178,14 +237,7 @@ def adapt_segmenter(seg: seg_lib.Segmenter, images, masks, config: SegmenterAdap
     segmenter keeps ``seg``'s settings. Deterministic for a given ``config.seed``."""
     config = SegmenterAdaptConfig() if config is None else config
     check_segmenter_config(config)
-    images, masks = np.asarray(images), np.asarray(masks)
-    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
-        raise ValueError(f"adapt_segmenter: `images` must be uint8 (K, S, S, 3), got {images.dtype} {images.shape}")
-    if masks.shape != images.shape[:3]:
-        raise ValueError(f"adapt_segmenter: `masks` must be (K, S, S) = {images.shape[:3]}, got {masks.shape}")
-    masks = masks.astype(bool)
-    if not masks.any(axis=(1, 2)).all():
-        raise ValueError("adapt_segmenter: every reference's mask must hold some of the object; one is empty")
+    images, masks = _checked_views("adapt_segmenter", images, masks)
     source, corruption = segmenter_views()
     views = segmenter_objective.Views(images * masks[..., None].astype(np.uint8), masks)
     widths, variables = tuple(seg.widths), seg.variables

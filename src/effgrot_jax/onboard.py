@@ -8,6 +8,8 @@
                                             # its fine-tune on these references (adapt.py; default: the model's)
     ... [--segmenter-adapt-steps 100]       # mesh: also fine-tune the segmenter on the references' renders and
                                             # masks over training photos (adapt.adapt_segmenter; default: the model's)
+    ... [--adapt-query-views 4]             # mesh: adapt the net on 4 query-like copies of each reference, cut out
+                                            # by its mask onto training photos (adapt.query_views; default: the model's)
     ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
@@ -26,7 +28,8 @@ are; ``--inplane-aug always`` is for queries that will be seen with camera roll.
 ``--adapt-steps N`` the net is fine-tuned N steps on the references (``effgrot_jax.adapt``) and the
 folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
 references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
-folder keeps it too. A symmetric object (a brick, a can)
+folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
+predicts each held-out reference from one of V copies of it put on training photos as a detector would crop it. A symmetric object (a brick, a can)
 looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's
 models_info.json, ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a
 mesh, ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels
@@ -236,6 +239,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="mesh: fine-tune the segmenter this many steps on the references' renders and masks first "
         "(adapt.adapt_segmenter; 0: none; default: the model's)",
     )
+    parser.add_argument(
+        "--adapt-query-views",
+        type=int,
+        default=None,
+        help="mesh: the net's adaptation predicts each held-out reference from one of this many query-like "
+        "copies, cut out by its mask onto training photos (adapt.query_views; 0: none; default: the model's)",
+    )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
     mesh.add_argument(
@@ -256,14 +266,20 @@ def run(args: argparse.Namespace) -> Path:
         raise ValueError(f"`--refs` must be at least 2, got {args.refs}")
     if args.find_symmetries and args.mesh is None:
         raise ValueError("`--find-symmetries` renders the mesh: give `--mesh` (photos: `--symmetries FILE`)")
-    if args.segmenter_adapt_steps and args.mesh is None:
-        raise ValueError("`--segmenter-adapt-steps` fine-tunes on the references' masks, which a `--mesh` gives")
+    for flag, value in (
+        ("--segmenter-adapt-steps", args.segmenter_adapt_steps),
+        ("--adapt-query-views", args.adapt_query_views),
+    ):
+        if value and args.mesh is None:
+            raise ValueError(f"`{flag}` works from the references' masks, which a `--mesh` gives")
     symmetries = None if args.symmetries is None else read_symmetries(args.symmetries)
     model = predictor.load(args.model)
     model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
     model = model if args.adapt_steps is None else model.with_adapt_steps(args.adapt_steps)
     if args.segmenter_adapt_steps is not None:
         model = model.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
+    if args.adapt_query_views is not None:
+        model = model.with_adapt_query_views(args.adapt_query_views)
     masks = None
     if args.mesh is not None:
         if not Path(args.mesh).is_file():

@@ -13,7 +13,8 @@ CLIs) goes through it.
     predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
     predictor.adapt_steps                               # onboard fine-tunes the net on the references (adapt.py)
     obj = predictor.onboard(ref_images, ref_rotations, masks=ref_masks)  # masks (K, H, W): with segmenter_adapt_steps,
-                                                        # the segmenter is fine-tuned on them first (adapt.adapt_segmenter)
+                                                        # the segmenter is fine-tuned on them first (adapt.adapt_segmenter);
+                                                        # with adapt_query_views, the net on query-like copies (adapt.query_views)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
@@ -33,12 +34,12 @@ reference rotations, an adapted object's net parameters under ``params/`` and it
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
 ``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``,
-``segmenter_adapt_steps``), each written atomically, ``predictor.json`` last.
+``segmenter_adapt_steps``, ``adapt_query_views``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT [--symmetries 8 --query-symmetries 1]
     python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N --adapt-learning-rate R \
-        --segmenter-adapt-steps N
+        --segmenter-adapt-steps N --adapt-query-views V
 """
 
 from __future__ import annotations
@@ -166,6 +167,7 @@ class Predictor:
         adapt_steps: int = 0,
         adapt_learning_rate: float = adapt.AdaptConfig().learning_rate,
         segmenter_adapt_steps: int = 0,
+        adapt_query_views: int = 0,
     ):
         estimates.check_estimate(estimate)
         adapt_config = adapt.AdaptConfig(steps=adapt_steps, learning_rate=adapt_learning_rate)
@@ -177,6 +179,8 @@ class Predictor:
                 "`segmenter_adapt_steps` > 0 adapts a segmenter, and this model has none "
                 "(with_segmenter_adapt_steps(0), or `configure --segmenter-adapt-steps 0`)"
             )
+        if int(adapt_query_views) != adapt_query_views or adapt_query_views < 0:
+            raise ValueError(f"`adapt_query_views` must be an integer >= 0, got {adapt_query_views}")
         inplane.check_policy(inplane_aug)
         if not (np.isfinite(flag_threshold) and flag_threshold > 0):
             raise ValueError(f"`flag_threshold` must be a positive number of degrees, got {flag_threshold}")
@@ -195,6 +199,7 @@ class Predictor:
         self.inplane_aug, self.flag_threshold = inplane_aug, float(flag_threshold)
         self.adapt_config = adapt_config._replace(steps=int(adapt_steps), learning_rate=float(adapt_learning_rate))
         self.segmenter_adapt_config = segmenter_adapt_config._replace(steps=int(segmenter_adapt_steps))
+        self.adapt_query_views = int(adapt_query_views)
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
         self._query_encoder, self._encode_queries = self._image_encoder, self._encode
@@ -218,6 +223,7 @@ class Predictor:
             adapt_steps=self.adapt_steps,
             adapt_learning_rate=self.adapt_learning_rate,
             segmenter_adapt_steps=self.segmenter_adapt_steps,
+            adapt_query_views=self.adapt_query_views,
         )
         return Predictor(**{**fields, **changes})
 
@@ -242,6 +248,15 @@ class Predictor:
     def with_segmenter_adapt_steps(self, steps: int) -> Predictor:
         """The same model, fine-tuning its segmenter ``steps`` steps on each object onboarded with masks (0: never)."""
         return self._replace(segmenter_adapt_steps=steps)
+
+    def with_adapt_query_views(self, copies: int) -> Predictor:
+        """The same model, adapting its net on each object onboarded with masks by predicting every held-out
+        reference from one of ``copies`` query-like copies of it (adapt.query_views; 0: from itself)."""
+        return self._replace(adapt_query_views=copies)
+
+    def uses_masks(self) -> bool:
+        """Whether :meth:`onboard` does more with the references' masks than without them."""
+        return bool(self.segmenter_adapt_steps or (self.adapt_steps and self.adapt_query_views))
 
     @property
     def adapt_steps(self) -> int:
@@ -384,9 +399,10 @@ class Predictor:
                 "shape: predict with the model it was onboarded with, or onboard it again"
             )
 
-    def onboard_latents(self, latents, ref_rotations, symmetries=None) -> Onboarded:
+    def onboard_latents(self, latents, ref_rotations, symmetries=None, query_latents=None) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
-        net is first fine-tuned on them (adapt.py). ``symmetries`` (S, 3, 3), the object's symmetry
+        net is first fine-tuned on them (adapt.py), predicting held-out references from their query-like
+        copies ``query_latents`` (V, K, h, w, C) where given. ``symmetries`` (S, 3, 3), the object's symmetry
         rotations (``effgrot_jax.symmetry``) where known: the references are labelled with their
         equivalents nearest the identity (:func:`symmetry.canonical_rotations`), and predictions are
         then one of the equivalent rotations."""
@@ -398,7 +414,8 @@ class Predictor:
             ref_rotations = symmetry.canonical_rotations(ref_rotations, symmetries)
         params = None
         if self.adapt_steps:
-            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, self.adapt_config)[0]
+            config = self.adapt_config
+            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config, query_latents)[0]
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
@@ -408,7 +425,9 @@ class Predictor:
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
         (adapt.adapt_segmenter, on the K views as given); the references (rolled copies included) and
-        later queries go through it.
+        later queries go through it. Where given and :attr:`adapt_query_views` is above zero, net
+        adaptation predicts held-out references from that many query-like copies of each
+        (adapt.query_views, encoded as queries are).
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
@@ -424,21 +443,32 @@ class Predictor:
         if masks is not None and np.shape(masks) != image_shape[:3]:
             raise ValueError(f"`masks` must be (K, H, W) = {image_shape[:3]}, as the images, got {np.shape(masks)}")
         views, view_rotations = self.reference_views(images, ref_rotations, inplane_aug)
+        if masks is not None:
+            masks = np.asarray(masks, np.float32)
+            masks = encoders.resize_square(np.repeat(masks[..., None], 3, -1), self.crop_size)[..., 0] > 0.5
+            images = np.round(images * 255.0).astype(np.uint8)
         adapted = self._adapted_segmenter(images, masks)  # on the views as given, not their rolled copies
-        if adapted is None:
-            return self.onboard_latents(self._encode(views), view_rotations, symmetries)
-        encode = encoders.make_batched_encode(self._with_segmenter_variables(self._image_encoder, adapted), BATCH_SIZE)
-        return self.onboard_latents(encode(views), view_rotations, symmetries)._replace(segmenter=adapted)
+        encode, encode_queries = self._encode, self._encode_queries
+        if adapted is not None:
+            encode, encode_queries = (
+                encoders.make_batched_encode(self._with_segmenter_variables(encoder, adapted), BATCH_SIZE)
+                for encoder in (self._image_encoder, self._query_encoder)
+            )
+        query_latents = None
+        if masks is not None and self.adapt_steps and self.adapt_query_views:
+            copies = adapt.query_views(images, masks, self.adapt_query_views, self.adapt_config.seed)
+            copies = [self.reference_views(c, ref_rotations, inplane_aug)[0] for c in copies]  # rolled as the views
+            query_latents = encode_queries(np.concatenate(copies).astype(np.float32) / 255.0)
+            query_latents = query_latents.reshape(len(copies), len(views), *query_latents.shape[1:])
+        onboarded = self.onboard_latents(encode(views), view_rotations, symmetries, query_latents)
+        return onboarded._replace(segmenter=adapted)
 
     def _adapted_segmenter(self, images, masks) -> dict | None:
-        """The segmenter's variables fine-tuned on prepared images (K, S, S, 3) and ``masks`` (K, H, W),
+        """The segmenter's variables fine-tuned on images (K, S, S, 3) uint8 and ``masks`` (K, S, S) bool,
         or None where there are no masks or no segmenter adaptation."""
         if masks is None or not self.segmenter_adapt_steps:
             return None
-        masks = np.asarray(masks, np.float32)
-        masks = encoders.resize_square(np.repeat(masks[..., None], 3, -1), self.crop_size)[..., 0]
-        views = np.round(images * 255.0).astype(np.uint8)
-        return adapt.adapt_segmenter(self.segmenter, views, masks > 0.5, self.segmenter_adapt_config)[0].variables
+        return adapt.adapt_segmenter(self.segmenter, images, masks, self.segmenter_adapt_config)[0].variables
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):
@@ -559,6 +589,7 @@ class Predictor:
             "adapt_steps": self.adapt_steps,
             "adapt_learning_rate": self.adapt_learning_rate,
             "segmenter_adapt_steps": self.segmenter_adapt_steps,
+            "adapt_query_views": self.adapt_query_views,
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -661,6 +692,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     steps = meta.get("adapt_steps", 0)  # written since session 15; before it, no adaptation
     rate = meta.get("adapt_learning_rate", adapt.AdaptConfig().learning_rate)  # written since session 17
     seg_steps = meta.get("segmenter_adapt_steps", 0)  # written since session 37
+    query_views = meta.get("adapt_query_views", 0)  # written since session 39
     predictor = Predictor(
         net,
         variables,
@@ -675,6 +707,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
         steps,
         rate,
         seg_steps,
+        query_views,
     )
     if meta["num_references"] is None:
         return predictor, None
@@ -775,6 +808,11 @@ def main(argv=None) -> None:
         type=int,
         help="onboard with masks fine-tunes the segmenter this many steps on the references (0: never)",
     )
+    configure.add_argument(
+        "--adapt-query-views",
+        type=int,
+        help="onboard with masks adapts the net on this many query-like copies of each reference (0: none)",
+    )
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -800,10 +838,13 @@ def main(argv=None) -> None:
         )
         if args.segmenter_adapt_steps is not None:
             configured = configured.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
+        if args.adapt_query_views is not None:
+            configured = configured.with_adapt_query_views(args.adapt_query_views)
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
             f" flag threshold {configured.flag_threshold:g}, {configured.adapt_steps} adaptation steps"
-            f" at rate {configured.adapt_learning_rate:g} and {configured.segmenter_adapt_steps} segmenter adaptation steps"
+            f" at rate {configured.adapt_learning_rate:g} on {configured.adapt_query_views} query-like copies,"
+            f" and {configured.segmenter_adapt_steps} segmenter adaptation steps"
             f" -> {configured.save(args.out, onboarded)}"
         )
     else:

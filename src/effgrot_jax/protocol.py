@@ -29,13 +29,14 @@ group, for ``model``, ``latent_nn`` and for the symmetry-aware ``oracle`` (the r
 under that distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without symmetries it is
 the plain error.
 
-A predictor that adapts its segmenter (``segmenter_adapt_steps``) onboards each object's references with
-their masks, where the views have them (:func:`adapts_segmenter`): its references and queries are then
-encoded behind the segmenter fine-tuned on those K references (``adapt.adapt_segmenter``), per object and K.
+A predictor that uses the references' masks (``uses_masks()``: segmenter adaptation, or net adaptation on
+query-like copies) onboards each object's references with their masks, where the views have them
+(:func:`onboards_with_masks`): with ``segmenter_adapt_steps``, its references and queries are then encoded
+behind the segmenter fine-tuned on those K references (``adapt.adapt_segmenter``), per object and K.
 
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
 ``encode``, ``encode_queries``, ``encodes_queries_apart``, ``onboard_latents``, ``predict_latents``,
-``latent_stats``, ``encoder_name``, and for segmenter adaptation ``segmenter_adapt_steps``, ``onboard``,
+``latent_stats``, ``encoder_name``, and for onboarding with masks ``uses_masks``, ``onboard``,
 ``reference_views``) and records.
 """
 
@@ -108,15 +109,16 @@ def pool_and_queries(obj):
     return obj.name, obj, None
 
 
-def adapts_segmenter(predictor, obj) -> bool:
-    """Whether ``predictor`` onboards ``obj`` (ObjectViews or EvalObject) with a segmenter adapted to its
-    references (``segmenter_adapt_steps`` above zero); raises ValueError where it would and the reference
-    pool has no images or no masks to adapt on."""
+def onboards_with_masks(predictor, obj) -> bool:
+    """Whether ``predictor`` onboards ``obj`` (ObjectViews or EvalObject) from its references' images and
+    masks (``uses_masks()``: a segmenter adapted to them, or net adaptation on their query-like copies);
+    raises ValueError where it would and the reference pool has no images or no masks."""
     name, pool, _ = pool_and_queries(obj)
-    if not getattr(predictor, "segmenter_adapt_steps", 0):
+    uses_masks = getattr(predictor, "uses_masks", None)
+    if uses_masks is None or not uses_masks():
         return False
     if pool.images is None or pool.masks is None:
-        raise ValueError(f"object {name!r}: segmenter adaptation needs its views' images and masks")
+        raise ValueError(f"object {name!r}: onboarding with masks needs its views' images and masks")
     return True
 
 
@@ -210,8 +212,8 @@ def object_predictions(
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
     ``(pool latents, query latents or None)`` (:func:`encode_object` when None);
     ``onboard_symmetries``: a symmetric object is onboarded with its symmetries
-    (``Predictor.onboard_latents``), as a user who knows them would. A predictor that adapts its
-    segmenter (:func:`adapts_segmenter`) encodes the object again behind it, ignoring ``latents``. Returns
+    (``Predictor.onboard_latents``), as a user who knows them would. A predictor that onboards
+    with masks (:func:`onboards_with_masks`) encodes the object again from its images, ignoring ``latents``. Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3),
     "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
@@ -226,7 +228,7 @@ def object_predictions(
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
     query_rotations = np.asarray(query_rotations, np.float32)
-    if adapts_segmenter(predictor, obj):
+    if onboards_with_masks(predictor, obj):
         onboarded = predictor.onboard(
             pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug, symmetries, masks=pool.masks[ref_idx]
         )
@@ -291,7 +293,7 @@ def per_query_errors(
         if latents is not None:
             object_latents = latents[number]
         else:  # an adapted segmenter encodes the object again for each K
-            object_latents = None if adapts_segmenter(predictor, obj) else encode_object(predictor, obj)
+            object_latents = None if onboards_with_masks(predictor, obj) else encode_object(predictor, obj)
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries)
             if on_predictions is not None:
