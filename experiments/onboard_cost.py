@@ -1,15 +1,16 @@
 """Onboarding cost: seconds to onboard K references, without and with test-time adaptation (adapt.py).
 
     python experiments/onboard_cost.py --checkpoint src/effgrot_jax/pretrained/general --refs 16,32,64 \
-        [--segmenter-adapt-steps N] [--layout "tabletop, upright"]
+        [--segmenter-adapt-steps N] [--adapt-query-views V] [--layout "tabletop, upright"]
 
 Two layouts of K references, each through ``Predictor.onboard`` as a user calls it (the model's
 in-plane policy and segmenter included): a tabletop capture (upright cameras, elevations 0-60 deg),
 and views over the whole sphere with camera roll up to +-30 deg, which the ``auto`` policy rolls
 into 5K references. Images are random (the cost does not depend on them). Each time is the median of
 ``--repeats`` onboardings after one to compile. Queries cost the same either way (benchmark.py).
-``--segmenter-adapt-steps N`` adds a third column: the same adaptation after N steps of segmenter adaptation
-on the references and their masks (a centred disc each; adapt.adapt_segmenter), in a section of its own.
+``--segmenter-adapt-steps N`` and/or ``--adapt-query-views V`` add a third column, in a section of its own: onboarding
+with the references' masks (a centred disc each), the same adaptation after N steps of segmenter adaptation on them
+(adapt.adapt_segmenter) and/or on V query-like copies of each (adapt.query_views).
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ def main(argv: list[str]) -> list[list]:
     parser.add_argument(
         "--segmenter-adapt-steps", type=int, default=0, help="also time onboarding with segmenter adaptation"
     )
+    parser.add_argument(
+        "--adapt-query-views", type=int, default=0, help="also time adaptation on this many query-like copies"
+    )
     parser.add_argument("--layout", choices=sorted(LAYOUTS), default=None, help="one layout only (default: both)")
     parser.add_argument("--repeats", type=int, default=3, help="timed onboardings per setting (median)")
     common.add_output_args(parser)
@@ -56,8 +60,9 @@ def main(argv: list[str]) -> list[list]:
     if steps < 1:
         raise ValueError(f"the model adapts 0 steps: give `--adapt-steps N` (N >= 1) to compare, got {steps}")
     plain, adapted = predictor.with_adapt_steps(0), predictor.with_adapt_steps(steps)
-    segmenter_steps = args.segmenter_adapt_steps
-    both = adapted.with_segmenter_adapt_steps(segmenter_steps) if segmenter_steps else None
+    segmenter_steps, copies = args.segmenter_adapt_steps, args.adapt_query_views
+    both = adapted.with_segmenter_adapt_steps(segmenter_steps).with_adapt_query_views(copies)
+    both = both if both.uses_masks() else None
     size = predictor.crop_size
     yy, xx = np.mgrid[:size, :size] - (size - 1) / 2.0
     disc = np.hypot(yy, xx) < 0.35 * size
@@ -77,19 +82,26 @@ def main(argv: list[str]) -> list[list]:
             rows.append([layout, k, onboarded, *(f"{s:.2f}" for s in seconds)])
             print(rows[-1], flush=True)
     header = ["references", "K", "onboarded (with rolled copies)", "s, no adaptation", f"s, {steps} adaptation steps"]
+    with_masks = ""
+    if segmenter_steps:
+        with_masks += f" after {segmenter_steps} segmenter steps"
+    if copies:
+        with_masks += f" on {copies} query-like copies"
     if both is not None:
-        header.append(f"s, {steps} adaptation steps after {segmenter_steps} segmenter steps")
+        header.append(f"s, {steps} adaptation steps{with_masks}")
     body = (
         f"Checkpoint `{args.checkpoint}` (in-plane policy {predictor.inplane_aug}), on {os.cpu_count()} CPU cores,"
         f" median of {args.repeats} onboardings after one to compile, random images.\n\n"
         + common.markdown_table(header, rows)
     )
     section, title = NAME, "Onboarding cost, without and with test-time adaptation"
-    if both is not None:
+    if segmenter_steps:
         section, title = (
-            f"{NAME}_segmenter_adapt_{segmenter_steps}",
+            f"{section}_segmenter_adapt_{segmenter_steps}",
             title + f", and with {segmenter_steps} segmenter steps",
         )
+    if copies:
+        section, title = f"{section}_adapt_query_views_{copies}", title + f", and on {copies} query-like copies"
     if args.layout is not None:
         section, title = f"{section}_{args.layout.split(',')[0].replace(' ', '_')}", title + f", {args.layout} only"
     common.write_section(

@@ -785,6 +785,11 @@ def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, 
     assert header[-1] == "s, 2 adaptation steps" and len(table) == 2
     with pytest.raises(ValueError, match="this model has none"):  # segmenter adaptation needs a segmenter
         script("onboard_cost").main([*args, "--adapt-steps", "2", "--segmenter-adapt-steps", "2"])
+    copying = [*args, "--adapt-steps", "2", "--adapt-query-views", "2", "--layout", "tabletop, upright"]
+    (row,) = script("onboard_cost").main(copying)
+    assert len(row) == 6 and all(float(seconds) > 0 for seconds in row[3:])
+    ((header, _),) = section_tables(workspace, "onboard_cost_adapt_query_views_2_tabletop")
+    assert header[-1] == "s, 2 adaptation steps on 2 query-like copies"
 
 
 def test_onboard_cost_rotations_are_upright_only_on_the_tabletop():

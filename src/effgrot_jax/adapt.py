@@ -23,6 +23,14 @@ step on the segmenter's loss (``segmenter_objective.loss_fn``). The object's own
 its training data ("Session 37" in experiments/RESULTS.md).
 
     seg = adapt.adapt_segmenter(seg, ref_images, ref_masks, adapt.SegmenterAdaptConfig(steps=100))[0]
+
+With masks the net's adaptation can also be shown queries as they will come: :func:`query_views` puts V
+copies of every reference on those photos, cropped and corrupted as a detector would, and
+:func:`adapt_params` given their latents predicts each held-out reference from one of its copies (the
+kept references stay clean, as they are at prediction time; "Session 39").
+
+    copies = adapt.query_views(ref_images, ref_masks, 4)                 # (4, K, S, S, 3) uint8
+    params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, config, query_latents)[0]
 """
 
 from __future__ import annotations
