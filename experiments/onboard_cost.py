@@ -62,7 +62,7 @@ def main(argv: list[str]) -> list[list]:
     plain, adapted = predictor.with_adapt_steps(0), predictor.with_adapt_steps(steps)
     segmenter_steps, copies = args.segmenter_adapt_steps, args.adapt_query_views
     both = adapted.with_segmenter_adapt_steps(segmenter_steps).with_adapt_query_views(copies)
-    both = both if both.uses_masks() else None
+    both = both if both.uses_masks else None
     size = predictor.crop_size
     yy, xx = np.mgrid[:size, :size] - (size - 1) / 2.0
     disc = np.hypot(yy, xx) < 0.35 * size

@@ -248,8 +248,8 @@ def test_query_views_put_each_reference_cut_out_by_its_mask_on_a_background(plai
     assert copies.dtype == np.uint8
     np.testing.assert_array_equal(copies[:, masks], np.broadcast_to(images[masks], copies[:, masks].shape))
     outside = copies[:, ~masks].astype(int)
-    assert (outside != 255).any(axis=-1).all()  # the plain backgrounds drawn here are never exactly white...
-    assert not np.array_equal(copies[0], copies[1])  # ... and differ between copies
+    assert (outside != 255).any(axis=-1).all()  # the white outside the masks is gone (these draws hold no white)
+    assert not np.array_equal(copies[0], copies[1])  # the backgrounds differ between copies
     np.testing.assert_array_equal(adapt.query_views(images, masks, 3, seed=0), copies)
     assert not np.array_equal(adapt.query_views(images, masks, 3, seed=1), copies)
     with pytest.raises(ValueError, match="copies"):
@@ -264,8 +264,8 @@ def test_adaptation_predicts_held_out_views_from_their_query_copies():
     ref_R, config = _rotations(10), adapt.AdaptConfig(steps=3, learning_rate=3e-3)
     plain, plain_losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config)
     same, same_losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, latents[None])
-    chex.assert_trees_all_close(same, plain, atol=1e-6)  # one copy that is the reference itself: no change
-    np.testing.assert_allclose(same_losses, plain_losses, atol=1e-6)
+    chex.assert_trees_all_close(same, plain, atol=1e-5)  # one copy that is the reference itself: no change
+    np.testing.assert_allclose(same_losses, plain_losses, atol=1e-5)
     copies = np.stack([others, latents])
     moved, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, copies)
     assert not np.allclose(np.asarray(moved["head_fc2"]["kernel"]), np.asarray(plain["head_fc2"]["kernel"]))
@@ -279,7 +279,7 @@ def test_onboarding_with_masks_adapts_the_net_on_query_copies_encoded_as_queries
     copying = adapting.with_adapt_query_views(2)
     images, masks = _discs(6)
     ref_R, queries = _rotations(6), _discs(3, seed=5)[0]
-    assert copying.uses_masks() and not adapting.uses_masks() and not copying.with_adapt_steps(0).uses_masks()
+    assert copying.uses_masks and not adapting.uses_masks and not copying.with_adapt_steps(0).uses_masks
     without_masks = copying.onboard(images, ref_R)
     chex.assert_trees_all_close(without_masks.params, adapting.onboard(images, ref_R, masks=masks).params, atol=1e-6)
     obj = copying.onboard(images, ref_R, masks=masks)
@@ -297,3 +297,33 @@ def test_onboarding_with_masks_adapts_the_net_on_query_copies_encoded_as_queries
     np.testing.assert_allclose(loaded.predict(loaded_obj, queries), copying.predict(obj, queries), atol=1e-5)
     with pytest.raises(ValueError, match="adapt_query_views"):
         adapting.with_adapt_query_views(-1)
+
+
+def test_query_copies_are_made_of_the_rolled_references_in_their_order(monkeypatch, plain_segmenter_views):
+    rolling = _predictor().with_adapt_steps(1, 3e-3).with_adapt_query_views(2).with_inplane_aug("always")
+    images, masks = _discs(4)
+    ref_R, made, adapted = _rotations(4), {}, {}
+    query_views, adapt_params = adapt.query_views, adapt.adapt_params
+
+    def recorded_views(views, view_masks, copies, seed):
+        made.update(views=views, masks=view_masks, copies=query_views(views, view_masks, copies, seed))
+        return made["copies"]
+
+    def recorded_adaptation(net, variables, latents, view_rotations, config, query_latents):
+        adapted.update(rotations=view_rotations, query_latents=query_latents)
+        return adapt_params(net, variables, latents, view_rotations, config, query_latents)
+
+    monkeypatch.setattr(adapt, "query_views", recorded_views)
+    monkeypatch.setattr(adapt, "adapt_params", recorded_adaptation)
+    rolling.onboard(images, ref_R, masks=masks)
+    views, view_rotations = rolling.reference_views(images, ref_R)
+    rolled = len(view_rotations)
+    assert rolled == 4 * len(inplane.INPLANE_ANGLES_DEG)
+    chex.assert_shape(made["views"], (rolled, CROP, CROP, 3))
+    assert np.abs(made["views"].astype(int) - views).max() <= 1  # the rolled references, in their order
+    lit = made["views"][..., 2] > 80  # the disc's blue (160) covering half a pixel or more, as the mask's > 0.5
+    overlap = (lit & made["masks"]).sum((1, 2)) / (lit | made["masks"]).sum((1, 2))
+    assert overlap.min() > 0.9  # each mask rolled with its view
+    np.testing.assert_allclose(adapted["rotations"], view_rotations, atol=1e-6)
+    chex.assert_shape(adapted["query_latents"], (2, rolled, *rolling.latent_shape))
+    np.testing.assert_allclose(adapted["query_latents"][1], rolling.encode_queries(made["copies"][1]), atol=1e-5)

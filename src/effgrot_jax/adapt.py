@@ -27,9 +27,10 @@ its training data ("Session 37" in experiments/RESULTS.md).
 With masks the net's adaptation can also be shown queries as they will come: :func:`query_views` puts V
 copies of every reference on those photos, cropped and corrupted as a detector would, and
 :func:`adapt_params` given their latents predicts each held-out reference from one of its copies (the
-kept references stay clean, as they are at prediction time; "Session 39").
+kept references stay clean, as they are at prediction time; "Session 39" in experiments/RESULTS.md).
 
     copies = adapt.query_views(ref_images, ref_masks, 4)                 # (4, K, S, S, 3) uint8
+    query_latents = np.stack([bundle.encode_queries(c) for c in copies])  # (4, K, h, w, C), as queries are encoded
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, config, query_latents)[0]
 """
 
@@ -199,8 +200,8 @@ def check_segmenter_config(config: SegmenterAdaptConfig) -> None:
 
 @functools.lru_cache(maxsize=1)
 def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
-    """What :func:`adapt_segmenter` and :func:`query_views` put the references on: ``segmenter_objective.SHIPPED_BACKGROUNDS``
-    (photos loaded once a process) and ``segmenter_objective.SHIPPED_CORRUPTION``."""
+    """What :func:`adapt_segmenter` and :func:`query_views` put the references on:
+    ``segmenter_objective.SHIPPED_BACKGROUNDS`` (photos loaded once a process) and ``segmenter_objective.SHIPPED_CORRUPTION``."""
     return segmenter_objective.SHIPPED_BACKGROUNDS.source(), segmenter_objective.SHIPPED_CORRUPTION
 
 

@@ -29,8 +29,8 @@ are; ``--inplane-aug always`` is for queries that will be seen with camera roll.
 folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
 references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
 folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
-predicts each held-out reference from one of V copies of it put on training photos as a detector would crop it. A symmetric object (a brick, a can)
-looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's
+predicts each held-out reference from one of V copies of it put on training photos as a detector would
+crop it. A symmetric object (a brick, a can) looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's
 models_info.json, ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a
 mesh, ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels
 the references by their equivalents nearest the identity (``Predictor.onboard``), and predictions
@@ -143,7 +143,8 @@ def write_object(
     """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
     where the model's in-plane policy rolls them, the rolled copies are references and crops too.
     ``symmetries``: a models_info.json entry of the object's symmetries, or None; ``masks`` (K, S, S)
-    bool: the object's pixels, which a model with ``segmenter_adapt_steps`` adapts its segmenter on."""
+    bool: the object's pixels, which a model with ``segmenter_adapt_steps`` adapts its segmenter on and one
+    with ``adapt_query_views`` makes query-like copies with (Predictor.onboard)."""
     out = Path(out)
     group = None if symmetries is None else symmetry.group_or_none(symmetries)
     onboarded = model.onboard(crops, ref_rotations, symmetries=group, masks=masks)

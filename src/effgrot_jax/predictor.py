@@ -14,7 +14,8 @@ CLIs) goes through it.
     predictor.adapt_steps                               # onboard fine-tunes the net on the references (adapt.py)
     obj = predictor.onboard(ref_images, ref_rotations, masks=ref_masks)  # masks (K, H, W): with segmenter_adapt_steps,
                                                         # the segmenter is fine-tuned on them first (adapt.adapt_segmenter);
-                                                        # with adapt_query_views, the net on query-like copies (adapt.query_views)
+                                                        # with adapt_query_views, the net adapts on query-like
+                                                        # copies (adapt.query_views)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
@@ -81,6 +82,11 @@ METADATA, VARIABLES, REFERENCES = "predictor.json", "variables.safetensors", "re
 ADAPTED = "params"  # prefix of an adapted object's net parameters in REFERENCES
 ADAPTED_SEGMENTER = "segmenter"  # prefix of an adapted object's segmenter variables in REFERENCES
 BATCH_SIZE = 64  # images encoded (and queries predicted) per call: bounds activation memory
+
+
+def _as_uint8(images) -> np.ndarray:
+    """Images float in [0, 1] -> uint8, rounded."""
+    return np.round(np.asarray(images) * 255.0).astype(np.uint8)
 
 
 class Onboarded(NamedTuple):
@@ -252,8 +258,11 @@ class Predictor:
     def with_adapt_query_views(self, copies: int) -> Predictor:
         """The same model, adapting its net on each object onboarded with masks by predicting every held-out
         reference from one of ``copies`` query-like copies of it (adapt.query_views; 0: from itself)."""
+        if copies and not self.adapt_steps:
+            raise ValueError("`adapt_query_views` shapes the net's adaptation, and this model adapts 0 steps")
         return self._replace(adapt_query_views=copies)
 
+    @property
     def uses_masks(self) -> bool:
         """Whether :meth:`onboard` does more with the references' masks than without them."""
         return bool(self.segmenter_adapt_steps or (self.adapt_steps and self.adapt_query_views))
@@ -443,11 +452,10 @@ class Predictor:
         if masks is not None and np.shape(masks) != image_shape[:3]:
             raise ValueError(f"`masks` must be (K, H, W) = {image_shape[:3]}, as the images, got {np.shape(masks)}")
         views, view_rotations = self.reference_views(images, ref_rotations, inplane_aug)
-        if masks is not None:
-            masks = np.asarray(masks, np.float32)
-            masks = encoders.resize_square(np.repeat(masks[..., None], 3, -1), self.crop_size)[..., 0] > 0.5
-            images = np.round(images * 255.0).astype(np.uint8)
-        adapted = self._adapted_segmenter(images, masks)  # on the views as given, not their rolled copies
+        if masks is None or not self.uses_masks:
+            return self.onboard_latents(self._encode(views), view_rotations, symmetries)
+        masks = encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
+        adapted = self._adapted_segmenter(images, masks)
         encode, encode_queries = self._encode, self._encode_queries
         if adapted is not None:
             encode, encode_queries = (
@@ -455,20 +463,23 @@ class Predictor:
                 for encoder in (self._image_encoder, self._query_encoder)
             )
         query_latents = None
-        if masks is not None and self.adapt_steps and self.adapt_query_views:
-            copies = adapt.query_views(images, masks, self.adapt_query_views, self.adapt_config.seed)
-            copies = [self.reference_views(c, ref_rotations, inplane_aug)[0] for c in copies]  # rolled as the views
-            query_latents = encode_queries(np.concatenate(copies).astype(np.float32) / 255.0)
-            query_latents = query_latents.reshape(len(copies), len(views), *query_latents.shape[1:])
+        if self.adapt_steps and self.adapt_query_views:
+            view_masks, _ = self.reference_views(masks, ref_rotations, inplane_aug)  # rolled as the views are
+            copies = adapt.query_views(
+                _as_uint8(views), view_masks[..., 0] > 0.5, self.adapt_query_views, self.adapt_config.seed
+            )
+            query_latents = encode_queries(copies.reshape(-1, *copies.shape[2:]).astype(np.float32) / 255.0)
+            query_latents = query_latents.reshape(*copies.shape[:2], *query_latents.shape[1:])
         onboarded = self.onboard_latents(encode(views), view_rotations, symmetries, query_latents)
         return onboarded._replace(segmenter=adapted)
 
     def _adapted_segmenter(self, images, masks) -> dict | None:
-        """The segmenter's variables fine-tuned on images (K, S, S, 3) uint8 and ``masks`` (K, S, S) bool,
-        or None where there are no masks or no segmenter adaptation."""
-        if masks is None or not self.segmenter_adapt_steps:
+        """The segmenter's variables fine-tuned on prepared images (K, S, S, 3) and masks (K, S, S, 3) float
+        at the crop size (on the views as given, not their rolled copies), or None without segmenter adaptation."""
+        if not self.segmenter_adapt_steps:
             return None
-        return adapt.adapt_segmenter(self.segmenter, images, masks, self.segmenter_adapt_config)[0].variables
+        config = self.segmenter_adapt_config
+        return adapt.adapt_segmenter(self.segmenter, _as_uint8(images), masks[..., 0] > 0.5, config)[0].variables
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):
@@ -843,8 +854,9 @@ def main(argv=None) -> None:
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
             f" flag threshold {configured.flag_threshold:g}, {configured.adapt_steps} adaptation steps"
-            f" at rate {configured.adapt_learning_rate:g} on {configured.adapt_query_views} query-like copies,"
-            f" and {configured.segmenter_adapt_steps} segmenter adaptation steps"
+            f" at rate {configured.adapt_learning_rate:g}"
+            + (f" on {configured.adapt_query_views} query-like copies" if configured.adapt_query_views else "")
+            + f" and {configured.segmenter_adapt_steps} segmenter adaptation steps"
             f" -> {configured.save(args.out, onboarded)}"
         )
     else:

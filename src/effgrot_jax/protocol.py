@@ -29,7 +29,7 @@ group, for ``model``, ``latent_nn`` and for the symmetry-aware ``oracle`` (the r
 under that distance): ``SYMMETRY_AWARE`` (``effgrot_jax.symmetry``). For objects without symmetries it is
 the plain error.
 
-A predictor that uses the references' masks (``uses_masks()``: segmenter adaptation, or net adaptation on
+A predictor that uses the references' masks (``uses_masks``: segmenter adaptation, or net adaptation on
 query-like copies) onboards each object's references with their masks, where the views have them
 (:func:`onboards_with_masks`): with ``segmenter_adapt_steps``, its references and queries are then encoded
 behind the segmenter fine-tuned on those K references (``adapt.adapt_segmenter``), per object and K.
@@ -111,11 +111,10 @@ def pool_and_queries(obj):
 
 def onboards_with_masks(predictor, obj) -> bool:
     """Whether ``predictor`` onboards ``obj`` (ObjectViews or EvalObject) from its references' images and
-    masks (``uses_masks()``: a segmenter adapted to them, or net adaptation on their query-like copies);
+    masks (``uses_masks``: a segmenter adapted to them, or net adaptation on their query-like copies);
     raises ValueError where it would and the reference pool has no images or no masks."""
     name, pool, _ = pool_and_queries(obj)
-    uses_masks = getattr(predictor, "uses_masks", None)
-    if uses_masks is None or not uses_masks():
+    if not getattr(predictor, "uses_masks", False):
         return False
     if pool.images is None or pool.masks is None:
         raise ValueError(f"object {name!r}: onboarding with masks needs its views' images and masks")
