@@ -259,7 +259,9 @@ class Predictor:
         """The same model, adapting its net on each object onboarded with masks by predicting every held-out
         reference from one of ``copies`` query-like copies of it (adapt.query_views; 0: from itself)."""
         if copies and not self.adapt_steps:
-            raise ValueError("`adapt_query_views` shapes the net's adaptation, and this model adapts 0 steps")
+            raise ValueError(
+                "`adapt_query_views` shapes the net's adaptation, and this model adapts 0 steps: with_adapt_steps(N) first"
+            )
         return self._replace(adapt_query_views=copies)
 
     @property
@@ -434,8 +436,8 @@ class Predictor:
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
         (adapt.adapt_segmenter, on the K views as given); the references (rolled copies included) and
-        later queries go through it. Where given and :attr:`adapt_query_views` is above zero, net
-        adaptation predicts held-out references from that many query-like copies of each
+        later queries go through it. Where given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above
+        zero, net adaptation predicts held-out references from that many query-like copies of each
         (adapt.query_views, encoded as queries are).
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
