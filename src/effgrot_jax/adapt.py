@@ -205,8 +205,9 @@ def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
     return segmenter_objective.SHIPPED_BACKGROUNDS.source(), segmenter_objective.SHIPPED_CORRUPTION
 
 
-def _checked_views(caller: str, images, masks) -> tuple[np.ndarray, np.ndarray]:
-    """uint8 images (K, S, S, 3) and bool masks (K, S, S), or ValueError naming ``caller``."""
+def _cut_out_views(caller: str, images, masks) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 images (K, S, S, 3) cut out by their masks (black outside) and the bool masks (K, S, S), or
+    ValueError naming ``caller``."""
     images, masks = np.asarray(images), np.asarray(masks)
     if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
         raise ValueError(f"{caller}: `images` must be uint8 (K, S, S, 3), got {images.dtype} {images.shape}")
@@ -215,7 +216,7 @@ def _checked_views(caller: str, images, masks) -> tuple[np.ndarray, np.ndarray]:
     masks = masks.astype(bool)
     if not masks.any(axis=(1, 2)).all():
         raise ValueError(f"{caller}: every reference's mask must hold some of the object; one is empty")
-    return images, masks
+    return images * masks[..., None].astype(np.uint8), masks
 
 
 def query_views(images, masks, copies: int, seed: int = 0) -> np.ndarray:
@@ -225,10 +226,9 @@ def query_views(images, masks, copies: int, seed: int = 0) -> np.ndarray:
     seeded by (``seed``, 1) draws them."""
     if int(copies) != copies or copies < 1:
         raise ValueError(f"query_views: `copies` must be an integer >= 1, got {copies}")
-    images, masks = _checked_views("query_views", images, masks)
+    objects, masks = _cut_out_views("query_views", images, masks)
     source, corruption = segmenter_views()
     rng = np.random.default_rng([seed, 1])
-    objects = images * masks[..., None].astype(np.uint8)
     return np.stack([augment.corrupt_views(objects, masks, rng, corruption, source) for _ in range(int(copies))])
 
 
@@ -246,9 +246,9 @@ def adapt_segmenter(seg: seg_lib.Segmenter, images, masks, config: SegmenterAdap
     segmenter keeps ``seg``'s settings. Deterministic for a given ``config.seed``."""
     config = SegmenterAdaptConfig() if config is None else config
     check_segmenter_config(config)
-    images, masks = _checked_views("adapt_segmenter", images, masks)
+    objects, masks = _cut_out_views("adapt_segmenter", images, masks)
     source, corruption = segmenter_views()
-    views = segmenter_objective.Views(images * masks[..., None].astype(np.uint8), masks)
+    views = segmenter_objective.Views(objects, masks)
     widths, variables = tuple(seg.widths), seg.variables
     opt_state = optax.adamw(config.learning_rate, weight_decay=1e-4).init(variables)
     losses = []
