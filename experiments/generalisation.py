@@ -381,8 +381,8 @@ def main(argv: list[str]) -> dict:
         "--adapt-query-views",
         type=int,
         default=None,
-        help="override the model's: net adaptation predicts each held-out reference from one of this many "
-        "query-like copies (adapt.query_views, from the references' masks; 0: from itself); own section",
+        help="override the model's: net adaptation predicts each held-out reference half the time from one of "
+        "this many query-like copies (adapt.query_views, from the references' masks; 0: from itself); own section",
     )
     parser.add_argument(
         "--references-on-black",

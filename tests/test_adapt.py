@@ -273,6 +273,22 @@ def test_adaptation_predicts_held_out_views_from_their_query_copies():
         adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, latents)
 
 
+def test_held_out_views_are_themselves_half_the_time_and_each_copy_alike():
+    views, copies = 4000, 4
+    view_ids = np.arange(views, dtype=np.float32).reshape(views, 1, 1, 1)
+    ref_latents = -1.0 - view_ids  # view v itself: -1 - v; its copy c: 10000 c + v
+    query_latents = np.stack([10000.0 * c + view_ids for c in range(1, copies + 1)])
+    held = np.arange(views)[::-1]
+    shown = np.asarray(adapt._held_out_latents(jax.random.key(0), ref_latents, held, query_latents)).reshape(-1)
+    itself = shown < 0
+    np.testing.assert_array_equal(np.where(itself, -1.0 - shown, shown % 10000), held)  # each the view it holds out
+    copy_shares = np.bincount((shown[~itself] // 10000).astype(int), minlength=copies + 1)[1:] / views
+    assert abs(itself.mean() - 0.5) < 0.03, itself.mean()
+    np.testing.assert_allclose(copy_shares, 0.5 / copies, atol=0.03)
+    other_key = np.asarray(adapt._held_out_latents(jax.random.key(1), ref_latents, held, query_latents))
+    assert not np.array_equal(other_key.reshape(-1), shown)
+
+
 def test_onboarding_with_masks_adapts_the_net_on_query_copies_encoded_as_queries(tmp_path, plain_segmenter_views):
     seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
     adapting = _predictor().with_segmenter(seg).with_adapt_steps(3, 3e-3)

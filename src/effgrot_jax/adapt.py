@@ -26,8 +26,9 @@ its training data ("Session 37" in experiments/RESULTS.md).
 
 With masks the net's adaptation can also be shown queries as they will come: :func:`query_views` puts V
 copies of every reference on those photos, cropped and corrupted as a detector would, and
-:func:`adapt_params` given their latents predicts each held-out reference from one of its copies (the
-kept references stay clean, as they are at prediction time; "Session 39" in experiments/RESULTS.md).
+:func:`adapt_params` given their latents predicts each held-out reference half the time from one of its
+copies and half the time from itself (the kept references stay clean, as they are at prediction time;
+"Session 39" and "Session 40" in experiments/RESULTS.md).
 
     copies = adapt.query_views(ref_images, ref_masks, 4)                 # (4, K, S, S, 3) uint8
     query_latents = np.stack([bundle.encode_queries(c) for c in copies])  # (4, K, h, w, C), as queries are encoded
@@ -92,6 +93,17 @@ def make_optimizer(learning_rate: float) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(learning_rate, weight_decay=0.0))
 
 
+def _held_out_latents(key, ref_latents, held, query_latents):
+    """Latents (n, h, w, C) of the held-out views ``held`` (n,): each view half the time as itself
+    (``ref_latents`` (K, h, w, C)) and half the time as one of its V copies (``query_latents`` (V, K, h, w, C)),
+    by one draw in [0, 2V) per view, below V meaning itself. Measured against always a copy in
+    RESULTS.md, "Session 40"."""
+    copies = query_latents.shape[0]
+    draw = jax.random.randint(key, held.shape, 0, 2 * copies)
+    as_copy = query_latents[jnp.maximum(draw - copies, 0), held]
+    return jnp.where((draw < copies)[:, None, None, None], ref_latents[held], as_copy)
+
+
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3))
 def _step(
     net,
@@ -117,9 +129,8 @@ def _step(
         refs, queries = objective.augment_rotations(rotation_key, ref_rotations[kept], ref_rotations[held])
         if query_latents is None:
             held_latents = ref_latents[held]
-        else:  # each held-out view as one of its query-like copies, drawn apart from the split's other keys
-            copy = jax.random.randint(jax.random.fold_in(key, 1), held.shape, 0, query_latents.shape[0])
-            held_latents = query_latents[copy, held]
+        else:  # drawn apart from the split's other keys
+            held_latents = _held_out_latents(jax.random.fold_in(key, 1), ref_latents, held, query_latents)
         tuned = {**variables, "params": params}
         return objective.object_loss(net, tuned, ref_latents[kept], refs, held_latents, queries)[0]
 
@@ -137,8 +148,9 @@ def adapt_params(
     is left as it is. Deterministic for a given ``config.seed``; ``config`` None: :class:`AdaptConfig`'s defaults.
 
     ``query_latents`` (V, K, h, w, C): V query-like copies of every reference (on a background, cropped
-    as a detector would: :func:`query_views`); each held-out view is then predicted from one of its copies,
-    drawn at random, while the kept references stay as they are. None: from the reference itself."""
+    as a detector would: :func:`query_views`); each held-out view is then predicted, half the time from
+    itself and half the time from one of its copies (drawn at random), while the kept references stay as
+    they are. None: always from itself."""
     config = AdaptConfig() if config is None else config
     ref_rotations = np.asarray(ref_rotations, np.float32)
     check_config(config)

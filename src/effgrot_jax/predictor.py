@@ -257,7 +257,7 @@ class Predictor:
 
     def with_adapt_query_views(self, copies: int) -> Predictor:
         """The same model, adapting its net on each object onboarded with masks by predicting every held-out
-        reference from one of ``copies`` query-like copies of it (adapt.query_views; 0: from itself)."""
+        reference half the time from one of ``copies`` query-like copies of it (adapt.query_views; 0: from itself)."""
         if copies and not self.adapt_steps:
             raise ValueError(
                 "`adapt_query_views` shapes the net's adaptation, and this model adapts 0 steps: with_adapt_steps(N) first"
@@ -437,8 +437,8 @@ class Predictor:
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
         (adapt.adapt_segmenter, on the K views as given); the references (rolled copies included) and
         later queries go through it. Where given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above
-        zero, net adaptation predicts held-out references from that many query-like copies of each
-        (adapt.query_views, encoded as queries are).
+        zero, net adaptation predicts held-out references half the time from one of that many query-like copies
+        of each (adapt.query_views, encoded as queries are).
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
