@@ -382,7 +382,8 @@ def main(argv: list[str]) -> dict:
         type=int,
         default=None,
         help="override the model's: net adaptation predicts each held-out reference half the time from one of "
-        "this many query-like copies (adapt.query_views, from the references' masks; 0: from itself); own section",
+        "this many query-like copies, else from itself (adapt.query_views, from the references' masks; 0: always "
+        "from itself); own section",
     )
     parser.add_argument(
         "--references-on-black",
@@ -468,8 +469,9 @@ def main(argv: list[str]) -> dict:
             f"; segmenter adaptation: {predictor.segmenter_adapt_steps} steps on the references and their masks"
         )
     if predictor.adapt_query_views:
+        copies = predictor.adapt_query_views
         adaptation_words += (
-            f"; held-out references predicted from {predictor.adapt_query_views} query-like copies of each"
+            f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "

@@ -26,8 +26,8 @@ its training data ("Session 37" in experiments/RESULTS.md).
 
 With masks the net's adaptation can also be shown queries as they will come: :func:`query_views` puts V
 copies of every reference on those photos, cropped and corrupted as a detector would, and
-:func:`adapt_params` given their latents predicts each held-out reference half the time from one of its
-copies and half the time from itself (the kept references stay clean, as they are at prediction time;
+:func:`adapt_params` given their latents predicts each held-out reference half the time from itself and
+half the time from one of its copies (the kept references stay clean, as they are at prediction time;
 "Session 39" and "Session 40" in experiments/RESULTS.md).
 
     copies = adapt.query_views(ref_images, ref_masks, 4)                 # (4, K, S, S, 3) uint8

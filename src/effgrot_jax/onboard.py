@@ -29,12 +29,13 @@ are; ``--inplane-aug always`` is for queries that will be seen with camera roll.
 folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
 references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
 folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
-predicts each held-out reference half the time from one of V copies of it put on training photos as a
-detector would crop it. A symmetric object (a brick, a can) looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's
-models_info.json, ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a
-mesh, ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels
-the references by their equivalents nearest the identity (``Predictor.onboard``), and predictions
-are then one of the equivalent rotations; object.json keeps the symmetries.
+predicts each held-out reference half the time from itself and half the time from one of V copies of
+it put on training photos as a detector would crop it. A symmetric object (a brick, a can) looks the
+same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
+``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a mesh,
+``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels the
+references by their equivalents nearest the identity (``Predictor.onboard``), and predictions are
+then one of the equivalent rotations; object.json keeps the symmetries.
 Read it back with :func:`load_object`; ``effgrot_jax.predict`` takes it as ``--object``.
 """
 
@@ -245,7 +246,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=int,
         default=None,
         help="mesh: the net's adaptation predicts each held-out reference half the time from one of this many "
-        "query-like copies, cut out by its mask onto training photos (adapt.query_views; 0: none; default: the model's)",
+        "query-like copies (else from itself), cut out by its mask onto training photos (adapt.query_views; "
+        "0: none; default: the model's)",
     )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")

@@ -257,7 +257,8 @@ class Predictor:
 
     def with_adapt_query_views(self, copies: int) -> Predictor:
         """The same model, adapting its net on each object onboarded with masks by predicting every held-out
-        reference half the time from one of ``copies`` query-like copies of it (adapt.query_views; 0: from itself)."""
+        reference half the time from one of ``copies`` query-like copies of it, else from itself (adapt.query_views;
+        0: always from itself)."""
         if copies and not self.adapt_steps:
             raise ValueError(
                 "`adapt_query_views` shapes the net's adaptation, and this model adapts 0 steps: with_adapt_steps(N) first"
@@ -412,8 +413,8 @@ class Predictor:
 
     def onboard_latents(self, latents, ref_rotations, symmetries=None, query_latents=None) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
-        net is first fine-tuned on them (adapt.py), predicting held-out references from their query-like
-        copies ``query_latents`` (V, K, h, w, C) where given. ``symmetries`` (S, 3, 3), the object's symmetry
+        net is first fine-tuned on them (adapt.py), predicting held-out references half the time from one of
+        their query-like copies ``query_latents`` (V, K, h, w, C) where given, else from themselves. ``symmetries`` (S, 3, 3), the object's symmetry
         rotations (``effgrot_jax.symmetry``) where known: the references are labelled with their
         equivalents nearest the identity (:func:`symmetry.canonical_rotations`), and predictions are
         then one of the equivalent rotations."""
