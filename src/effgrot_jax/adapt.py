@@ -213,7 +213,8 @@ def check_segmenter_config(config: SegmenterAdaptConfig) -> None:
 @functools.lru_cache(maxsize=1)
 def segmenter_views() -> tuple[augment.BackgroundSource, augment.Corruption]:
     """What :func:`adapt_segmenter` and :func:`query_views` put the references on:
-    ``segmenter_objective.SHIPPED_BACKGROUNDS`` (photos loaded once a process) and ``segmenter_objective.SHIPPED_CORRUPTION``."""
+    ``segmenter_objective.SHIPPED_BACKGROUNDS`` (photos loaded once a process) and
+    ``segmenter_objective.SHIPPED_CORRUPTION``."""
     return segmenter_objective.SHIPPED_BACKGROUNDS.source(), segmenter_objective.SHIPPED_CORRUPTION
 
 

@@ -414,10 +414,10 @@ class Predictor:
     def onboard_latents(self, latents, ref_rotations, symmetries=None, query_latents=None) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
         net is first fine-tuned on them (adapt.py), predicting held-out references half the time from one of
-        their query-like copies ``query_latents`` (V, K, h, w, C) where given, else from themselves. ``symmetries`` (S, 3, 3), the object's symmetry
-        rotations (``effgrot_jax.symmetry``) where known: the references are labelled with their
-        equivalents nearest the identity (:func:`symmetry.canonical_rotations`), and predictions are
-        then one of the equivalent rotations."""
+        their query-like copies ``query_latents`` (V, K, h, w, C) where given, else from themselves.
+        ``symmetries`` (S, 3, 3), the object's symmetry rotations (``effgrot_jax.symmetry``) where known:
+        the references are labelled with their equivalents nearest the identity
+        (:func:`symmetry.canonical_rotations`), and predictions are then one of the equivalent rotations."""
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
