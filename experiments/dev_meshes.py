@@ -14,7 +14,10 @@
    ``CACHE/data/dev_meshes_sphere`` (whole sphere, roll +-30);
 4. finds each object's symmetries by rendering (``python -m data_gen symmetries``, data_gen/symmetries.py)
    into each folder's ``models_info.json``: evaluations score symmetric objects (the lego brick's
-   quarter turns) with the symmetry-aware error beside the plain one. Every step skips what exists.
+   quarter turns) with the symmetry-aware error beside the plain one;
+5. renders 256 other tabletop views of each (seed 3) into ``CACHE/data/dev_meshes_tabletop_extra``:
+   views to adapt on, as a user onboarding from a mesh can render them (``generalisation.py
+   --extra-views``), never scored. Every step skips what exists.
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ RENDERS = {  # dataset folder -> extra data_gen options
     "dev_meshes_sphere": ["--elevation", "-90", "90", "--roll", "30"],
 }
 RENDER_OPTIONS = ["--views", "150", "--size", "64", "--seed", "2", "--split-fractions", "0", "0", "1"]
+# other renders of the tabletop set's meshes, to adapt on (generalisation.py --extra-views), never scored
+EXTRA_RENDERS = {"dev_meshes_tabletop_extra": ["--views", "256", "--seed", "3"]}
 
 
 # ----------------------------------------------------------------------------- the package
@@ -261,13 +266,15 @@ def extract(data: PybulletData, meshes_dir: Path, scratch: Path) -> list[dict]:
 
 
 def render(meshes_dir: Path, data_dir: Path, workers: int) -> None:
-    """Renders every dataset of :data:`RENDERS` and finds its objects' symmetries (data_gen resumes
-    both and skips finished objects)."""
+    """Renders every dataset of :data:`RENDERS` and finds its objects' symmetries, then the datasets of
+    :data:`EXTRA_RENDERS` (their objects' symmetries are the test set's); data_gen resumes each step and
+    skips finished objects."""
     repo = Path(__file__).resolve().parent.parent
-    for name, extra in RENDERS.items():
+    for name, extra in {**RENDERS, **EXTRA_RENDERS}.items():
         out = str(data_dir / name)
         render_args = ["--meshes", str(meshes_dir), "--out", out, *RENDER_OPTIONS, *extra, "--workers", str(workers)]
-        for command in (["render", *render_args], ["symmetries", "--data", out]):
+        commands = [["render", *render_args]] + ([["symmetries", "--data", out]] if name in RENDERS else [])
+        for command in commands:
             print(" ".join(["python -m data_gen", *command]), flush=True)
             subprocess.run([sys.executable, "-m", "data_gen", *command], cwd=repo, check=True)
 

@@ -48,6 +48,8 @@ TEST_SETS = {
     "procedural_sphere_test": [*_TEST_SET_ARGS, "--seed", "3", "--elevation", "-90", "90", "--roll", "30"],
 }
 DEV_MESHES = "dev_meshes_tabletop"
+# test set -> other renders of its objects to adapt on (--extra-views; rendered by dev_meshes.py)
+EXTRA_VIEWS = {DEV_MESHES: "dev_meshes_tabletop_extra"}
 
 
 class Condition(NamedTuple):
@@ -213,6 +215,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         **({"references_on_black": True} if args.references_on_black else {}),
         **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
         **({"adapt_query_views": predictor.adapt_query_views} if predictor.adapt_query_views else {}),
+        **({"extra_views": True} if args.extra_views else {}),
     }
 
 
@@ -318,15 +321,24 @@ def _arrays(tree: dict) -> dict:
 
 
 def condition_errors(
-    predictor, objects, refs: list[int], inplane_aug, errors: dict, save, onboard_symmetries: bool = False
+    predictor,
+    objects,
+    refs: list[int],
+    inplane_aug,
+    errors: dict,
+    save,
+    onboard_symmetries: bool = False,
+    extra_views: dict | None = None,
 ) -> dict:
     """:func:`protocol.per_query_errors` of ``objects``, object by object: those ``errors`` already
-    holds are kept, and ``save(errors)`` runs after each new one."""
+    holds are kept, and ``save(errors)`` runs after each new one; ``extra_views``: see per_query_errors."""
     errors = {k: dict(errors.get(k, {})) for k in refs}
     for number, obj in enumerate(objects):
         if all(obj.name in errors[k] for k in refs):
             continue
-        found = protocol.per_query_errors(predictor, [obj], refs, inplane_aug, onboard_symmetries=onboard_symmetries)
+        found = protocol.per_query_errors(
+            predictor, [obj], refs, inplane_aug, onboard_symmetries=onboard_symmetries, extra_views=extra_views
+        )
         for k, by_object in found.items():
             errors[k].update(by_object)
         save(errors)
@@ -391,6 +403,12 @@ def main(argv: list[str]) -> dict:
         help="photo rows: references on their black background, as rendered from a mesh (onboard --mesh); "
         "the queries as in the plain row; own section",
     )
+    parser.add_argument(
+        "--extra-views",
+        action="store_true",
+        help="adapt each object on other renders of it, never scored (the test set's EXTRA_VIEWS folder, from "
+        "dev_meshes.py: the dev meshes only), as onboarding from a mesh can; own section",
+    )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
     args = parser.parse_args(argv)
@@ -402,9 +420,15 @@ def main(argv: list[str]) -> dict:
     if args.adapt_query_views is not None:
         predictor = predictor.with_adapt_query_views(args.adapt_query_views)
     conditions = select_conditions(args.only)
+    if args.extra_views:
+        without = [c.label for c in conditions if c.data not in EXTRA_VIEWS]
+        if without:
+            raise ValueError(f"--extra-views: no other renders for {'; '.join(without)} (pick with --only)")
     settings, paths = run_settings(args, predictor, refs), run_paths(args)
     done, unfinished = reused_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
+    if args.extra_views:
+        folders.update({EXTRA_VIEWS[data]: ensure_test_set(root, EXTRA_VIEWS[data]) for data in list(folders)})
 
     def write_record():
         """Every finished condition and every unfinished one's finished objects, run or reused."""
@@ -433,6 +457,10 @@ def main(argv: list[str]) -> dict:
         objects = condition_objects(
             objects, condition.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black
         )
+        extra_views = None
+        if args.extra_views:
+            extras = common.load_test_objects(str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None)
+            extra_views = {o.name: o for o in extras}
 
         def save(errors, label=condition.label, symmetries=symmetries):
             unfinished[label] = Unfinished(symmetries, errors)
@@ -446,6 +474,7 @@ def main(argv: list[str]) -> dict:
             resumed.errors if resumed is not None else {},
             save,
             args.onboard_symmetries,
+            extra_views,
         )
         results[condition.label] = {
             **protocol.results_of_errors(predictor, errors, args.inplane_aug),
@@ -473,6 +502,8 @@ def main(argv: list[str]) -> dict:
         adaptation_words += (
             f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
+    if args.extra_views:
+        adaptation_words += "; adapted on 256 other renders of each object (never its queries), each as rendered and on a photo"
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"
@@ -503,6 +534,8 @@ def main(argv: list[str]) -> dict:
         section, title = f"{section}_adapt_query_views_{copies}", title + f", adapted on {copies} query-like copies"
     if args.references_on_black:
         section, title = f"{section}_references_on_black", title + ", references on black (as from a mesh)"
+    if args.extra_views:
+        section, title = f"{section}_extra_views", title + ", adapted on other renders of each object"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_predictor import CROP, _encoder, _images, _predictor
 
-from effgrot_jax import adapt, augment, inplane, protocol, rotations, segmenter, segmenter_objective
+from effgrot_jax import adapt, augment, inplane, protocol, rotations, segmenter, segmenter_objective, symmetry
 from effgrot_jax.datasets.types import ObjectViews
 from effgrot_jax.predictor import load_onboarded
 
@@ -325,9 +325,9 @@ def test_query_copies_are_made_of_the_rolled_references_in_their_order(monkeypat
         made.update(views=views, masks=view_masks, copies=query_views(views, view_masks, copies, seed))
         return made["copies"]
 
-    def recorded_adaptation(net, variables, latents, view_rotations, config, query_latents):
-        adapted.update(rotations=view_rotations, query_latents=query_latents)
-        return adapt_params(net, variables, latents, view_rotations, config, query_latents)
+    def recorded_adaptation(net, variables, latents, view_rotations, config, query_latents, extra):
+        adapted.update(rotations=view_rotations, query_latents=query_latents, extra=extra)
+        return adapt_params(net, variables, latents, view_rotations, config, query_latents, extra)
 
     monkeypatch.setattr(adapt, "query_views", recorded_views)
     monkeypatch.setattr(adapt, "adapt_params", recorded_adaptation)
@@ -343,3 +343,110 @@ def test_query_copies_are_made_of_the_rolled_references_in_their_order(monkeypat
     np.testing.assert_allclose(adapted["rotations"], view_rotations, atol=1e-6)
     chex.assert_shape(adapted["query_latents"], (2, rolled, *rolling.latent_shape))
     np.testing.assert_allclose(adapted["query_latents"][1], rolling.encode_queries(made["copies"][1]), atol=1e-5)
+
+
+def test_extra_views_are_predicted_from_every_reference(monkeypatch):
+    predictor = _predictor()
+    latents, extra_latents = predictor.encode(_images(6)), predictor.encode(_images(9, seed=3))
+    ref_R, extra_R = _rotations(6), _rotations(9, seed=2)
+    config = adapt.AdaptConfig(steps=30, learning_rate=3e-3, extra_batch=4)
+    extra = adapt.ExtraViews(extra_latents, extra_R)
+    traced, object_loss = [], adapt.objective.object_loss
+
+    def recorded_loss(net, variables, refs, refs_R, queries, queries_R, retrieval=None):
+        traced.append((refs.shape[0], queries.shape[0]))
+        return object_loss(net, variables, refs, refs_R, queries, queries_R, retrieval)
+
+    monkeypatch.setattr(adapt.objective, "object_loss", recorded_loss)
+    params, losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, extra=extra)
+    assert set(traced) == {(6, 4)}  # every reference kept, extra_batch extra views predicted
+    again, same_losses = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config, extra=extra)
+    chex.assert_trees_all_equal(params, again)
+    np.testing.assert_array_equal(losses, same_losses)
+    assert losses[-5:].mean() < 0.9 * losses[:5].mean()
+    plain, _ = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, config)
+    assert not np.allclose(np.asarray(plain["head_fc2"]["kernel"]), np.asarray(params["head_fc2"]["kernel"]))
+    every = config._replace(steps=1, extra_batch=20)  # more than there are: all of them, in any order
+    reversed_extra = adapt.ExtraViews(extra_latents[::-1], extra_R[::-1])
+    first = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, every, extra=extra)[1]
+    same = adapt.adapt_params(predictor.net, predictor.variables, latents, ref_R, every, extra=reversed_extra)[1]
+    np.testing.assert_allclose(first, same, rtol=1e-5)
+    one_view = adapt.adapt_params(predictor.net, predictor.variables, latents[:1], ref_R[:1], every, extra=extra)[1]
+    assert np.isfinite(one_view).all()  # nothing held out, so one reference is enough
+
+
+@pytest.mark.parametrize(
+    "extra, copies, message",
+    [
+        (lambda lat, R: adapt.ExtraViews(lat[:, :1], R), False, "extra latents must be"),
+        (lambda lat, R: adapt.ExtraViews(lat, R[:2]), False, "extra rotations must be"),
+        (lambda lat, R: adapt.ExtraViews(lat[:0], R[:0]), False, "no views"),
+        (lambda lat, R: adapt.ExtraViews(lat, R), True, "not both"),
+    ],
+)
+def test_bad_extra_views_raise_before_any_step(extra, copies, message):
+    predictor = _predictor()
+    latents, ref_R = predictor.encode(_images(4)), _rotations(4)
+    query_latents = latents[None] if copies else None
+    with pytest.raises(ValueError, match=message):
+        adapt.adapt_params(
+            predictor.net, predictor.variables, latents, ref_R, None, query_latents, extra(latents, _rotations(4, 5))
+        )
+    with pytest.raises(ValueError, match="extra_batch"):
+        adapt.check_config(adapt.AdaptConfig(extra_batch=0))
+
+
+def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_copies(
+    monkeypatch, plain_segmenter_views
+):
+    adapting = _predictor().with_adapt_steps(3, 3e-3)
+    images, ref_R = _discs(5)[0], _rotations(5)
+    extra_images, extra_masks = _discs(7, seed=9)
+    extra_R = _rotations(7, seed=4)
+    clean = adapt.ExtraViews(adapting.encode(extra_images), extra_R)
+    direct, _ = adapt.adapt_params(adapting.net, adapting.variables, adapting.encode(images), ref_R, adapting.adapt_config, extra=clean)
+    obj = adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
+    chex.assert_trees_all_close(obj.params, direct, atol=1e-5)
+    seen = {}
+    adapt_params = adapt.adapt_params
+
+    def recorded(net, variables, latents, view_rotations, config, query_latents, extra):
+        seen["extra"] = extra
+        return adapt_params(net, variables, latents, view_rotations, config, query_latents, extra)
+
+    monkeypatch.setattr(adapt, "adapt_params", recorded)
+    adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R, extra_masks=extra_masks)
+    copies = adapt.query_views(extra_images, extra_masks, 1, adapting.adapt_config.seed)[0]
+    chex.assert_shape(seen["extra"].latents, (14, *adapting.latent_shape))
+    np.testing.assert_allclose(seen["extra"].latents[:7], clean.latents, atol=1e-5)
+    np.testing.assert_allclose(seen["extra"].latents[7:], adapting.encode_queries(copies), atol=1e-5)
+    np.testing.assert_allclose(seen["extra"].rotations, np.concatenate([extra_R, extra_R]), atol=1e-6)
+    quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    turns = np.stack([np.linalg.matrix_power(quarter, i) for i in range(4)])
+    adapting.onboard(images, ref_R, symmetries=turns, extra_images=extra_images, extra_rotations=extra_R)
+    np.testing.assert_allclose(seen["extra"].rotations, symmetry.canonical_rotations(extra_R, turns), atol=1e-6)
+    with pytest.raises(ValueError, match="adapts 0 steps"):
+        adapting.with_adapt_steps(0).onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
+    with pytest.raises(ValueError, match="extra_rotations"):
+        adapting.onboard(images, ref_R, extra_images=extra_images)
+    with pytest.raises(ValueError, match="come with `extra_images`"):
+        adapting.onboard(images, ref_R, extra_rotations=extra_R)
+    with pytest.raises(ValueError, match="extra_masks"):
+        adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R, extra_masks=extra_masks[:2])
+
+
+def test_the_protocol_adapts_each_object_on_its_own_extra_views(monkeypatch):
+    adapting = _predictor().with_adapt_steps(2, 3e-3)
+    objects = [ObjectViews(name, _images(8, seed=s), _rotations(8, seed=s), None) for s, name in enumerate("ab")]
+    extras = {o.name: ObjectViews(o.name, _images(5, seed=7 + s), _rotations(5), None) for s, o in enumerate(objects)}
+    seen, onboard = [], adapting.onboard
+
+    def recorded(images, ref_rotations, *args, **kwargs):
+        seen.append(kwargs.get("extra_images"))
+        return onboard(images, ref_rotations, *args, **kwargs)
+
+    monkeypatch.setattr(adapting, "onboard", recorded)
+    protocol.per_query_errors(adapting, objects, [4], extra_views=extras)
+    assert len(seen) == 2 and all(np.array_equal(s, extras[o.name].images) for s, o in zip(seen, objects))
+    with pytest.raises(ValueError, match="has none of object.*'b'"):
+        protocol.per_query_errors(adapting, objects, [4], extra_views={"a": extras["a"]})

@@ -534,6 +534,15 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     )
     (copied,) = section_tables(workspace, "generalisation_adapt_1_adapt_query_views_2")
     assert len(copied) == 2 and copied[1][0] == "procedural, tabletop, photos, jittered queries"
+    rendered = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", "--adapt-steps", "1"]
+    with pytest.raises(ValueError, match="no other renders for procedural, tabletop, black"):
+        script("generalisation").main([*rendered, "--extra-views", *outputs(workspace)])
+    with pytest.raises(ValueError, match="dev_meshes_tabletop_extra is missing"):
+        script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black"])
+    (root / "dev_meshes_tabletop_extra").symlink_to(workspace["test"])  # other renders of the same objects
+    script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black", *outputs(workspace)])
+    (adapted,) = section_tables(workspace, "generalisation_adapt_1_extra_views")
+    assert len(adapted) == 2 and adapted[1][0] == "dev meshes, tabletop, black"
     assert section_tables(workspace, "generalisation") == [table]
 
 

@@ -168,6 +168,34 @@ def test_onboard_with_adaptation_keeps_the_adapted_net_through_configure(mug, tm
     np.testing.assert_array_equal(kernel(again.onboarded.segmenter), kernel(loaded.onboarded.segmenter))
 
 
+def test_mesh_extra_views_are_other_renders_over_the_same_elevations(mug):
+    crops, R, masks = onboard.mesh_extra_views(mug, 32, 6, elevation=(10.0, 40.0), seed=3)
+    assert crops.shape == (6, 32, 32, 3) and crops.dtype == np.uint8 and masks.shape == (6, 32, 32)
+    assert masks.any((1, 2)).all() and crops[~masks].mean() < 0.1 * crops[masks].mean()  # on black, edges antialiased
+    rotations.check_rotations(R, "R")
+    elevation = np.degrees(np.arcsin(-R[:, 2, 2]))  # the camera's forward axis against the mesh's z (up)
+    assert (elevation > 9.0).all() and (elevation < 41.0).all(), elevation
+    refs_R = onboard.mesh_references(mug, 32, 6, elevation=(10.0, 40.0), seed=3)[1]
+    assert np.degrees(rotations.pairwise_angles_np(R, refs_R)).min() > 0.1  # not the references again
+    np.testing.assert_array_equal(onboard.mesh_extra_views(mug, 32, 6, elevation=(10.0, 40.0), seed=3)[0], crops)
+
+
+@pytest.mark.usefixtures("real_taef2")
+def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path):
+    with pytest.raises(SystemExit, match="adapt-renders.*which a `--mesh` gives"):
+        onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--adapt-renders", "4"])
+    with pytest.raises(SystemExit, match="adaptation is off"):
+        onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--adapt-renders", "4", "--adapt-steps", "0"])
+    assert not (tmp_path / "bad").exists()
+    args = ["--mesh", str(mug), "--refs", "6", "--adapt-steps", "2"]
+    plain = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "plain")]))
+    extra = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "extra"), "--adapt-renders", "5"]))
+    assert extra.info["source"]["adapt_renders"] == 5 and "adapt_renders" not in plain.info["source"]
+    kernel = lambda obj: np.asarray(obj.onboarded.params["head_fc2"]["kernel"])  # noqa: E731
+    assert not np.allclose(kernel(extra), kernel(plain))
+    np.testing.assert_array_equal(extra.onboarded.rotations, plain.onboarded.rotations)  # the same references
+
+
 @pytest.mark.usefixtures("real_taef2")
 def test_onboard_a_symmetric_object_labels_its_references_by_their_canonical_equivalents(mug, tmp_path):
     about_z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}

@@ -33,6 +33,14 @@ half the time from one of its copies (the kept references stay clean, as they ar
     copies = adapt.query_views(ref_images, ref_masks, 4)                 # (4, K, S, S, 3) uint8
     query_latents = np.stack([bundle.encode_queries(c) for c in copies])  # (4, K, h, w, C), as queries are encoded
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, config, query_latents)[0]
+
+Where more labelled views of the object exist than the references (renders of its mesh), they can be
+the queries instead: given ``extra`` (:class:`ExtraViews`), each split predicts ``config.extra_batch``
+of them from the whole reference set, the set the object is then onboarded with ("Session 41" in
+experiments/RESULTS.md).
+
+    extra = adapt.ExtraViews(bundle.encode(extra_images), extra_rotations)  # (N, h, w, C), (N, 3, 3)
+    params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, config, extra=extra)[0]
 """
 
 from __future__ import annotations
@@ -53,7 +61,9 @@ class AdaptConfig(NamedTuple):
     """``steps`` AdamW steps at ``learning_rate`` (gradients clipped to norm 1); each step averages
     ``splits`` random splits of the viewpoints, ``held_out`` of them (at least one) predicted from
     the others; ``seed`` draws the splits and the rotation augmentation; ``all_copies``: adapt on every
-    in-plane rolled copy of a viewpoint (False: on the first only)."""
+    in-plane rolled copy of a viewpoint (False: on the first only); ``extra_batch``: where
+    :func:`adapt_params` is given extra views, each split predicts this many of them from every reference
+    instead."""
 
     steps: int = 100
     learning_rate: float = 3e-5
@@ -61,6 +71,15 @@ class AdaptConfig(NamedTuple):
     held_out: float = 0.25
     seed: int = 0
     all_copies: bool = True
+    extra_batch: int = 16
+
+
+class ExtraViews(NamedTuple):
+    """Labelled views of the object besides its references, for adaptation only: latents
+    (N, h, w, C) encoded as the queries will be, and rotations (N, 3, 3)."""
+
+    latents: np.ndarray
+    rotations: np.ndarray
 
 
 def _check_steps_and_rate(what: str, steps, learning_rate) -> None:
@@ -77,6 +96,8 @@ def check_config(config: AdaptConfig) -> None:
         raise ValueError(f"adaptation `splits` must be >= 1, got {config.splits}")
     if not 0 < config.held_out < 1:
         raise ValueError(f"adaptation `held_out` must be in (0, 1), got {config.held_out}")
+    if config.extra_batch < 1:
+        raise ValueError(f"adaptation `extra_batch` must be >= 1, got {config.extra_batch}")
 
 
 def viewpoint_groups(ref_rotations) -> np.ndarray:
@@ -118,11 +139,19 @@ def _step(
     groups,
     key,
     query_latents=None,
+    extra=None,
 ):
     """One AdamW step on the mean loss of ``splits`` random splits; ``groups`` (G, s) as viewpoint_groups;
-    ``query_latents`` (V, K, h, w, C) or None: see :func:`adapt_params`."""
+    ``query_latents`` (V, K, h, w, C) or None, ``extra`` (ExtraViews, its batch in ``held_groups``) or
+    None: see :func:`adapt_params`."""
 
     def split_loss(params, key):
+        tuned = {**variables, "params": params}
+        if extra is not None:
+            pick_key, rotation_key = jax.random.split(key)
+            picked = jax.random.choice(pick_key, extra.latents.shape[0], (held_groups,), replace=False)
+            refs, queries = objective.augment_rotations(rotation_key, ref_rotations, extra.rotations[picked])
+            return objective.object_loss(net, tuned, ref_latents, refs, extra.latents[picked], queries)[0]
         order_key, rotation_key = jax.random.split(key)
         order = groups[jax.random.permutation(order_key, groups.shape[0])]
         held, kept = order[:held_groups].reshape(-1), order[held_groups:].reshape(-1)
@@ -131,7 +160,6 @@ def _step(
             held_latents = ref_latents[held]
         else:  # drawn apart from the split's other keys
             held_latents = _held_out_latents(jax.random.fold_in(key, 1), ref_latents, held, query_latents)
-        tuned = {**variables, "params": params}
         return objective.object_loss(net, tuned, ref_latents[kept], refs, held_latents, queries)[0]
 
     keys = jax.random.split(key, splits)
@@ -141,7 +169,13 @@ def _step(
 
 
 def adapt_params(
-    net, variables: dict, ref_latents, ref_rotations, config: AdaptConfig | None = None, query_latents=None
+    net,
+    variables: dict,
+    ref_latents,
+    ref_rotations,
+    config: AdaptConfig | None = None,
+    query_latents=None,
+    extra: ExtraViews | None = None,
 ):
     """The net's parameters after ``config.steps`` steps on one object's references: latents
     (K, h, w, C) and rotations (K, 3, 3). Returns ``(params, losses (steps,) numpy)``; ``variables``
@@ -150,10 +184,16 @@ def adapt_params(
     ``query_latents`` (V, K, h, w, C): V query-like copies of every reference (on a background, cropped
     as a detector would: :func:`query_views`); each held-out view is then predicted, half the time from
     itself and half the time from one of its copies (drawn at random), while the kept references stay as
-    they are. None: always from itself."""
+    they are. None: always from itself.
+
+    ``extra`` (:class:`ExtraViews`): labelled views besides the references; each split then predicts
+    ``config.extra_batch`` of them (all, where there are fewer), drawn at random, from every reference,
+    and no reference is held out."""
     config = AdaptConfig() if config is None else config
     ref_rotations = np.asarray(ref_rotations, np.float32)
     check_config(config)
+    if extra is not None:
+        extra = _checked_extra(extra, ref_latents, query_latents)
     if query_latents is not None and (
         np.ndim(query_latents) != 5 or np.shape(query_latents)[1:] != np.shape(ref_latents)
     ):
@@ -163,12 +203,15 @@ def adapt_params(
         )
     groups = viewpoint_groups(ref_rotations)
     groups = groups if config.all_copies else groups[:, :1]
-    if config.steps and groups.shape[0] < 2:
+    if config.steps and groups.shape[0] < 2 and extra is None:
         raise ValueError(
             f"adaptation holds out viewpoints: it needs references of at least 2 viewpoints, got {groups.shape[0]}"
         )
     held_groups = max(1, int(round(config.held_out * groups.shape[0])))
-    held_groups = min(held_groups, groups.shape[0] - 1)
+    if extra is not None:
+        held_groups = min(config.extra_batch, extra.latents.shape[0])
+    else:
+        held_groups = min(held_groups, groups.shape[0] - 1)
     params = variables["params"]
     opt_state = make_optimizer(config.learning_rate).init(params)
     latents, rots, groups = jnp.asarray(ref_latents, jnp.float32), jnp.asarray(ref_rotations), jnp.asarray(groups)
@@ -188,9 +231,27 @@ def adapt_params(
             groups,
             jax.random.fold_in(key, step),
             copies,
+            extra,
         )
         losses.append(loss)
     return params, np.asarray(jax.device_get(losses), np.float32)
+
+
+def _checked_extra(extra: ExtraViews, ref_latents, query_latents) -> ExtraViews:
+    """``extra`` as float32 jax arrays, after checking it fits the references and the config."""
+    if query_latents is not None:
+        raise ValueError("adapt_params: give `query_latents` or `extra`, not both (extra views replace held-out references)")
+    latents, rots = np.asarray(extra.latents), np.asarray(extra.rotations, np.float32)
+    if latents.ndim != 4 or latents.shape[1:] != np.shape(ref_latents)[1:]:
+        raise ValueError(
+            f"adapt_params: extra latents must be (N, {', '.join(map(str, np.shape(ref_latents)[1:]))}) as the "
+            f"references', got {latents.shape}"
+        )
+    if rots.shape != (latents.shape[0], 3, 3):
+        raise ValueError(f"adapt_params: extra rotations must be ({latents.shape[0]}, 3, 3), got {rots.shape}")
+    if latents.shape[0] < 1:
+        raise ValueError("adapt_params: `extra` has no views")
+    return ExtraViews(jnp.asarray(latents, jnp.float32), jnp.asarray(rots))
 
 
 class SegmenterAdaptConfig(NamedTuple):

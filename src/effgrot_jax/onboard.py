@@ -10,6 +10,8 @@
                                             # masks over training photos (adapt.adapt_segmenter; default: the model's)
     ... [--adapt-query-views 4]             # mesh: adapt the net on 4 query-like copies of each reference, cut out
                                             # by its mask onto training photos (adapt.query_views; default: the model's)
+    ... [--adapt-renders 256]               # mesh: adapt the net on 256 more renders besides the references
+                                            # (each step predicts 16 of them from all the references)
     ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
@@ -30,7 +32,9 @@ folder keeps the adapted parameters with the references; with ``--segmenter-adap
 references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
 folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
 predicts each held-out reference half the time from itself and half the time from one of V copies of
-it put on training photos as a detector would crop it. A symmetric object (a brick, a can) looks the
+it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh) it renders N
+more views at random viewpoints in the same range, and each adaptation step predicts 16 of them (as
+rendered and on training photos) from every reference instead of holding references out. A symmetric object (a brick, a can) looks the
 same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
 ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a mesh,
 ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels the
@@ -67,29 +71,58 @@ class OnboardedObject(NamedTuple):
     info: dict  # object.json
 
 
+def _mesh_settings(mesh, crop_size: int, views: int, up_axis: str, elevation):
+    from data_gen.job import Settings
+
+    settings = Settings(
+        size=crop_size, views=views, elevation=tuple(elevation), up_axis=up_axis, meshes=str(Path(mesh).parent)
+    )
+    settings.validate()
+    return settings
+
+
+def _render_mesh(mesh, R, t, crop_size: int, rng, settings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Crops (N, S, S, 3) uint8 on black, rotations (N, 3, 3) float32 and masks (N, S, S) bool of views (R, t)."""
+    from data_gen import api, meshes, render
+
+    geometry, _, _ = meshes.load_mesh(mesh)
+    render.choose_gl_platform()
+    crops = api.render_crops(geometry, R, t, crop_size, rng, settings)
+    return np.ascontiguousarray(crops[..., :3]), R.astype(np.float32), crops[..., 3] > 127
+
+
 def mesh_references(
     mesh, crop_size: int, refs: int = 64, up_axis: str = "z", elevation=(-10.0, 80.0), seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rendered reference crops (refs, S, S, 3) uint8 on black, their rotations (refs, 3, 3)
     float32 (object-to-OpenCV-camera, in the mesh file's axes) and masks (refs, S, S) bool of a mesh file."""
-    from data_gen import api, cameras, meshes, render
-    from data_gen.job import Settings
+    from data_gen import cameras
 
     if refs < 2:
         raise ValueError(f"`--refs` must be at least 2, got {refs}")
-    settings = Settings(
-        size=crop_size, views=refs, elevation=tuple(elevation), up_axis=up_axis, meshes=str(Path(mesh).parent)
-    )
-    settings.validate()
-    geometry, _, _ = meshes.load_mesh(mesh)
+    settings = _mesh_settings(mesh, crop_size, refs, up_axis, elevation)
     rng = np.random.default_rng(seed)
     R, t = cameras.sample_views(
         rng, refs * CANDIDATES_PER_REFERENCE, settings.elevation, 0.0, settings.distance, 0.0, up_axis
     )
     chosen = rotations.farthest_point_sampling(R, refs)
-    render.choose_gl_platform()
-    crops = api.render_crops(geometry, R[chosen], t[chosen], crop_size, rng, settings)
-    return np.ascontiguousarray(crops[..., :3]), R[chosen].astype(np.float32), crops[..., 3] > 127
+    return _render_mesh(mesh, R[chosen], t[chosen], crop_size, rng, settings)
+
+
+def mesh_extra_views(
+    mesh, crop_size: int, count: int, up_axis: str = "z", elevation=(-10.0, 80.0), seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`mesh_references`' outputs for ``count`` more renders at random viewpoints over the same
+    elevations (a generator seeded by (``seed``, 1), apart from the references'), to adapt on
+    (``Predictor.onboard``'s ``extra_images``)."""
+    from data_gen import cameras
+
+    if count < 1:
+        raise ValueError(f"`--adapt-renders` must be at least 1, got {count}")
+    settings = _mesh_settings(mesh, crop_size, count, up_axis, elevation)
+    rng = np.random.default_rng([seed, 1])
+    R, t = cameras.sample_views(rng, count, settings.elevation, 0.0, settings.distance, 0.0, up_axis)
+    return _render_mesh(mesh, R, t, crop_size, rng, settings)
 
 
 def photo_references(path, crop_size: int, refs: int | None = None, margin: float = 0.1, **read_options):
@@ -140,15 +173,18 @@ def write_object(
     source: dict,
     symmetries=None,
     masks: np.ndarray | None = None,
+    extra: tuple | None = None,
 ) -> Path:
     """Onboards ``crops`` (K, S, S, 3) uint8 with ``ref_rotations`` (K, 3, 3) and writes the folder;
     where the model's in-plane policy rolls them, the rolled copies are references and crops too.
     ``symmetries``: a models_info.json entry of the object's symmetries, or None; ``masks`` (K, S, S)
     bool: the object's pixels, which a model with ``segmenter_adapt_steps`` adapts its segmenter on and one
-    with ``adapt_query_views`` makes query-like copies with (Predictor.onboard)."""
+    with ``adapt_query_views`` makes query-like copies with; ``extra``: None or (images, rotations, masks)
+    of more views to adapt on, as :func:`mesh_extra_views` gives them (Predictor.onboard)."""
     out = Path(out)
     group = None if symmetries is None else symmetry.group_or_none(symmetries)
-    onboarded = model.onboard(crops, ref_rotations, symmetries=group, masks=masks)
+    extra_views = {} if extra is None else dict(zip(("extra_images", "extra_rotations", "extra_masks"), extra))
+    onboarded = model.onboard(crops, ref_rotations, symmetries=group, masks=masks, **extra_views)
     crops = model.reference_views(crops, ref_rotations)[0]  # one crop per reference, rolled copies included
     model.save(out, onboarded)
     (out / CROPS).mkdir(exist_ok=True)
@@ -249,6 +285,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         "query-like copies (else from itself), cut out by its mask onto training photos (adapt.query_views; "
         "0: none; default: the model's)",
     )
+    parser.add_argument(
+        "--adapt-renders",
+        type=int,
+        default=0,
+        help="mesh: render this many more views at random viewpoints, for the net's adaptation only: each step "
+        "predicts some of them from every reference, each as rendered and on a training photo (adapt.ExtraViews; "
+        "0: none)",
+    )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
     mesh.add_argument(
@@ -272,6 +316,7 @@ def run(args: argparse.Namespace) -> Path:
     for flag, value in (
         ("--segmenter-adapt-steps", args.segmenter_adapt_steps),
         ("--adapt-query-views", args.adapt_query_views),
+        ("--adapt-renders", args.adapt_renders),
     ):
         if value and args.mesh is None:
             raise ValueError(f"`{flag}` works from the references' masks, which a `--mesh` gives")
@@ -283,7 +328,11 @@ def run(args: argparse.Namespace) -> Path:
         model = model.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
     if args.adapt_query_views is not None:
         model = model.with_adapt_query_views(args.adapt_query_views)
-    masks = None
+    if args.adapt_renders < 0:
+        raise ValueError(f"`--adapt-renders` must be >= 0, got {args.adapt_renders}")
+    if args.adapt_renders and not model.adapt_steps:
+        raise ValueError("`--adapt-renders` are views to adapt on, and adaptation is off (`--adapt-steps 0`)")
+    masks, extra = None, None
     if args.mesh is not None:
         if not Path(args.mesh).is_file():
             raise ValueError(f"`--mesh` {args.mesh} does not exist")
@@ -296,7 +345,12 @@ def run(args: argparse.Namespace) -> Path:
             "up_axis": args.up_axis,
             "elevation": list(args.elevation),
             "seed": args.seed,
+            **({"adapt_renders": args.adapt_renders} if args.adapt_renders else {}),
         }
+        if args.adapt_renders:
+            extra = mesh_extra_views(
+                args.mesh, model.crop_size, args.adapt_renders, args.up_axis, args.elevation, args.seed
+            )
     else:
         options = photo_read_options(args)
         crops, ref_rotations = photo_references(args.photos, model.crop_size, args.refs, args.margin, **options)
@@ -309,7 +363,7 @@ def run(args: argparse.Namespace) -> Path:
     if args.find_symmetries:
         symmetries = mesh_symmetries(args.mesh, model.crop_size, args.up_axis, args.seed)
         print(f"symmetries found: {symmetries or 'none'}", file=sys.stderr)
-    out = write_object(args.out, model, crops, ref_rotations, source, symmetries, masks)
+    out = write_object(args.out, model, crops, ref_rotations, source, symmetries, masks, extra)
     print(
         f"onboarded {len(crops)} views as {json.loads((out / OBJECT_JSON).read_text())['num_references']} references -> {out}",
         file=sys.stderr,

@@ -411,28 +411,47 @@ class Predictor:
                 "shape: predict with the model it was onboarded with, or onboard it again"
             )
 
-    def onboard_latents(self, latents, ref_rotations, symmetries=None, query_latents=None) -> Onboarded:
+    def onboard_latents(
+        self, latents, ref_rotations, symmetries=None, query_latents=None, extra: adapt.ExtraViews | None = None
+    ) -> Onboarded:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
         net is first fine-tuned on them (adapt.py), predicting held-out references half the time from one of
-        their query-like copies ``query_latents`` (V, K, h, w, C) where given, else from themselves.
+        their query-like copies ``query_latents`` (V, K, h, w, C) where given, else from themselves, or where
+        ``extra`` (adapt.ExtraViews) is given, predicting those views from every reference instead.
         ``symmetries`` (S, 3, 3), the object's symmetry rotations (``effgrot_jax.symmetry``) where known:
-        the references are labelled with their equivalents nearest the identity
+        the references (and extra views) are labelled with their equivalents nearest the identity
         (:func:`symmetry.canonical_rotations`), and predictions are then one of the equivalent rotations."""
         ref_rotations = rotations.check_rotations(ref_rotations, "rotations")
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
+        if extra is not None and not self.adapt_steps:
+            raise ValueError("extra views are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
         if symmetries is not None:
             ref_rotations = symmetry.canonical_rotations(ref_rotations, symmetries)
+            if extra is not None:
+                extra = extra._replace(rotations=symmetry.canonical_rotations(extra.rotations, symmetries))
         params = None
         if self.adapt_steps:
             config = self.adapt_config
-            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config, query_latents)[0]
+            params = adapt.adapt_params(
+                self.net, self.variables, latents, ref_rotations, config, query_latents, extra
+            )[0]
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
 
-    def onboard(self, images, ref_rotations, inplane_aug: str | None = None, symmetries=None, masks=None) -> Onboarded:
+    def onboard(
+        self,
+        images,
+        ref_rotations,
+        inplane_aug: str | None = None,
+        symmetries=None,
+        masks=None,
+        extra_images=None,
+        extra_rotations=None,
+        extra_masks=None,
+    ) -> Onboarded:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3); ``symmetries``: see
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
@@ -440,6 +459,11 @@ class Predictor:
         later queries go through it. Where given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above
         zero, net adaptation predicts held-out references half the time from one of that many query-like copies
         of each (adapt.query_views, encoded as queries are).
+
+        ``extra_images`` (N, H, W, 3) with ``extra_rotations`` (N, 3, 3): more labelled views of the object
+        (renders of its mesh besides the references), for adaptation only: each step predicts some of them
+        from every reference instead of holding references out (adapt.ExtraViews). With ``extra_masks``
+        (N, H, W) each is shown as itself and as a query-like copy (adapt.query_views, one copy each).
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
@@ -454,27 +478,62 @@ class Predictor:
             rotations.check_rotations(symmetries, "symmetries")
         if masks is not None and np.shape(masks) != image_shape[:3]:
             raise ValueError(f"`masks` must be (K, H, W) = {image_shape[:3]}, as the images, got {np.shape(masks)}")
+        if extra_images is not None:
+            extra_images, extra_rotations, extra_masks = self._checked_extra(extra_images, extra_rotations, extra_masks)
+        elif extra_rotations is not None or extra_masks is not None:
+            raise ValueError("`extra_rotations` and `extra_masks` come with `extra_images`")
         views, view_rotations = self.reference_views(images, ref_rotations, inplane_aug)
-        if masks is None or not self.uses_masks:
-            return self.onboard_latents(self._encode(views), view_rotations, symmetries)
-        masks = encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
-        adapted = self._adapted_segmenter(images, masks)
-        encode, encode_queries = self._encode, self._encode_queries
+        with_masks = masks is not None and self.uses_masks
+        adapted, encode, encode_queries = None, self._encode, self._encode_queries
+        if with_masks:
+            masks = encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
+            adapted = self._adapted_segmenter(images, masks)
         if adapted is not None:
             encode, encode_queries = (
                 encoders.make_batched_encode(self._with_segmenter_variables(encoder, adapted), BATCH_SIZE)
                 for encoder in (self._image_encoder, self._query_encoder)
             )
-        query_latents = None
-        if self.adapt_steps and self.adapt_query_views:
+        query_latents, extra = None, None
+        if extra_images is not None:
+            extra = self._extra_views(extra_images, extra_rotations, extra_masks, encode, encode_queries)
+        elif with_masks and self.adapt_steps and self.adapt_query_views:
             view_masks, _ = self.reference_views(masks, ref_rotations, inplane_aug)  # rolled as the views are
             copies = adapt.query_views(
                 _as_uint8(views), view_masks[..., 0] > 0.5, self.adapt_query_views, self.adapt_config.seed
             )
             query_latents = encode_queries(copies.reshape(-1, *copies.shape[2:]).astype(np.float32) / 255.0)
             query_latents = query_latents.reshape(*copies.shape[:2], *query_latents.shape[1:])
-        onboarded = self.onboard_latents(encode(views), view_rotations, symmetries, query_latents)
+        onboarded = self.onboard_latents(encode(views), view_rotations, symmetries, query_latents, extra)
         return onboarded._replace(segmenter=adapted)
+
+    def _checked_extra(self, images, extra_rotations, masks) -> tuple:
+        """Extra views prepared (N, S, S, 3) float, their rotations (N, 3, 3) and masks (N, S, S) bool or None."""
+        if not self.adapt_steps:
+            raise ValueError("`extra_images` are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
+        if extra_rotations is None:
+            raise ValueError("`extra_images` need their `extra_rotations` (N, 3, 3)")
+        image_shape = np.shape(images)
+        images = self._prepare(images, "extra_images")
+        extra_rotations = rotations.check_rotations(extra_rotations, "extra_rotations")
+        validation.check_same_count(images, extra_rotations, "extra_images", "extra_rotations")
+        if masks is not None:
+            if np.shape(masks) != image_shape[:3]:
+                raise ValueError(
+                    f"`extra_masks` must be (N, H, W) = {image_shape[:3]}, as the extra images, got {np.shape(masks)}"
+                )
+            masks = encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
+            masks = masks[..., 0] > 0.5
+        return images, extra_rotations, masks
+
+    def _extra_views(self, images, extra_rotations, masks, encode, encode_queries) -> adapt.ExtraViews:
+        """Prepared extra views as adapt.ExtraViews: encoded as references are, and with masks also once
+        each as a query-like copy encoded as queries are."""
+        latents, labels = encode(images), np.asarray(extra_rotations, np.float32)
+        if masks is not None:
+            copies = adapt.query_views(_as_uint8(images), masks, 1, self.adapt_config.seed)[0]
+            latents = np.concatenate([latents, encode_queries(copies.astype(np.float32) / 255.0)])
+            labels = np.concatenate([labels, labels])
+        return adapt.ExtraViews(latents, labels)
 
     def _adapted_segmenter(self, images, masks) -> dict | None:
         """The segmenter's variables fine-tuned on prepared images (K, S, S, 3) and masks (K, S, S, 3) float

@@ -33,6 +33,8 @@ A predictor that uses the references' masks (``uses_masks``: segmenter adaptatio
 query-like copies) onboards each object's references with their masks, where the views have them
 (:func:`onboards_with_masks`): with ``segmenter_adapt_steps``, its references and queries are then encoded
 behind the segmenter fine-tuned on those K references (``adapt.adapt_segmenter``), per object and K.
+Given ``extra`` views of an object (other labelled renders of it, never its queries), the predictor
+onboards it from its images and adapts on them (``Predictor.onboard``'s ``extra_images``).
 
 This module knows no file format: it takes a ``predictor`` (a :class:`~effgrot_jax.predictor.Predictor`:
 ``encode``, ``encode_queries``, ``encodes_queries_apart``, ``onboard_latents``, ``predict_latents``,
@@ -204,15 +206,23 @@ def reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug: str |
 
 
 def object_predictions(
-    predictor, obj, k: int, inplane_aug: str | None = None, latents=None, onboard_symmetries: bool = False
+    predictor,
+    obj,
+    k: int,
+    inplane_aug: str | None = None,
+    latents=None,
+    onboard_symmetries: bool = False,
+    extra=None,
 ) -> dict:
     """Every method's predictions for one object with ``k`` references.
 
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
     ``(pool latents, query latents or None)`` (:func:`encode_object` when None);
     ``onboard_symmetries``: a symmetric object is onboarded with its symmetries
-    (``Predictor.onboard_latents``), as a user who knows them would. A predictor that onboards
-    with masks (:func:`onboards_with_masks`) encodes the object again from its images, ignoring ``latents``. Returns
+    (``Predictor.onboard_latents``), as a user who knows them would; ``extra``: ObjectViews of the object
+    to adapt on (``Predictor.onboard``'s ``extra_images``, with their masks), or None. A predictor that
+    onboards with masks (:func:`onboards_with_masks`), or with ``extra``, encodes the object again from its
+    images, ignoring ``latents``. Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3),
     "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
@@ -227,9 +237,13 @@ def object_predictions(
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
     query_rotations = np.asarray(query_rotations, np.float32)
-    if onboards_with_masks(predictor, obj):
+    if extra is not None or onboards_with_masks(predictor, obj):
+        masks = None if pool.masks is None else pool.masks[ref_idx]
+        extra_views = {}
+        if extra is not None:
+            extra_views = dict(extra_images=extra.images, extra_rotations=extra.rotations, extra_masks=extra.masks)
         onboarded = predictor.onboard(
-            pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug, symmetries, masks=pool.masks[ref_idx]
+            pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug, symmetries, masks=masks, **extra_views
         )
         ref_latents = onboarded.latents
         _, ref_rotations = predictor.reference_views(pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug)
@@ -271,6 +285,7 @@ def per_query_errors(
     latents=None,
     onboard_symmetries: bool = False,
     on_predictions=None,
+    extra_views=None,
 ) -> dict:
     """Angular errors (degrees) of every query: ``{K: {object name: {method: (Q,) float64}}}``; a
     symmetric object's entry also holds ``"symmetry_aware": {method: (Q,)}`` (:data:`SYMMETRY_AWARE`).
@@ -281,20 +296,27 @@ def per_query_errors(
     or None)`` per object (then ``images`` may be None, unless the references are rolled);
     ``onboard_symmetries``: see :func:`object_predictions`; ``on_predictions``: None or a callable
     ``(object name, K, object_predictions output)``, called once per object and K (to keep what a
-    figure needs without predicting again).
+    figure needs without predicting again); ``extra_views``: None or ``{object name: ObjectViews}``, views
+    to adapt on (see :func:`object_predictions`), one for every object.
     """
     refs_list = check_inputs(objects, refs_list)
     if latents is not None and len(latents) != len(objects):
         raise ValueError(f"`latents` must have one entry per object, got {len(latents)} for {len(objects)}")
+    names = [pool_and_queries(obj)[0] for obj in objects]
+    missing = [name for name in names if extra_views is not None and name not in extra_views]
+    if missing:
+        raise ValueError(f"`extra_views` has none of object(s) {', '.join(map(repr, missing))}")
     errors = {k: {} for k in refs_list}
-    for number, obj in enumerate(objects):
-        name = pool_and_queries(obj)[0]
+    for number, (name, obj) in enumerate(zip(names, objects)):
+        extra = None if extra_views is None else extra_views[name]
         if latents is not None:
             object_latents = latents[number]
-        else:  # an adapted segmenter encodes the object again for each K
-            object_latents = None if onboards_with_masks(predictor, obj) else encode_object(predictor, obj)
+        elif extra is not None or onboards_with_masks(predictor, obj):
+            object_latents = None  # encoded again for each K, behind an adapted segmenter where there is one
+        else:
+            object_latents = encode_object(predictor, obj)
         for k in refs_list:
-            out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries)
+            out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries, extra)
             if on_predictions is not None:
                 on_predictions(name, k, out)
             errors[k][name] = {
