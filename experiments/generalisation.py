@@ -459,7 +459,9 @@ def main(argv: list[str]) -> dict:
         )
         extra_views = None
         if args.extra_views:
-            extras = common.load_test_objects(str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None)
+            extras = common.load_test_objects(
+                str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None
+            )
             extra_views = {o.name: o for o in extras}
 
         def save(errors, label=condition.label, symmetries=symmetries):
@@ -503,7 +505,9 @@ def main(argv: list[str]) -> dict:
             f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
     if args.extra_views:
-        adaptation_words += "; adapted on 256 other renders of each object (never its queries), each as rendered and on a photo"
+        adaptation_words += (
+            "; adapted on 256 other renders of each object (never its queries), each as rendered and on a photo"
+        )
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"

@@ -396,15 +396,15 @@ def test_bad_extra_views_raise_before_any_step(extra, copies, message):
         adapt.check_config(adapt.AdaptConfig(extra_batch=0))
 
 
-def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_copies(
-    monkeypatch, plain_segmenter_views
-):
+def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_copies(monkeypatch, plain_segmenter_views):
     adapting = _predictor().with_adapt_steps(3, 3e-3)
     images, ref_R = _discs(5)[0], _rotations(5)
     extra_images, extra_masks = _discs(7, seed=9)
     extra_R = _rotations(7, seed=4)
     clean = adapt.ExtraViews(adapting.encode(extra_images), extra_R)
-    direct, _ = adapt.adapt_params(adapting.net, adapting.variables, adapting.encode(images), ref_R, adapting.adapt_config, extra=clean)
+    direct, _ = adapt.adapt_params(
+        adapting.net, adapting.variables, adapting.encode(images), ref_R, adapting.adapt_config, extra=clean
+    )
     obj = adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
     chex.assert_trees_all_close(obj.params, direct, atol=1e-5)
     seen = {}

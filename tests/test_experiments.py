@@ -540,7 +540,9 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     with pytest.raises(ValueError, match="dev_meshes_tabletop_extra is missing"):
         script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black"])
     (root / "dev_meshes_tabletop_extra").symlink_to(workspace["test"])  # other renders of the same objects
-    script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black", *outputs(workspace)])
+    script("generalisation").main(
+        [*rendered, "--extra-views", "--only", "dev meshes, tabletop, black", *outputs(workspace)]
+    )
     (adapted,) = section_tables(workspace, "generalisation_adapt_1_extra_views")
     assert len(adapted) == 2 and adapted[1][0] == "dev meshes, tabletop, black"
     assert section_tables(workspace, "generalisation") == [table]

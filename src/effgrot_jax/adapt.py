@@ -240,7 +240,9 @@ def adapt_params(
 def _checked_extra(extra: ExtraViews, ref_latents, query_latents) -> ExtraViews:
     """``extra`` as float32 jax arrays, after checking it fits the references and the config."""
     if query_latents is not None:
-        raise ValueError("adapt_params: give `query_latents` or `extra`, not both (extra views replace held-out references)")
+        raise ValueError(
+            "adapt_params: give `query_latents` or `extra`, not both (extra views replace held-out references)"
+        )
     latents, rots = np.asarray(extra.latents), np.asarray(extra.rotations, np.float32)
     if latents.ndim != 4 or latents.shape[1:] != np.shape(ref_latents)[1:]:
         raise ValueError(

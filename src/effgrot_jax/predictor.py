@@ -434,9 +434,9 @@ class Predictor:
         params = None
         if self.adapt_steps:
             config = self.adapt_config
-            params = adapt.adapt_params(
-                self.net, self.variables, latents, ref_rotations, config, query_latents, extra
-            )[0]
+            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config, query_latents, extra)[
+                0
+            ]
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
