@@ -1,7 +1,7 @@
 """Onboarding cost: seconds to onboard K references, without and with test-time adaptation (adapt.py).
 
     python experiments/onboard_cost.py --checkpoint src/effgrot_jax/pretrained/general --refs 16,32,64 \
-        [--segmenter-adapt-steps N] [--adapt-query-views V] [--layout "tabletop, upright"]
+        [--segmenter-adapt-steps N] [--adapt-query-views V] [--extra-views N] [--layout "tabletop, upright"]
 
 Two layouts of K references, each through ``Predictor.onboard`` as a user calls it (the model's
 in-plane policy and segmenter included): a tabletop capture (upright cameras, elevations 0-60 deg),
@@ -10,7 +10,9 @@ into 5K references. Images are random (the cost does not depend on them). Each t
 ``--repeats`` onboardings after one to compile. Queries cost the same either way (benchmark.py).
 ``--segmenter-adapt-steps N`` and/or ``--adapt-query-views V`` add a third column, in a section of its own: onboarding
 with the references' masks (a centred disc each), the same adaptation after N steps of segmenter adaptation on them
-(adapt.adapt_segmenter) and/or on V query-like copies of each (adapt.query_views).
+(adapt.adapt_segmenter) and/or on V query-like copies of each (adapt.query_views). ``--extra-views N`` adds
+another: the same adaptation on N more views with masks besides the references (``Predictor.onboard``'s
+``extra_images``, as ``onboard --mesh --adapt-renders N`` gives them; rendering not included).
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ def main(argv: list[str]) -> list[list]:
     parser.add_argument(
         "--adapt-query-views", type=int, default=0, help="also time adaptation on this many query-like copies"
     )
+    parser.add_argument(
+        "--extra-views", type=int, default=0, help="also time adaptation on this many extra views with masks"
+    )
     parser.add_argument("--layout", choices=sorted(LAYOUTS), default=None, help="one layout only (default: both)")
     parser.add_argument("--repeats", type=int, default=3, help="timed onboardings per setting (median)")
     common.add_output_args(parser)
@@ -55,6 +60,8 @@ def main(argv: list[str]) -> list[list]:
     refs = common.parse_counts(args.refs, "--refs")
     if args.repeats < 1:
         raise ValueError(f"`--repeats` must be >= 1, got {args.repeats}")
+    if args.extra_views < 0:
+        raise ValueError(f"`--extra-views` must be >= 0, got {args.extra_views}")
     predictor = common.load_checkpoint(args.checkpoint)
     steps = predictor.adapt_steps if args.adapt_steps is None else args.adapt_steps
     if steps < 1:
@@ -78,6 +85,14 @@ def main(argv: list[str]) -> list[list]:
             calls = [functools.partial(p.onboard, images, ref_rotations) for p in (plain, adapted)]
             if both is not None:
                 calls.append(functools.partial(both.onboard, images, ref_rotations, masks=np.repeat(disc[None], k, 0)))
+            if args.extra_views:
+                n = args.extra_views
+                extra = dict(
+                    extra_images=rng.random((n, size, size, 3), np.float32),
+                    extra_rotations=reference_rotations(n, elevation_deg, roll_deg, seed=k + 1),
+                    extra_masks=np.repeat(disc[None], n, 0),
+                )
+                calls.append(functools.partial(adapted.onboard, images, ref_rotations, **extra))
             seconds = [np.median(ms) / 1e3 for ms in benchmark.interleaved_ms(calls, args.repeats, 1, 1)]
             rows.append([layout, k, onboarded, *(f"{s:.2f}" for s in seconds)])
             print(rows[-1], flush=True)
@@ -89,6 +104,8 @@ def main(argv: list[str]) -> list[list]:
         with_masks += f" on {copies} query-like copies"
     if both is not None:
         header.append(f"s, {steps} adaptation steps{with_masks}")
+    if args.extra_views:
+        header.append(f"s, {steps} adaptation steps on {args.extra_views} extra views")
     body = (
         f"Checkpoint `{args.checkpoint}` (in-plane policy {predictor.inplane_aug}), on {os.cpu_count()} CPU cores,"
         f" median of {args.repeats} onboardings after one to compile, random images.\n\n"
@@ -102,6 +119,9 @@ def main(argv: list[str]) -> list[list]:
         )
     if copies:
         section, title = f"{section}_adapt_query_views_{copies}", title + f", and on {copies} query-like copies"
+    if args.extra_views:
+        views = args.extra_views
+        section, title = f"{section}_extra_views_{views}", title + f", and on {views} extra views"
     if args.layout is not None:
         section, title = f"{section}_{args.layout.split(',')[0].replace(' ', '_')}", title + f", {args.layout} only"
     common.write_section(

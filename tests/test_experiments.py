@@ -801,6 +801,11 @@ def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, 
     assert len(row) == 6 and all(float(seconds) > 0 for seconds in row[3:])
     ((header, _),) = section_tables(workspace, "onboard_cost_adapt_query_views_2_tabletop")
     assert header[-1] == "s, 2 adaptation steps on 2 query-like copies"
+    rendered = [*args, "--adapt-steps", "2", "--extra-views", "5", "--layout", "tabletop, upright"]
+    (row,) = script("onboard_cost").main(rendered)
+    assert len(row) == 6 and all(float(seconds) > 0 for seconds in row[3:])
+    ((header, _),) = section_tables(workspace, "onboard_cost_extra_views_5_tabletop")
+    assert header[-1] == "s, 2 adaptation steps on 5 extra views"
 
 
 def test_onboard_cost_rotations_are_upright_only_on_the_tabletop():
