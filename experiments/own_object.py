@@ -129,6 +129,7 @@ def main(argv: list[str]) -> dict:
     parser.add_argument(
         "--segmenter-adapt-steps", type=int, default=None, help="onboard's option (default: the model's)"
     )
+    parser.add_argument("--adapt-renders", type=int, default=None, help="onboard's option (default: onboard's)")
     parser.add_argument("--figure", default=str(FIGURE))
     parser.add_argument("--results", default=str(common.DEFAULT_RESULTS))
     args = parser.parse_args(argv)
@@ -136,6 +137,7 @@ def main(argv: list[str]) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     mesh = write_mug(out / "mug.ply")
     options = [] if args.segmenter_adapt_steps is None else ["--segmenter-adapt-steps", str(args.segmenter_adapt_steps)]
+    options += [] if args.adapt_renders is None else ["--adapt-renders", str(args.adapt_renders)]
     object_dir = onboard.main(
         ["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs), "--model", args.model, *options]
     )
@@ -161,6 +163,7 @@ def main(argv: list[str]) -> dict:
     body = (
         f"A mug mesh onboarded with {args.refs} rendered references (model `{_shown(args.model)}`"
         + (f", the segmenter adapted {args.segmenter_adapt_steps} steps" if args.segmenter_adapt_steps else "")
+        + (f", the net adapted on {args.adapt_renders} more renders" if args.adapt_renders else "")
         + f"), {args.photos} held-back "
         f"photos (elevation 0..60, ground truth in a JSON table). Median error {np.median(errors):.1f} deg; "
         f"{int(trusted.sum())} of {len(trusted)} trusted. `time_ms` is its batch's time (cropping, encoding, "
@@ -174,6 +177,9 @@ def main(argv: list[str]) -> dict:
     if args.segmenter_adapt_steps is not None:
         section = f"{section}_segmenter_adapt_{args.segmenter_adapt_steps}"
         title += f", the segmenter adapted {args.segmenter_adapt_steps} steps"
+    if args.adapt_renders is not None:
+        section = f"{section}_adapt_renders_{args.adapt_renders}"
+        title += f", the net adapted on {args.adapt_renders} more renders"
     common.write_section(
         args.results,
         section,
