@@ -16,6 +16,9 @@ CLIs) goes through it.
                                                         # the segmenter is fine-tuned on them first (adapt.adapt_segmenter);
                                                         # with adapt_query_views, the net adapts on query-like
                                                         # copies (adapt.query_views)
+    obj = predictor.onboard(ref_images, ref_rotations, extra_images=views, extra_rotations=R, extra_masks=masks)
+                                                        # the net adapts on more labelled views (N, H, W, 3) besides
+                                                        # the references, e.g. renders of a mesh (adapt.ExtraViews)
     obj = predictor.onboard_frames(frames, boxes, K, R)  # full frames (K, H, W, 3), boxes (K, 4) [x, y, w, h], K (3, 3)
     R = predictor.predict_frames(obj, frames, boxes, K)  # rotations in the full frames' cameras
     predictor.save(directory, obj)                      # obj optional; load_onboarded(directory) reads both back
