@@ -424,6 +424,10 @@ def main(argv: list[str]) -> dict:
         without = [c.label for c in conditions if c.data not in EXTRA_VIEWS]
         if without:
             raise ValueError(f"--extra-views: no other renders for {'; '.join(without)} (pick with --only)")
+        if not predictor.adapt_steps:
+            raise ValueError("--extra-views are views to adapt on, and the model adapts 0 steps (--adapt-steps N)")
+        if predictor.adapt_query_views:
+            raise ValueError("--extra-views replace the held-out references query-like copies are made of: give one")
     settings, paths = run_settings(args, predictor, refs), run_paths(args)
     done, unfinished = reused_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
@@ -462,7 +466,10 @@ def main(argv: list[str]) -> dict:
             extras = common.load_test_objects(
                 str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None
             )
-            extra_views = {o.name: o for o in extras}
+            extra_views = {o.name: o for o in extras if o.name in {obj.name for obj in objects}}
+            missing = [obj.name for obj in objects if obj.name not in extra_views]
+            if missing:  # before any object runs
+                raise ValueError(f"--extra-views: {folders[EXTRA_VIEWS[condition.data]]} has no renders of {missing}")
 
         def save(errors, label=condition.label, symmetries=symmetries):
             unfinished[label] = Unfinished(symmetries, errors)
@@ -505,9 +512,7 @@ def main(argv: list[str]) -> dict:
             f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
     if args.extra_views:
-        adaptation_words += (
-            "; adapted on 256 other renders of each object (never its queries), each as rendered and on a photo"
-        )
+        adaptation_words += "; adapted on other renders of each object (never its queries), as rendered and on photos"
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"

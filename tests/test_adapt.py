@@ -427,6 +427,8 @@ def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_cop
     np.testing.assert_allclose(seen["extra"].rotations, symmetry.canonical_rotations(extra_R, turns), atol=1e-6)
     with pytest.raises(ValueError, match="adapts 0 steps"):
         adapting.with_adapt_steps(0).onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
+    with pytest.raises(ValueError, match="not both"):
+        adapting.with_adapt_query_views(2).onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
     with pytest.raises(ValueError, match="extra_rotations"):
         adapting.onboard(images, ref_R, extra_images=extra_images)
     with pytest.raises(ValueError, match="come with `extra_images`"):

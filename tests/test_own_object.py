@@ -182,10 +182,14 @@ def test_mesh_extra_views_are_other_renders_over_the_same_elevations(mug):
 
 @pytest.mark.usefixtures("real_taef2")
 def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path):
-    with pytest.raises(SystemExit, match="adapt-renders.*which a `--mesh` gives"):
+    with pytest.raises(SystemExit, match="adapt-renders.*renders more views of a `--mesh`"):
         onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--adapt-renders", "4"])
     with pytest.raises(SystemExit, match="adaptation is off"):
         onboard.main(["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--adapt-renders", "4", "--adapt-steps", "0"])
+    with pytest.raises(SystemExit, match="give one"):
+        onboard.main(
+            ["--mesh", str(mug), "--out", str(tmp_path / "bad"), "--adapt-renders", "4", "--adapt-query-views", "2"]
+        )
     assert not (tmp_path / "bad").exists()
     args = ["--mesh", str(mug), "--refs", "6", "--adapt-steps", "2"]
     plain = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "plain")]))

@@ -63,7 +63,7 @@ class AdaptConfig(NamedTuple):
     the others; ``seed`` draws the splits and the rotation augmentation; ``all_copies``: adapt on every
     in-plane rolled copy of a viewpoint (False: on the first only); ``extra_batch``: where
     :func:`adapt_params` is given extra views, each split predicts this many of them from every reference
-    instead."""
+    instead (``held_out`` and ``all_copies`` then play no part)."""
 
     steps: int = 100
     learning_rate: float = 3e-5
@@ -75,8 +75,9 @@ class AdaptConfig(NamedTuple):
 
 
 class ExtraViews(NamedTuple):
-    """Labelled views of the object besides its references, for adaptation only: latents
-    (N, h, w, C) encoded as the queries will be, and rotations (N, 3, 3)."""
+    """Labelled views of the object besides its references, for adaptation only: latents (N, h, w, C)
+    (``Predictor.onboard`` encodes them as references are, and their query-like copies as queries are) and
+    rotations (N, 3, 3)."""
 
     latents: np.ndarray
     rotations: np.ndarray
@@ -129,7 +130,7 @@ def _held_out_latents(key, ref_latents, held, query_latents):
 def _step(
     net,
     learning_rate,
-    held_groups,
+    held_count,
     splits,
     params,
     opt_state,
@@ -141,20 +142,20 @@ def _step(
     query_latents=None,
     extra=None,
 ):
-    """One AdamW step on the mean loss of ``splits`` random splits; ``groups`` (G, s) as viewpoint_groups;
-    ``query_latents`` (V, K, h, w, C) or None, ``extra`` (ExtraViews, its batch in ``held_groups``) or
-    None: see :func:`adapt_params`."""
+    """One AdamW step on the mean loss of ``splits`` random splits, each holding out ``held_count`` viewpoints
+    (``groups`` (G, s) as viewpoint_groups), or predicting that many of ``extra`` (ExtraViews) where given;
+    ``query_latents`` (V, K, h, w, C) or None: see :func:`adapt_params`."""
 
     def split_loss(params, key):
         tuned = {**variables, "params": params}
         if extra is not None:
             pick_key, rotation_key = jax.random.split(key)
-            picked = jax.random.choice(pick_key, extra.latents.shape[0], (held_groups,), replace=False)
+            picked = jax.random.choice(pick_key, extra.latents.shape[0], (held_count,), replace=False)
             refs, queries = objective.augment_rotations(rotation_key, ref_rotations, extra.rotations[picked])
             return objective.object_loss(net, tuned, ref_latents, refs, extra.latents[picked], queries)[0]
         order_key, rotation_key = jax.random.split(key)
         order = groups[jax.random.permutation(order_key, groups.shape[0])]
-        held, kept = order[:held_groups].reshape(-1), order[held_groups:].reshape(-1)
+        held, kept = order[:held_count].reshape(-1), order[held_count:].reshape(-1)
         refs, queries = objective.augment_rotations(rotation_key, ref_rotations[kept], ref_rotations[held])
         if query_latents is None:
             held_latents = ref_latents[held]
@@ -207,11 +208,10 @@ def adapt_params(
         raise ValueError(
             f"adaptation holds out viewpoints: it needs references of at least 2 viewpoints, got {groups.shape[0]}"
         )
-    held_groups = max(1, int(round(config.held_out * groups.shape[0])))
-    if extra is not None:
-        held_groups = min(config.extra_batch, extra.latents.shape[0])
-    else:
-        held_groups = min(held_groups, groups.shape[0] - 1)
+    if extra is not None:  # the extra views each split predicts
+        held_count = min(config.extra_batch, extra.latents.shape[0])
+    else:  # the viewpoints each split holds out
+        held_count = min(max(1, int(round(config.held_out * groups.shape[0]))), groups.shape[0] - 1)
     params = variables["params"]
     opt_state = make_optimizer(config.learning_rate).init(params)
     latents, rots, groups = jnp.asarray(ref_latents, jnp.float32), jnp.asarray(ref_rotations), jnp.asarray(groups)
@@ -221,7 +221,7 @@ def adapt_params(
         params, opt_state, loss = _step(
             net,
             config.learning_rate,
-            held_groups,
+            held_count,
             config.splits,
             params,
             opt_state,

@@ -11,7 +11,7 @@
     ... [--adapt-query-views 4]             # mesh: adapt the net on 4 query-like copies of each reference, cut out
                                             # by its mask onto training photos (adapt.query_views; default: the model's)
     ... [--adapt-renders 256]               # mesh: adapt the net on 256 more renders besides the references
-                                            # (each step predicts 16 of them from all the references)
+                                            # (each split of a step predicts 16 of them from all the references)
     ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
@@ -33,8 +33,9 @@ references, whose masks the renderer gives) the segmenter is fine-tuned N steps 
 folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
 predicts each held-out reference half the time from itself and half the time from one of V copies of
 it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh) it renders N
-more views at random viewpoints in the same range, and each adaptation step predicts 16 of them (as
-rendered and on training photos) from every reference instead of holding references out. A symmetric object (a brick, a can) looks the
+more views at random viewpoints in the same range, and each split of an adaptation step predicts 16 of
+them (drawn from the renders as rendered and as copies on training photos) from every reference instead
+of holding references out. A symmetric object (a brick, a can) looks the
 same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
 ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a mesh,
 ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels the
@@ -289,9 +290,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--adapt-renders",
         type=int,
         default=0,
-        help="mesh: render this many more views at random viewpoints, for the net's adaptation only: each step "
-        "predicts some of them from every reference, each as rendered and on a training photo (adapt.ExtraViews; "
-        "0: none)",
+        help="mesh: render this many more views at random viewpoints, for the net's adaptation only: each split "
+        "predicts 16 of them (as rendered or on a training photo) from every reference (adapt.ExtraViews; 0: none)",
     )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
@@ -316,10 +316,11 @@ def run(args: argparse.Namespace) -> Path:
     for flag, value in (
         ("--segmenter-adapt-steps", args.segmenter_adapt_steps),
         ("--adapt-query-views", args.adapt_query_views),
-        ("--adapt-renders", args.adapt_renders),
     ):
         if value and args.mesh is None:
             raise ValueError(f"`{flag}` works from the references' masks, which a `--mesh` gives")
+    if args.adapt_renders and args.mesh is None:
+        raise ValueError("`--adapt-renders` renders more views of a `--mesh`; posed photos have no more")
     symmetries = None if args.symmetries is None else read_symmetries(args.symmetries)
     model = predictor.load(args.model)
     model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
@@ -332,6 +333,8 @@ def run(args: argparse.Namespace) -> Path:
         raise ValueError(f"`--adapt-renders` must be >= 0, got {args.adapt_renders}")
     if args.adapt_renders and not model.adapt_steps:
         raise ValueError("`--adapt-renders` are views to adapt on, and adaptation is off (`--adapt-steps 0`)")
+    if args.adapt_renders and model.adapt_query_views:
+        raise ValueError("`--adapt-renders` replaces the held-out references `--adapt-query-views` copies: give one")
     masks, extra = None, None
     if args.mesh is not None:
         if not Path(args.mesh).is_file():

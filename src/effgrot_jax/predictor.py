@@ -437,9 +437,9 @@ class Predictor:
         params = None
         if self.adapt_steps:
             config = self.adapt_config
-            params = adapt.adapt_params(self.net, self.variables, latents, ref_rotations, config, query_latents, extra)[
-                0
-            ]
+            params, _ = adapt.adapt_params(
+                self.net, self.variables, latents, ref_rotations, config, query_latents, extra
+            )
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         return onboarded._replace(references=references)
@@ -512,7 +512,12 @@ class Predictor:
     def _checked_extra(self, images, extra_rotations, masks) -> tuple:
         """Extra views prepared (N, S, S, 3) float, their rotations (N, 3, 3) and masks (N, S, S) bool or None."""
         if not self.adapt_steps:
-            raise ValueError("`extra_images` are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
+            raise ValueError("extra views are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
+        if self.adapt_query_views:
+            raise ValueError(
+                "extra views replace held-out references, which query-like copies are made of: give extra views or "
+                "adapt_query_views, not both (with_adapt_query_views(0))"
+            )
         if extra_rotations is None:
             raise ValueError("`extra_images` need their `extra_rotations` (N, 3, 3)")
         image_shape = np.shape(images)
