@@ -466,8 +466,9 @@ def main(argv: list[str]) -> dict:
             extras = common.load_test_objects(
                 str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None
             )
-            extra_views = {o.name: o for o in extras if o.name in {obj.name for obj in objects}}
-            missing = [obj.name for obj in objects if obj.name not in extra_views]
+            names = {obj.name for obj in objects}
+            extra_views = {o.name: o for o in extras if o.name in names}
+            missing = sorted(names - set(extra_views))
             if missing:  # before any object runs
                 raise ValueError(f"--extra-views: {folders[EXTRA_VIEWS[condition.data]]} has no renders of {missing}")
 

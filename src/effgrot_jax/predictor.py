@@ -428,8 +428,8 @@ class Predictor:
         if ref_rotations.ndim != 3:
             raise ValueError(f"`rotations` must have shape (K, 3, 3), got {ref_rotations.shape}")
         validation.check_same_count(latents, ref_rotations, "images", "rotations")
-        if extra is not None and not self.adapt_steps:
-            raise ValueError("extra views are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
+        if extra is not None:
+            self._check_adapts_on_extra()
         if symmetries is not None:
             ref_rotations = symmetry.canonical_rotations(ref_rotations, symmetries)
             if extra is not None:
@@ -489,7 +489,7 @@ class Predictor:
         with_masks = masks is not None and self.uses_masks
         adapted, encode, encode_queries = None, self._encode, self._encode_queries
         if with_masks:
-            masks = encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
+            masks = self._resized_masks(masks)
             adapted = self._adapted_segmenter(images, masks)
         if adapted is not None:
             encode, encode_queries = (
@@ -511,8 +511,7 @@ class Predictor:
 
     def _checked_extra(self, images, extra_rotations, masks) -> tuple:
         """Extra views prepared (N, S, S, 3) float, their rotations (N, 3, 3) and masks (N, S, S) bool or None."""
-        if not self.adapt_steps:
-            raise ValueError("extra views are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
+        self._check_adapts_on_extra()
         if self.adapt_query_views:
             raise ValueError(
                 "extra views replace held-out references, which query-like copies are made of: give extra views or "
@@ -529,9 +528,16 @@ class Predictor:
                 raise ValueError(
                     f"`extra_masks` must be (N, H, W) = {image_shape[:3]}, as the extra images, got {np.shape(masks)}"
                 )
-            masks = encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
-            masks = masks[..., 0] > 0.5
+            masks = self._resized_masks(masks)[..., 0] > 0.5
         return images, extra_rotations, masks
+
+    def _resized_masks(self, masks) -> np.ndarray:
+        """Masks (N, H, W) as float images (N, S, S, 3) at the crop size, resized as the images are."""
+        return encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)
+
+    def _check_adapts_on_extra(self) -> None:
+        if not self.adapt_steps:
+            raise ValueError("extra views are for adaptation, and this model adapts 0 steps (with_adapt_steps(N))")
 
     def _extra_views(self, images, extra_rotations, masks, encode, encode_queries) -> adapt.ExtraViews:
         """Prepared extra views as adapt.ExtraViews: encoded as references are, and with masks also once
