@@ -437,18 +437,42 @@ def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_cop
         adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R, extra_masks=extra_masks[:2])
 
 
-def test_the_protocol_adapts_each_object_on_its_own_extra_views(monkeypatch):
+def test_the_protocol_adapts_each_object_on_its_own_extra_views_encoded_once(monkeypatch):
     adapting = _predictor().with_adapt_steps(2, 3e-3)
     objects = [ObjectViews(name, _images(8, seed=s), _rotations(8, seed=s), None) for s, name in enumerate("ab")]
     extras = {o.name: ObjectViews(o.name, _images(5, seed=7 + s), _rotations(5), None) for s, o in enumerate(objects)}
-    seen, onboard = [], adapting.onboard
+    encoded, seen = [], []
+    encode_extra_views, onboard_latents = adapting.encode_extra_views, adapting.onboard_latents
 
-    def recorded(images, ref_rotations, *args, **kwargs):
-        seen.append(kwargs.get("extra_images"))
-        return onboard(images, ref_rotations, *args, **kwargs)
+    def recorded_encode(images, *args):
+        encoded.append(images)
+        return encode_extra_views(images, *args)
 
-    monkeypatch.setattr(adapting, "onboard", recorded)
-    protocol.per_query_errors(adapting, objects, [4], extra_views=extras)
-    assert len(seen) == 2 and all(np.array_equal(s, extras[o.name].images) for s, o in zip(seen, objects))
+    def recorded_onboard(latents, ref_rotations, symmetries=None, query_latents=None, extra=None):
+        seen.append(extra)
+        return onboard_latents(latents, ref_rotations, symmetries, query_latents, extra)
+
+    monkeypatch.setattr(adapting, "encode_extra_views", recorded_encode)
+    monkeypatch.setattr(adapting, "onboard_latents", recorded_onboard)
+    errors = protocol.per_query_errors(adapting, objects, [3, 4], extra_views=extras)
+    assert len(encoded) == 2 and all(np.array_equal(e, extras[o.name].images) for e, o in zip(encoded, objects))
+    assert len(seen) == 4 and seen[0] is seen[1] and seen[2] is seen[3]
+    np.testing.assert_allclose(seen[2].latents, adapting.encode(extras["b"].images), atol=1e-5)
+    ref_idx, query_idx = protocol.split_references(objects[1].rotations, 4)
+    obj = adapting.onboard(
+        objects[1].images[ref_idx],
+        objects[1].rotations[ref_idx],
+        extra_images=extras["b"].images,
+        extra_rotations=extras["b"].rotations,
+    )
+    direct = protocol.angular_errors_deg(
+        adapting.predict(obj, objects[1].images[query_idx]), objects[1].rotations[query_idx]
+    )
+    np.testing.assert_allclose(errors[4]["b"]["model"], direct, atol=1e-3)
     with pytest.raises(ValueError, match="has none of object.*'b'"):
         protocol.per_query_errors(adapting, objects, [4], extra_views={"a": extras["a"]})
+    with pytest.raises(ValueError, match="segmenter adapted to the references"):
+        seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+        adapting.with_segmenter(seg).with_segmenter_adapt_steps(1).encode_extra_views(
+            extras["a"].images, extras["a"].rotations
+        )

@@ -531,6 +531,20 @@ class Predictor:
             masks = self._resized_masks(masks)[..., 0] > 0.5
         return images, extra_rotations, masks
 
+    def encode_extra_views(self, images, extra_rotations, masks=None) -> adapt.ExtraViews:
+        """Extra views (``onboard``'s ``extra_images``, ``extra_rotations``, ``extra_masks``) encoded once,
+        for :meth:`onboard_latents`'s ``extra``: to onboard one object from several reference sets without
+        encoding its extra views for each. A model that adapts its segmenter to the references encodes them
+        behind it, so it takes them through :meth:`onboard` only."""
+        if self.segmenter_adapt_steps:
+            raise ValueError(
+                "this model encodes extra views behind the segmenter adapted to the references: give them to "
+                "onboard(..., extra_images=...)"
+            )
+        return self._extra_views(
+            *self._checked_extra(images, extra_rotations, masks), self._encode, self._encode_queries
+        )
+
     def _resized_masks(self, masks) -> np.ndarray:
         """Masks (N, H, W) as float images (N, S, S, 3) at the crop size, resized as the images are."""
         return encoders.resize_square(np.repeat(np.asarray(masks, np.float32)[..., None], 3, -1), self.crop_size)

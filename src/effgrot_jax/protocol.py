@@ -50,7 +50,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from effgrot_jax import baselines, rotations, symmetry
+from effgrot_jax import adapt, baselines, rotations, symmetry
 from effgrot_jax.datasets.types import EvalObject
 
 METHODS = ("model", "oracle", "latent_nn")
@@ -192,6 +192,11 @@ def encode_object(predictor, obj) -> tuple[np.ndarray, np.ndarray | None]:
     return predictor.encode(pool.images), None if query_images is None else predictor.encode_queries(query_images)
 
 
+def encoded_extra_views(predictor, views):
+    """``adapt.ExtraViews`` of an object's extra views (ObjectViews, with their masks where it has them)."""
+    return predictor.encode_extra_views(views.images, views.rotations, views.masks)
+
+
 def reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug: str | None = None):
     """Latents (K', h, w, C) and rotations (K', 3, 3) float32 of the references ``ref_idx`` of a view
     pool (``ObjectViews``, its latents (V, h, w, C)), as the predictor onboards them: the pool's own
@@ -219,10 +224,11 @@ def object_predictions(
     ``obj``: ``ObjectViews`` or :class:`EvalObject`; ``latents``: its precomputed
     ``(pool latents, query latents or None)`` (:func:`encode_object` when None);
     ``onboard_symmetries``: a symmetric object is onboarded with its symmetries
-    (``Predictor.onboard_latents``), as a user who knows them would; ``extra``: ObjectViews of the object
-    to adapt on (``Predictor.onboard``'s ``extra_images``, with their masks), or None. A predictor that
-    onboards with masks (:func:`onboards_with_masks`), or with ``extra``, encodes the object again from its
-    images, ignoring ``latents``. Returns
+    (``Predictor.onboard_latents``), as a user who knows them would; ``extra``: views of the object to
+    adapt on, or None: ObjectViews (``Predictor.onboard``'s ``extra_images``, with their masks), or their
+    ``adapt.ExtraViews`` (``Predictor.encode_extra_views``) to reuse across K. A predictor that onboards
+    with masks (:func:`onboards_with_masks`) encodes the object again from its images, ignoring ``latents``,
+    and takes ``extra`` as ObjectViews only. Returns
     ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3),
     "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
@@ -237,9 +243,11 @@ def object_predictions(
         ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
         query_rotations = queries.rotations
     query_rotations = np.asarray(query_rotations, np.float32)
-    if extra is not None or onboards_with_masks(predictor, obj):
+    if onboards_with_masks(predictor, obj):
         masks = None if pool.masks is None else pool.masks[ref_idx]
         extra_views = {}
+        if isinstance(extra, adapt.ExtraViews):
+            raise ValueError("a predictor that onboards with masks encodes extra views itself: pass ObjectViews")
         if extra is not None:
             extra_views = dict(extra_images=extra.images, extra_rotations=extra.rotations, extra_masks=extra.masks)
         onboarded = predictor.onboard(
@@ -259,7 +267,9 @@ def object_predictions(
         if queries is None:
             query_latents = (pool_latents if query_latents is None else query_latents)[query_idx]
         ref_latents, ref_rotations = reference_latents(predictor, pool, pool_latents, ref_idx, inplane_aug)
-        onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries)
+        if extra is not None and not isinstance(extra, adapt.ExtraViews):
+            extra = encoded_extra_views(predictor, extra)
+        onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries, extra=extra)
     stats = predictor.latent_stats
     out = {
         "onboarded": onboarded,
@@ -311,10 +321,12 @@ def per_query_errors(
         extra = None if extra_views is None else extra_views[name]
         if latents is not None:
             object_latents = latents[number]
-        elif extra is not None or onboards_with_masks(predictor, obj):
+        elif onboards_with_masks(predictor, obj):
             object_latents = None  # encoded again for each K, behind an adapted segmenter where there is one
         else:
             object_latents = encode_object(predictor, obj)
+        if extra is not None and not onboards_with_masks(predictor, obj):
+            extra = encoded_extra_views(predictor, extra)  # once, for every K
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries, extra)
             if on_predictions is not None:
