@@ -215,8 +215,22 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         **({"references_on_black": True} if args.references_on_black else {}),
         **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
         **({"adapt_query_views": predictor.adapt_query_views} if predictor.adapt_query_views else {}),
-        **({"extra_views": True} if args.extra_views else {}),
+        **({"extra_views": args.extra_views or True} if args.extra_views is not None else {}),  # True: all
     }
+
+
+def first_views(views, count: int | None):
+    """The first ``count`` views (all if None) of an ObjectViews; an error where it has fewer."""
+    if count is not None and len(views.rotations) < count:
+        raise ValueError(f"--extra-views {count}: {views.name!r} has {len(views.rotations)} other renders")
+    keep = slice(count)
+    return views._replace(
+        **{
+            field: getattr(views, field)[keep]
+            for field in ("images", "rotations", "masks", "query_images")
+            if getattr(views, field) is not None
+        }
+    )
 
 
 def run_paths(args) -> dict:
@@ -405,9 +419,14 @@ def main(argv: list[str]) -> dict:
     )
     parser.add_argument(
         "--extra-views",
-        action="store_true",
+        nargs="?",
+        type=int,
+        const=0,
+        default=None,
+        metavar="N",
         help="adapt each object on other renders of it, never scored (the test set's EXTRA_VIEWS folder, from "
-        "dev_meshes.py: the dev meshes only), as onboarding from a mesh can; own section",
+        "dev_meshes.py: the dev meshes only), as onboarding from a mesh can: the first N of them (none given: "
+        "all); own section",
     )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
     common.add_output_args(parser)
@@ -420,7 +439,9 @@ def main(argv: list[str]) -> dict:
     if args.adapt_query_views is not None:
         predictor = predictor.with_adapt_query_views(args.adapt_query_views)
     conditions = select_conditions(args.only)
-    if args.extra_views:
+    if args.extra_views is not None:
+        if args.extra_views < 0:
+            raise ValueError(f"--extra-views N: the first N renders of each object (0: all), got {args.extra_views}")
         without = [c.label for c in conditions if c.data not in EXTRA_VIEWS]
         if without:
             raise ValueError(f"--extra-views: no other renders for {'; '.join(without)} (pick with --only)")
@@ -431,7 +452,7 @@ def main(argv: list[str]) -> dict:
     settings, paths = run_settings(args, predictor, refs), run_paths(args)
     done, unfinished = reused_results(args, settings)
     folders = {c.data: ensure_test_set(root, c.data) for c in conditions if c.label not in done}
-    if args.extra_views:
+    if args.extra_views is not None:
         folders.update({EXTRA_VIEWS[data]: ensure_test_set(root, EXTRA_VIEWS[data]) for data in list(folders)})
 
     def write_record():
@@ -462,12 +483,13 @@ def main(argv: list[str]) -> dict:
             objects, condition.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black
         )
         extra_views = None
-        if args.extra_views:
+        if args.extra_views is not None:
             extras = common.load_test_objects(
                 str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None
             )
             names = {obj.name for obj in objects}
-            extra_views = {o.name: o for o in extras if o.name in names}
+            count = args.extra_views or None  # None: all
+            extra_views = {o.name: first_views(o, count) for o in extras if o.name in names}
             missing = sorted(names - set(extra_views))
             if missing:  # before any object runs
                 raise ValueError(f"--extra-views: {folders[EXTRA_VIEWS[condition.data]]} has no renders of {missing}")
@@ -512,8 +534,11 @@ def main(argv: list[str]) -> dict:
         adaptation_words += (
             f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
-    if args.extra_views:
-        adaptation_words += "; adapted on other renders of each object (never its queries), as rendered and on photos"
+    if args.extra_views is not None:
+        how_many = f"{args.extra_views} " if args.extra_views else ""
+        adaptation_words += (
+            f"; adapted on {how_many}other renders of each object (never its queries), as rendered and on photos"
+        )
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"
@@ -544,8 +569,9 @@ def main(argv: list[str]) -> dict:
         section, title = f"{section}_adapt_query_views_{copies}", title + f", adapted on {copies} query-like copies"
     if args.references_on_black:
         section, title = f"{section}_references_on_black", title + ", references on black (as from a mesh)"
-    if args.extra_views:
-        section, title = f"{section}_extra_views", title + ", adapted on other renders of each object"
+    if args.extra_views is not None:
+        count = f"_{args.extra_views}" if args.extra_views else ""
+        section, title = f"{section}_extra_views{count}", title + ", adapted on other renders of each object"
     common.write_section(args.results, section, title, body, command)
     if args.readme:
         common.write_section(args.readme, section, "Results on every condition", body, command)

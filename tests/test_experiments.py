@@ -21,6 +21,7 @@ from conftest import write_renders
 from data_gen import api as data_gen_api
 from data_gen.meshes import find_meshes
 from effgrot_jax import checkpoint, inplane, predictor, protocol, rotations, segmenter
+from effgrot_jax.datasets.types import ObjectViews
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
 sys.path.insert(0, str(EXPERIMENTS))
@@ -540,12 +541,28 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     with pytest.raises(ValueError, match="dev_meshes_tabletop_extra is missing"):
         script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black"])
     (root / "dev_meshes_tabletop_extra").symlink_to(workspace["test"])  # other renders of the same objects
+    with pytest.raises(ValueError, match="--extra-views 10000: .* has .* other renders"):
+        script("generalisation").main([*rendered, "--extra-views", "10000", "--only", "dev meshes, tabletop, black"])
     script("generalisation").main(
-        [*rendered, "--extra-views", "--only", "dev meshes, tabletop, black", *outputs(workspace)]
+        [*rendered, "--extra-views", "3", "--only", "dev meshes, tabletop, black", *outputs(workspace)]
     )
-    (adapted,) = section_tables(workspace, "generalisation_adapt_1_extra_views")
+    (adapted,) = section_tables(workspace, "generalisation_adapt_1_extra_views_3")
     assert len(adapted) == 2 and adapted[1][0] == "dev meshes, tabletop, black"
     assert section_tables(workspace, "generalisation") == [table]
+
+
+def test_generalisation_adapts_on_the_first_extra_views_asked_for():
+    views = ObjectViews(
+        "brick",
+        np.arange(5)[:, None, None, None] * np.ones((5, 4, 4, 3), np.uint8),
+        np.stack([np.eye(3)] * 5),
+        np.zeros((5, 4, 4), bool),
+    )
+    first = script("generalisation").first_views(views, 2)
+    np.testing.assert_array_equal(first.images[:, 0, 0, 0], [0, 1])
+    chex.assert_shape([first.rotations, first.masks], [(2, 3, 3), (2, 4, 4)])
+    assert first.query_images is None
+    chex.assert_trees_all_equal(script("generalisation").first_views(views, None), views)
 
 
 def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str], Path]:
