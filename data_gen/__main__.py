@@ -55,6 +55,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--render-size", type=int, default=d.render_size, help="full render size; default 2 x --size")
     p.add_argument("--seed", type=int, default=0, help="everything (objects, cameras, lights, splits) follows it")
     p.add_argument(
+        "--view-seed",
+        type=int,
+        default=None,
+        help="other views of the same objects: their cameras, lights and backgrounds follow it instead of --seed",
+    )
+    p.add_argument(
         "--elevation",
         type=float,
         nargs=2,
@@ -126,6 +132,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         backgrounds=args.backgrounds,
         builtin_backgrounds=args.builtin_backgrounds,
         split_fractions=tuple(args.split_fractions),
+        view_seed=args.view_seed,
     )
 
 

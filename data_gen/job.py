@@ -20,6 +20,7 @@ from data_gen import cameras, meshes, procedural, procedural_v2, procedural_v3, 
 _SPLITS = ("train", "val", "test")
 PROCEDURAL_VERSIONS = (1, 2, 3)  # data_gen/procedural.py, procedural_v2.py, procedural_v3.py
 _SPLIT_STREAM = 0x5D117  # seeds the split permutation, apart from every object's stream
+_VIEW_STREAM = 0x71E35  # with --view-seed, keys an object's views apart from its default ones
 _MANIFEST_INTERVAL_S = 5.0
 _MAX_CRASHES = 2  # an object in flight during this many worker crashes is recorded as failed
 
@@ -46,6 +47,7 @@ class Settings:
     backgrounds: str | None = None
     builtin_backgrounds: bool = False
     split_fractions: tuple[float, float, float] = (0.9, 0.05, 0.05)
+    view_seed: int | None = None  # other views of the seed's objects: their cameras, lights and backgrounds follow it
 
     @property
     def full_render_size(self) -> int:
@@ -94,6 +96,8 @@ class Settings:
     def to_json(self) -> dict:
         data = dataclasses.asdict(self)
         data["render_size"] = self.full_render_size
+        if self.view_seed is None:  # absent: manifests written before it resume
+            del data["view_seed"]
         return {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
 
 
@@ -127,11 +131,16 @@ def assign_splits(names: list[str], fractions: tuple[float, float, float], seed:
     return {names[i]: str(labels[rank]) for rank, i in enumerate(order)}
 
 
-def object_rngs(seed: int, spec: ObjectSpec) -> dict[str, np.random.Generator]:
+def object_rngs(seed: int, spec: ObjectSpec, view_seed: int | None = None) -> dict[str, np.random.Generator]:
+    """The object's generators; with ``view_seed``, its views' (cameras, lights, backgrounds) follow it instead."""
     # Children of a SeedSequence do not depend on how many are spawned: adding streams keeps the old ones.
     streams = np.random.SeedSequence([seed, spec.stream]).spawn(5)
     names = ("geometry", "cameras", "lights", "backgrounds", "view_mode")
-    return {k: np.random.default_rng(s) for k, s in zip(names, streams)}
+    rngs = {k: np.random.default_rng(s) for k, s in zip(names, streams)}
+    if view_seed is not None:
+        views = np.random.SeedSequence([seed, spec.stream, _VIEW_STREAM, view_seed]).spawn(3)
+        rngs.update({k: np.random.default_rng(s) for k, s in zip(("cameras", "lights", "backgrounds"), views)})
+    return rngs
 
 
 def view_mode(settings: Settings, seed: int, spec: ObjectSpec) -> str:
@@ -194,7 +203,7 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
     """Renders and writes one object. Returns ``{"name", "num_views"}`` or ``{"name", "error"}``."""
     try:
         geometry, centre, radius = load_object(settings, seed, spec)
-        rngs = object_rngs(seed, spec)
+        rngs = object_rngs(seed, spec, settings.view_seed)
         mode = view_mode(settings, seed, spec)
         elevation, roll = (
             ((-90.0, 90.0), settings.sphere_roll) if mode == "sphere" else (settings.elevation, settings.roll)

@@ -47,9 +47,15 @@ TEST_SETS = {
     "procedural_test": [*_TEST_SET_ARGS, "--seed", "1"],
     "procedural_sphere_test": [*_TEST_SET_ARGS, "--seed", "3", "--elevation", "-90", "90", "--roll", "30"],
 }
+_OTHER_VIEWS = ["--views", "256", "--view-seed", "5"]  # 256 other views of the same objects
+TEST_SETS.update({f"{name}_extra": [*args, *_OTHER_VIEWS] for name, args in TEST_SETS.items()})
 DEV_MESHES = "dev_meshes_tabletop"
-# test set -> other renders of its objects to adapt on (--extra-views; rendered by dev_meshes.py)
-EXTRA_VIEWS = {DEV_MESHES: "dev_meshes_tabletop_extra"}
+# test set -> other renders of its objects to adapt on (--extra-views; the dev meshes' by dev_meshes.py)
+EXTRA_VIEWS = {
+    DEV_MESHES: "dev_meshes_tabletop_extra",
+    "procedural_test": "procedural_test_extra",
+    "procedural_sphere_test": "procedural_sphere_test_extra",
+}
 
 
 class Condition(NamedTuple):
@@ -425,7 +431,7 @@ def main(argv: list[str]) -> dict:
         default=None,
         metavar="N",
         help="adapt each object on other renders of it, never scored (the test set's EXTRA_VIEWS folder, from "
-        "dev_meshes.py: the dev meshes only), as onboarding from a mesh can: the first N of them (none given: "
+        "dev_meshes.py for the dev meshes, rendered on first use for the procedural sets), as onboarding from a mesh can: the first N of them (none given: "
         "all); own section",
     )
     parser.add_argument("--readme", default=None, help="also write the table into this README's section")
@@ -442,9 +448,6 @@ def main(argv: list[str]) -> dict:
     if args.extra_views is not None:
         if args.extra_views < 0:
             raise ValueError(f"--extra-views N: the first N renders of each object (0: all), got {args.extra_views}")
-        without = [c.label for c in conditions if c.data not in EXTRA_VIEWS]
-        if without:
-            raise ValueError(f"--extra-views: no other renders for {'; '.join(without)} (pick with --only)")
         if not predictor.adapt_steps:
             raise ValueError("--extra-views are views to adapt on, and the model adapts 0 steps (--adapt-steps N)")
         if predictor.adapt_query_views:

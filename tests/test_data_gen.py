@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -124,6 +125,28 @@ def test_same_seed_same_bytes_other_seed_differs(rendered, tmp_path):
     assert (tmp_path / "other/objects/proc_000000/views/0000.png").read_bytes() != (
         rendered / "objects/proc_000000/views/0000.png"
     ).read_bytes()
+
+
+def test_view_seed_renders_other_views_of_the_same_objects(rendered, tmp_path):
+    settings = dataclasses.replace(SETTINGS, procedural=1, view_seed=7)
+    job.run(settings, SEED, tmp_path / "other_views", progress=False)
+    first, other = (np.load(root / "objects/proc_000000/cameras.npz") for root in (rendered, tmp_path / "other_views"))
+    assert np.abs(other["R"] - first["R"]).max() > 0.1  # seen from elsewhere
+    spec = job.ObjectSpec("proc_000000", "procedural", 0)
+    plain, moved = job.object_rngs(SEED, spec), job.object_rngs(SEED, spec, view_seed=7)
+    draws = {name: (plain[name].random(4), moved[name].random(4)) for name in plain}
+    for name in ("geometry", "view_mode"):  # the same object, tabletop or sphere alike
+        np.testing.assert_array_equal(*draws[name])
+    assert all(not np.array_equal(*draws[name]) for name in ("cameras", "lights", "backgrounds"))
+    manifest = json.loads((tmp_path / "other_views/manifest.json").read_text())
+    assert manifest["settings"]["view_seed"] == 7
+    assert "view_seed" not in json.loads((rendered / "manifest.json").read_text())["settings"]
+    assert (
+        settings_from_args(
+            parser().parse_args(["render", "--out", "x", "--procedural", "1", "--view-seed", "7"])
+        ).view_seed
+        == 7
+    )
 
 
 @pytest.mark.slow

@@ -536,8 +536,6 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     (copied,) = section_tables(workspace, "generalisation_adapt_1_adapt_query_views_2")
     assert len(copied) == 2 and copied[1][0] == "procedural, tabletop, photos, jittered queries"
     rendered = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", "4", "--adapt-steps", "1"]
-    with pytest.raises(ValueError, match="no other renders for procedural, tabletop, black"):
-        script("generalisation").main([*rendered, "--extra-views", *outputs(workspace)])
     with pytest.raises(ValueError, match="dev_meshes_tabletop_extra is missing"):
         script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black"])
     (root / "dev_meshes_tabletop_extra").symlink_to(workspace["test"])  # other renders of the same objects
@@ -563,6 +561,16 @@ def test_generalisation_adapts_on_the_first_extra_views_asked_for():
     chex.assert_shape([first.rotations, first.masks], [(2, 3, 3), (2, 4, 4)])
     assert first.query_images is None
     chex.assert_trees_all_equal(script("generalisation").first_views(views, None), views)
+
+
+def test_every_condition_has_other_renders_that_a_command_makes():
+    gen, dev = script("generalisation"), script("dev_meshes")
+    for condition in gen.CONDITIONS:
+        extra = gen.EXTRA_VIEWS[condition.data]
+        assert extra in gen.TEST_SETS or extra in dev.EXTRA_RENDERS
+    views = gen.TEST_SETS["procedural_test_extra"]
+    assert views[: len(gen.TEST_SETS["procedural_test"])] == gen.TEST_SETS["procedural_test"]  # the same objects
+    assert views[-2:] == ["--view-seed", "5"]
 
 
 def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str], Path]:
