@@ -181,7 +181,7 @@ def test_mesh_extra_views_are_other_renders_over_the_same_elevations(mug):
 
 
 @pytest.mark.usefixtures("real_taef2")
-def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path):
+def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match="adapt-renders.*renders more views of a `--mesh`"):
         onboard.main(["--photos", str(tmp_path), "--out", str(tmp_path / "bad"), "--adapt-renders", "4"])
     with pytest.raises(SystemExit, match="adaptation is off"):
@@ -192,9 +192,14 @@ def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path):
         )
     assert not (tmp_path / "bad").exists()
     args = ["--mesh", str(mug), "--refs", "6", "--adapt-steps", "2"]
-    plain = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "plain")]))
+    plain = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "plain"), "--adapt-renders", "0"]))
     extra = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "extra"), "--adapt-renders", "5"]))
     assert extra.info["source"]["adapt_renders"] == 5 and "adapt_renders" not in plain.info["source"]
+    monkeypatch.setattr(onboard, "DEFAULT_ADAPT_RENDERS", 3)  # the default renders where the net adapts
+    default = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "default")]))
+    assert default.info["source"]["adapt_renders"] == 3
+    unadapted = onboard.load_object(onboard.main([*args[:-1], "0", "--out", str(tmp_path / "unadapted")]))
+    assert "adapt_renders" not in unadapted.info["source"]
     kernel = lambda obj: np.asarray(obj.onboarded.params["head_fc2"]["kernel"])  # noqa: E731
     assert not np.allclose(kernel(extra), kernel(plain))
     np.testing.assert_array_equal(extra.onboarded.rotations, plain.onboarded.rotations)  # the same references

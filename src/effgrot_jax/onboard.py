@@ -11,7 +11,8 @@
     ... [--adapt-query-views 4]             # mesh: adapt the net on 4 query-like copies of each reference, cut out
                                             # by its mask onto training photos (adapt.query_views; default: the model's)
     ... [--adapt-renders 256]               # mesh: adapt the net on 256 more renders besides the references
-                                            # (each split of a step predicts 16 of them from all the references)
+                                            # (each split of a step predicts 16 of them from all the references;
+                                            # default 256 where the net adapts, 0: none)
     ... [--symmetries info.json | --find-symmetries]   # a symmetric object: its symmetries, given or found (mesh)
 
 A mesh is rendered with data_gen's renderer (centred and scaled to the unit sphere, seen from
@@ -32,7 +33,8 @@ folder keeps the adapted parameters with the references; with ``--segmenter-adap
 references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
 folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
 predicts each held-out reference half the time from itself and half the time from one of V copies of
-it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh) it renders N
+it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh; by default
+:data:`DEFAULT_ADAPT_RENDERS` where the net adapts without query-like copies) it renders N
 more views at random viewpoints in the same range, and each split of an adaptation step predicts 16 of
 them (drawn from the renders as rendered and as copies on training photos) from every reference instead
 of holding references out. A symmetric object (a brick, a can) looks the
@@ -63,6 +65,7 @@ OBJECT_FORMAT, OBJECT_FORMAT_VERSION = "effgrot-object", 1
 OBJECT_JSON, CROPS = "object.json", "reference_crops"
 CANDIDATES_PER_REFERENCE = 50
 DEFAULT_MODEL = predictor.DEFAULT_MODEL
+DEFAULT_ADAPT_RENDERS = 256  # RESULTS.md "Session 42": +28 Acc@15 at K = 16 on the real meshes, about 36 s more
 
 
 class OnboardedObject(NamedTuple):
@@ -289,9 +292,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument(
         "--adapt-renders",
         type=int,
-        default=0,
+        default=None,
         help="mesh: render this many more views at random viewpoints, for the net's adaptation only: each split "
-        "predicts 16 of them (as rendered or on a training photo) from every reference (adapt.ExtraViews; 0: none)",
+        "predicts 16 of them (as rendered or on a training photo) from every reference (adapt.ExtraViews; 0: none; "
+        f"default: {DEFAULT_ADAPT_RENDERS} where the net adapts without `--adapt-query-views`, else 0)",
     )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")
@@ -319,6 +323,8 @@ def run(args: argparse.Namespace) -> Path:
     ):
         if value and args.mesh is None:
             raise ValueError(f"`{flag}` works from the references' masks, which a `--mesh` gives")
+    if args.adapt_renders is not None and args.adapt_renders < 0:
+        raise ValueError(f"`--adapt-renders` must be >= 0, got {args.adapt_renders}")
     if args.adapt_renders and args.mesh is None:
         raise ValueError("`--adapt-renders` renders more views of a `--mesh`; posed photos have no more")
     symmetries = None if args.symmetries is None else read_symmetries(args.symmetries)
@@ -329,11 +335,14 @@ def run(args: argparse.Namespace) -> Path:
         model = model.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
     if args.adapt_query_views is not None:
         model = model.with_adapt_query_views(args.adapt_query_views)
-    if args.adapt_renders < 0:
-        raise ValueError(f"`--adapt-renders` must be >= 0, got {args.adapt_renders}")
-    if args.adapt_renders and not model.adapt_steps:
+    renders = args.adapt_renders
+    if renders is None:  # the default: renders where the net adapts on held-out views, as they help it most
+        renders = (
+            DEFAULT_ADAPT_RENDERS if args.mesh is not None and model.adapt_steps and not model.adapt_query_views else 0
+        )
+    if renders and not model.adapt_steps:
         raise ValueError("`--adapt-renders` are views to adapt on, and adaptation is off (`--adapt-steps 0`)")
-    if args.adapt_renders and model.adapt_query_views:
+    if renders and model.adapt_query_views:
         raise ValueError("`--adapt-renders` replaces the held-out references `--adapt-query-views` copies: give one")
     masks, extra = None, None
     if args.mesh is not None:
@@ -348,12 +357,10 @@ def run(args: argparse.Namespace) -> Path:
             "up_axis": args.up_axis,
             "elevation": list(args.elevation),
             "seed": args.seed,
-            **({"adapt_renders": args.adapt_renders} if args.adapt_renders else {}),
+            **({"adapt_renders": renders} if renders else {}),
         }
-        if args.adapt_renders:
-            extra = mesh_extra_views(
-                args.mesh, model.crop_size, args.adapt_renders, args.up_axis, args.elevation, args.seed
-            )
+        if renders:
+            extra = mesh_extra_views(args.mesh, model.crop_size, renders, args.up_axis, args.elevation, args.seed)
     else:
         options = photo_read_options(args)
         crops, ref_rotations = photo_references(args.photos, model.crop_size, args.refs, args.margin, **options)
