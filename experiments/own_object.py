@@ -141,6 +141,7 @@ def main(argv: list[str]) -> dict:
     object_dir = onboard.main(
         ["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs), "--model", args.model, *options]
     )
+    renders = json.loads((object_dir / onboard.OBJECT_JSON).read_text())["source"].get("adapt_renders", 0)
     write_photos(mesh, out / "photos", args.photos, seed=123)
     lines = predict.main(
         [
@@ -163,7 +164,7 @@ def main(argv: list[str]) -> dict:
     body = (
         f"A mug mesh onboarded with {args.refs} rendered references (model `{_shown(args.model)}`"
         + (f", the segmenter adapted {args.segmenter_adapt_steps} steps" if args.segmenter_adapt_steps else "")
-        + (f", the net adapted on {args.adapt_renders} more renders" if args.adapt_renders else "")
+        + (f", the net adapted on {renders} more renders" if renders else "")
         + f"), {args.photos} held-back "
         f"photos (elevation 0..60, ground truth in a JSON table). Median error {np.median(errors):.1f} deg; "
         f"{int(trusted.sum())} of {len(trusted)} trusted. `time_ms` is its batch's time (cropping, encoding, "
