@@ -51,6 +51,7 @@ _OTHER_VIEWS = ["--views", "256", "--view-seed", "5"]  # 256 other views of the 
 TEST_SETS.update({f"{name}_extra": [*args, *_OTHER_VIEWS] for name, args in TEST_SETS.items()})
 DEV_MESHES = "dev_meshes_tabletop"
 # test set -> other renders of its objects to adapt on (--extra-views; the dev meshes' by dev_meshes.py)
+ALL_EXTRA_VIEWS = 0  # --extra-views with no N (an N given must be >= 1)
 EXTRA_VIEWS = {
     DEV_MESHES: "dev_meshes_tabletop_extra",
     "procedural_test": "procedural_test_extra",
@@ -221,8 +222,17 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         **({"references_on_black": True} if args.references_on_black else {}),
         **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
         **({"adapt_query_views": predictor.adapt_query_views} if predictor.adapt_query_views else {}),
-        **({"extra_views": args.extra_views or True} if args.extra_views is not None else {}),  # True: all
+        **({"extra_views": True} if args.extra_views is not None else {}),
+        **({"extra_views_first": args.extra_views} if args.extra_views not in (None, ALL_EXTRA_VIEWS) else {}),
     }
+
+
+def render_count(text: str) -> int:
+    """``--extra-views N``: N >= 1."""
+    count = int(text)
+    if count < 1:
+        raise argparse.ArgumentTypeError(f"the first N >= 1 renders of each object (no N: all), got {count}")
+    return count
 
 
 def first_views(views, count: int | None):
@@ -426,8 +436,8 @@ def main(argv: list[str]) -> dict:
     parser.add_argument(
         "--extra-views",
         nargs="?",
-        type=int,
-        const=0,
+        type=render_count,
+        const=ALL_EXTRA_VIEWS,
         default=None,
         metavar="N",
         help="adapt each object on other renders of it, never scored (the test set's EXTRA_VIEWS folder, from "
@@ -446,8 +456,6 @@ def main(argv: list[str]) -> dict:
         predictor = predictor.with_adapt_query_views(args.adapt_query_views)
     conditions = select_conditions(args.only)
     if args.extra_views is not None:
-        if args.extra_views < 0:
-            raise ValueError(f"--extra-views N: the first N renders of each object (0: all), got {args.extra_views}")
         if not predictor.adapt_steps:
             raise ValueError("--extra-views are views to adapt on, and the model adapts 0 steps (--adapt-steps N)")
         if predictor.adapt_query_views:
@@ -491,7 +499,7 @@ def main(argv: list[str]) -> dict:
                 str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None
             )
             names = {obj.name for obj in objects}
-            count = args.extra_views or None  # None: all
+            count = None if args.extra_views == ALL_EXTRA_VIEWS else args.extra_views
             extra_views = {o.name: first_views(o, count) for o in extras if o.name in names}
             missing = sorted(names - set(extra_views))
             if missing:  # before any object runs
@@ -538,7 +546,7 @@ def main(argv: list[str]) -> dict:
             f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
     if args.extra_views is not None:
-        how_many = f"{args.extra_views} " if args.extra_views else ""
+        how_many = "" if args.extra_views == ALL_EXTRA_VIEWS else f"{args.extra_views} "
         adaptation_words += (
             f"; adapted on {how_many}other renders of each object (never its queries), as rendered and on photos"
         )
@@ -573,7 +581,7 @@ def main(argv: list[str]) -> dict:
     if args.references_on_black:
         section, title = f"{section}_references_on_black", title + ", references on black (as from a mesh)"
     if args.extra_views is not None:
-        count = f"_{args.extra_views}" if args.extra_views else ""
+        count = "" if args.extra_views == ALL_EXTRA_VIEWS else f"_{args.extra_views}"
         section, title = f"{section}_extra_views{count}", title + ", adapted on other renders of each object"
     common.write_section(args.results, section, title, body, command)
     if args.readme:

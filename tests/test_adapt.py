@@ -471,8 +471,7 @@ def test_the_protocol_adapts_each_object_on_its_own_extra_views_encoded_once(mon
     np.testing.assert_allclose(errors[4]["b"]["model"], direct, atol=1e-3)
     with pytest.raises(ValueError, match="has none of object.*'b'"):
         protocol.per_query_errors(adapting, objects, [4], extra_views={"a": extras["a"]})
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    segmenting = adapting.with_segmenter(seg).with_segmenter_adapt_steps(1)
     with pytest.raises(ValueError, match="segmenter adapted to the references"):
-        seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
-        adapting.with_segmenter(seg).with_segmenter_adapt_steps(1).encode_extra_views(
-            extras["a"].images, extras["a"].rotations
-        )
+        segmenting.encode_extra_views(extras["a"].images, extras["a"].rotations)

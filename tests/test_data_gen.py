@@ -128,7 +128,7 @@ def test_same_seed_same_bytes_other_seed_differs(rendered, tmp_path):
 
 
 def test_view_seed_renders_other_views_of_the_same_objects(rendered, tmp_path):
-    settings = dataclasses.replace(SETTINGS, procedural=1, view_seed=7)
+    settings = dataclasses.replace(SETTINGS, view_seed=7)
     job.run(settings, SEED, tmp_path / "other_views", progress=False)
     first, other = (np.load(root / "objects/proc_000000/cameras.npz") for root in (rendered, tmp_path / "other_views"))
     assert np.abs(other["R"] - first["R"]).max() > 0.1  # seen from elsewhere
@@ -138,9 +138,13 @@ def test_view_seed_renders_other_views_of_the_same_objects(rendered, tmp_path):
     for name in ("geometry", "view_mode"):  # the same object, tabletop or sphere alike
         np.testing.assert_array_equal(*draws[name])
     assert all(not np.array_equal(*draws[name]) for name in ("cameras", "lights", "backgrounds"))
-    manifest = json.loads((tmp_path / "other_views/manifest.json").read_text())
-    assert manifest["settings"]["view_seed"] == 7
-    assert "view_seed" not in json.loads((rendered / "manifest.json").read_text())["settings"]
+    manifest, first_manifest = (
+        json.loads((root / "manifest.json").read_text()) for root in (tmp_path / "other_views", rendered)
+    )
+    assert manifest["settings"]["view_seed"] == 7 and "view_seed" not in first_manifest["settings"]
+    assert [(o["name"], o["split"], o["views"]) for o in manifest["objects"]] == [
+        (o["name"], o["split"], o["views"]) for o in first_manifest["objects"]
+    ]  # the same objects in the same splits
     assert (
         settings_from_args(
             parser().parse_args(["render", "--out", "x", "--procedural", "1", "--view-seed", "7"])

@@ -3,6 +3,7 @@ writing into a temporary copy of RESULTS.md."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import shutil
@@ -19,6 +20,7 @@ import trimesh
 from conftest import write_renders
 
 from data_gen import api as data_gen_api
+from data_gen.__main__ import parser, settings_from_args
 from data_gen.meshes import find_meshes
 from effgrot_jax import checkpoint, inplane, predictor, protocol, rotations, segmenter
 from effgrot_jax.datasets.types import ObjectViews
@@ -539,6 +541,8 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     with pytest.raises(ValueError, match="dev_meshes_tabletop_extra is missing"):
         script("generalisation").main([*rendered, "--extra-views", "--only", "dev meshes, tabletop, black"])
     (root / "dev_meshes_tabletop_extra").symlink_to(workspace["test"])  # other renders of the same objects
+    with pytest.raises(SystemExit):  # an N is >= 1; no N is all of them
+        script("generalisation").main([*rendered, "--extra-views", "0", "--only", "dev meshes, tabletop, black"])
     with pytest.raises(ValueError, match="--extra-views 10000: .* has .* other renders"):
         script("generalisation").main([*rendered, "--extra-views", "10000", "--only", "dev meshes, tabletop, black"])
     script("generalisation").main(
@@ -568,9 +572,15 @@ def test_every_condition_has_other_renders_that_a_command_makes():
     for condition in gen.CONDITIONS:
         extra = gen.EXTRA_VIEWS[condition.data]
         assert extra in gen.TEST_SETS or extra in dev.EXTRA_RENDERS
-    views = gen.TEST_SETS["procedural_test_extra"]
-    assert views[: len(gen.TEST_SETS["procedural_test"])] == gen.TEST_SETS["procedural_test"]  # the same objects
-    assert views[-2:] == ["--view-seed", "5"]
+    for name in ("procedural_test", "procedural_sphere_test"):
+        test_set, other = (
+            parser().parse_args(["render", "--out", "x", *gen.TEST_SETS[n]]) for n in (name, f"{name}_extra")
+        )
+        assert other.seed == test_set.seed  # the same objects
+        test_set, other = (dataclasses.asdict(settings_from_args(args)) for args in (test_set, other))
+        assert (other.pop("views"), other.pop("view_seed")) == (256, 5)
+        assert (test_set.pop("views"), test_set.pop("view_seed")) == (150, None)
+        assert other == test_set  # seen alike otherwise
 
 
 def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str], Path]:

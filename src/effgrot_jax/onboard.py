@@ -295,7 +295,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=None,
         help="mesh: render this many more views at random viewpoints, for the net's adaptation only: each split "
         "predicts 16 of them (as rendered or on a training photo) from every reference (adapt.ExtraViews; 0: none; "
-        f"default: {DEFAULT_ADAPT_RENDERS} where the net adapts without `--adapt-query-views`, else 0)",
+        f"default: {DEFAULT_ADAPT_RENDERS} where the net adapts without query-like copies (`--adapt-query-views` or "
+        "the model's), else 0)",
     )
     mesh = parser.add_argument_group("mesh")
     mesh.add_argument("--up-axis", default="z", choices=("x", "y", "z"), help="the mesh's up axis (ShapeNet, glTF: y)")

@@ -531,7 +531,7 @@ class Predictor:
             masks = self._resized_masks(masks)[..., 0] > 0.5
         return images, extra_rotations, masks
 
-    def encode_extra_views(self, images, extra_rotations, masks=None) -> adapt.ExtraViews:
+    def encode_extra_views(self, extra_images, extra_rotations, extra_masks=None) -> adapt.ExtraViews:
         """Extra views (``onboard``'s ``extra_images``, ``extra_rotations``, ``extra_masks``) encoded once,
         for :meth:`onboard_latents`'s ``extra``: to onboard one object from several reference sets without
         encoding its extra views for each. A model that adapts its segmenter to the references encodes them
@@ -541,9 +541,8 @@ class Predictor:
                 "this model encodes extra views behind the segmenter adapted to the references: give them to "
                 "onboard(..., extra_images=...)"
             )
-        return self._extra_views(
-            *self._checked_extra(images, extra_rotations, masks), self._encode, self._encode_queries
-        )
+        checked = self._checked_extra(extra_images, extra_rotations, extra_masks)
+        return self._extra_views(*checked, self._encode, self._encode_queries)
 
     def _resized_masks(self, masks) -> np.ndarray:
         """Masks (N, H, W) as float images (N, S, S, 3) at the crop size, resized as the images are."""
