@@ -319,13 +319,14 @@ def per_query_errors(
     errors = {k: {} for k in refs_list}
     for number, (name, obj) in enumerate(zip(names, objects)):
         extra = None if extra_views is None else extra_views[name]
+        with_masks = onboards_with_masks(predictor, obj)
         if latents is not None:
             object_latents = latents[number]
-        elif onboards_with_masks(predictor, obj):
+        elif with_masks:
             object_latents = None  # encoded again for each K, behind an adapted segmenter where there is one
         else:
             object_latents = encode_object(predictor, obj)
-        if extra is not None and not onboards_with_masks(predictor, obj):
+        if extra is not None and not with_masks:
             extra = encoded_extra_views(predictor, extra)  # once, for every K
         for k in refs_list:
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries, extra)
