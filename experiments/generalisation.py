@@ -224,6 +224,12 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         **({"adapt_query_views": predictor.adapt_query_views} if predictor.adapt_query_views else {}),
         **({"extra_views": True} if args.extra_views is not None else {}),
         **({"extra_views_first": args.extra_views} if args.extra_views not in (None, ALL_EXTRA_VIEWS) else {}),
+        # since session 43 onboarding with extra views chooses each object's estimate on them (Onboarded.estimate)
+        **(
+            {"estimate_chosen_on_extra_views": True}
+            if args.extra_views is not None and predictor.estimate != "regression"
+            else {}
+        ),
     }
 
 

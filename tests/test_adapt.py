@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 from test_predictor import CROP, _encoder, _images, _predictor
 
-from effgrot_jax import adapt, augment, inplane, protocol, rotations, segmenter, segmenter_objective, symmetry
+from effgrot_jax import (
+    adapt,
+    augment,
+    estimates,
+    inplane,
+    protocol,
+    rotations,
+    segmenter,
+    segmenter_objective,
+    symmetry,
+)
 from effgrot_jax.datasets.types import ObjectViews
 from effgrot_jax.predictor import load_onboarded
 
@@ -435,6 +445,34 @@ def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_cop
         adapting.onboard(images, ref_R, extra_rotations=extra_R)
     with pytest.raises(ValueError, match="extra_masks"):
         adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R, extra_masks=extra_masks[:2])
+
+
+def test_onboarding_with_extra_views_chooses_the_objects_estimate_on_them_and_saves_it(tmp_path):
+    checking = _predictor().with_adapt_steps(2, 3e-3).with_estimate("checked_regression")
+    images, ref_R = _discs(5)[0], _rotations(5)
+    extra_images, extra_R = _discs(7, seed=9)[0], _rotations(7, seed=4)
+    obj = checking.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
+    regressed, scores = checking.with_estimate("regression").predict_latents(
+        obj, checking.encode(extra_images), return_scores=True
+    )
+    assert obj.estimate == estimates.chosen_on_labelled("checked_regression", regressed, scores, obj.rotations, extra_R)
+    assert checking.onboard(images, ref_R).estimate is None  # no extra views: the predictor's
+    assert (
+        checking.with_estimate("regression")
+        .onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
+        .estimate
+        is None
+    )  # nothing to choose
+    retrieving = obj._replace(estimate="retrieval")
+    assert checking.estimate_for(retrieving) == "retrieval"
+    queries = _discs(3, seed=11)[0]
+    R, query_scores = checking.predict(retrieving, queries, return_scores=True)
+    np.testing.assert_array_equal(R, checking.retrieve(retrieving, query_scores))
+    checking.save(tmp_path / "obj", retrieving)
+    _, loaded = load_onboarded(tmp_path / "obj", checking.encoder)
+    assert loaded.estimate == "retrieval"
+    checking.save(tmp_path / "plain", obj._replace(estimate=None))
+    assert load_onboarded(tmp_path / "plain", checking.encoder)[1].estimate is None
 
 
 def test_the_protocol_adapts_each_object_on_its_own_extra_views_encoded_once(monkeypatch):

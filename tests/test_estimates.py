@@ -84,3 +84,20 @@ def test_rolled_references_are_as_dense_as_their_views():
     spacing = float(estimates.reference_spacing_deg(jnp.asarray(views)))
     assert float(estimates.reference_spacing_deg(jnp.asarray(rolled))) == pytest.approx(spacing, abs=1e-3)
     assert float(estimates.reference_spacing_deg(jnp.asarray(views[:1]))) == np.inf
+
+
+def test_an_estimate_is_kept_where_it_is_right_as_often_as_the_regression_on_labelled_views():
+    dense = jnp.asarray(np.stack([_rotation_about_x(a) for a in range(0, 135, 15)]))  # 15 deg apart
+    truth = jnp.asarray(np.stack([_rotation_about_x(75), _rotation_about_x(30)]))
+    retrieved_far = jnp.zeros((2, 9)).at[0, 8].set(1.0).at[1, 5].set(1.0)  # 120 and 75 deg: 45 off each
+    chosen = lambda regressed, scores: estimates.chosen_on_labelled(  # noqa: E731
+        "checked_regression", regressed, scores, dense, truth
+    )
+    assert chosen(truth, retrieved_far) == "regression"  # the regression right, overruled wrongly
+    lost = jnp.asarray(np.stack([_rotation_about_x(-60), _rotation_about_x(30)]))  # the first 135 deg off
+    retrieved_right = jnp.zeros((2, 9)).at[0, 5].set(1.0).at[1, 2].set(1.0)  # 75 and 30 deg
+    assert chosen(lost, retrieved_right) == "checked_regression"  # overruled rightly
+    assert chosen(truth, retrieved_right) == "checked_regression"  # never overruled: a tie keeps it
+    assert estimates.chosen_on_labelled("regression", lost, retrieved_right, dense, truth) == "regression"
+    with pytest.raises(ValueError, match="must be one of"):
+        estimates.chosen_on_labelled("nearest", truth, retrieved_far, dense, truth)

@@ -19,6 +19,10 @@ retrieval head's (model.py), or for a net without one the latent nearest neighbo
   looks like the query near the regressed rotation, the regression is the one that is lost (on shapes
   unlike the training objects); where they agree, the regression is the finer of the two.
 
+Which one suits an object can be checked where it has labelled views besides its references (renders
+of its mesh): :func:`chosen_on_labelled` keeps an estimate only where it is right on as many of them as
+the regression is (``Predictor.onboard`` with ``extra_images`` does this per object).
+
 All are pure and jittable. Are your references dense? ``python -m effgrot_jax.estimates DATA``
 prints their spacing over a data_gen folder's objects.
 """
@@ -34,6 +38,7 @@ ESTIMATES = ("regression", "retrieval", "top3_by_regression", "snapped", "dense_
 SNAP_DEG = 30.0
 DENSE_DEG = 20.0
 OVERRULE_DEG = 30.0  # twice Acc@15's threshold: the two answers cannot both be right
+RIGHT_DEG = 15.0  # Acc@15's threshold: what counts as right on labelled views (chosen_on_labelled)
 
 
 def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
@@ -86,6 +91,17 @@ def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotation
         overruled = disagree & (reference_spacing_deg(ref_rotations) <= DENSE_DEG)
         return jnp.where(overruled[:, None, None], retrieved, regressed)
     raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
+
+
+def chosen_on_labelled(estimate: str, regressed, scores, ref_rotations, true_rotations) -> str:
+    """``estimate``, or ``"regression"`` where that is right (under ``RIGHT_DEG``) on more of N labelled
+    views: their regressed rotations (N, 3, 3), scores (N, K), the references' rotations (K, 3, 3) and the
+    views' true rotations (N, 3, 3). Ties keep ``estimate``."""
+    if not uses_scores(estimate):
+        return estimate
+    combined = combine(estimate, jnp.asarray(regressed), jnp.asarray(scores), jnp.asarray(ref_rotations))
+    right = lambda R: int(jnp.sum(rotations.geodesic_angle_deg(R, jnp.asarray(true_rotations)) < RIGHT_DEG))  # noqa: E731
+    return "regression" if right(jnp.asarray(regressed)) > right(combined) else estimate
 
 
 def main(argv=None) -> None:

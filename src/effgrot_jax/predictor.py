@@ -98,13 +98,16 @@ class Onboarded(NamedTuple):
     estimates.py; None in objects saved before they were kept); ``params``: the net's parameters
     adapted to this object (adapt.py), which ``predict`` uses instead of the model's; None: not adapted;
     ``segmenter``: the variables of the model's segmenter adapted to this object (adapt.adapt_segmenter),
-    which its references were encoded through and its queries are; None: the model's segmenter."""
+    which its references were encoded through and its queries are; None: the model's segmenter;
+    ``estimate``: how ``predict`` combines regression and retrieval for this object, chosen at onboarding
+    on its extra views (estimates.chosen_on_labelled); None: the predictor's :attr:`Predictor.estimate`."""
 
     references: model.References
     rotations: np.ndarray
     latents: jax.Array | None = None
     params: dict | None = None
     segmenter: dict | None = None
+    estimate: str | None = None
 
     @property
     def num_references(self) -> int:
@@ -442,7 +445,21 @@ class Predictor:
             )
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
-        return onboarded._replace(references=references)
+        onboarded = onboarded._replace(references=references)
+        if extra is not None and estimates.uses_scores(self.estimate):
+            onboarded = onboarded._replace(estimate=self._estimate_on(onboarded, extra))
+        return onboarded
+
+    def _estimate_on(self, onboarded: Onboarded, extra: adapt.ExtraViews) -> str:
+        """This predictor's estimate, or the regression where that is right on more of the extra views."""
+        regressed, scores = self.with_estimate("regression").predict_latents(
+            onboarded, extra.latents, return_scores=True
+        )
+        return estimates.chosen_on_labelled(self.estimate, regressed, scores, onboarded.rotations, extra.rotations)
+
+    def estimate_for(self, onboarded: Onboarded) -> str:
+        """The estimate ``predict`` uses for ``onboarded``: its own where onboarding chose one, else :attr:`estimate`."""
+        return onboarded.estimate or self.estimate
 
     def onboard(
         self,
@@ -577,9 +594,9 @@ class Predictor:
                 f"its result, got {type(onboarded).__name__}"
             )
         self._check_segmenter_fits(onboarded)
-        scored = return_scores or estimates.uses_scores(self.estimate)
+        scored = return_scores or estimates.uses_scores(self.estimate_for(onboarded))
         if scored and not self.net.retrieval_dim and onboarded.latents is None:
-            why = "scores" if return_scores else f"the scores of estimate {self.estimate!r}"
+            why = "scores" if return_scores else f"the scores of estimate {self.estimate_for(onboarded)!r}"
             raise ValueError(
                 f"Predictor.predict: {why} rank the references by their latents, and these "
                 "references were saved without them; onboard them again"
@@ -594,7 +611,7 @@ class Predictor:
     ):
         """Rotations (Q, 3, 3) float32 numpy of query latents (Q, h, w, C) [, attention (Q, K)] [, scores (Q, K)]."""
         self._check_onboarded(onboarded, return_scores)
-        flags = (return_attention, return_scores, self.estimate)
+        flags = (return_attention, return_scores, self.estimate_for(onboarded))
         variables = self.adapted_variables(onboarded)
         return map_in_chunks(
             lambda chunk: _estimated(self.net, variables, onboarded, chunk, *flags),
@@ -618,10 +635,10 @@ class Predictor:
             query_encoder.apply,
             query_encoder.params,
             self.adapted_variables(onboarded),
-            onboarded,
+            onboarded._replace(estimate=None),  # a string, not an array: it goes in as a static flag
         )
         return map_in_chunks(
-            lambda chunk: predict(chunk, return_attention, return_scores, self.estimate),
+            lambda chunk: predict(chunk, return_attention, return_scores, self.estimate_for(onboarded)),
             images,
             BATCH_SIZE,
             pad=self._pads_queries(),
@@ -683,6 +700,7 @@ class Predictor:
             "step": self.step,
             "num_references": None if onboarded is None else onboarded.num_references,
             "estimate": self.estimate,
+            **({"onboarded_estimate": onboarded.estimate} if onboarded is not None and onboarded.estimate else {}),
             "segmenter": self.segmenter is not None,
             "inplane_aug": self.inplane_aug,
             "flag_threshold": self.flag_threshold,
@@ -817,7 +835,10 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     )
     latents = arrays.get("latents")  # written since session 11
     params, segmenter = (_prefixed(arrays, prefix) for prefix in (ADAPTED, ADAPTED_SEGMENTER))
-    return predictor, Onboarded(references, np.asarray(arrays["rotations"]), latents, params, segmenter)
+    object_estimate = meta.get("onboarded_estimate")  # written since session 43 where onboarding chose one
+    return predictor, Onboarded(
+        references, np.asarray(arrays["rotations"]), latents, params, segmenter, object_estimate
+    )
 
 
 def _prefixed(arrays: dict, prefix: str) -> dict | None:
