@@ -201,6 +201,7 @@ def write_object(
         "num_references": len(crops),
         "crop_size": model.crop_size,
         "source": source,
+        "estimate": model.estimate_for(onboarded),  # chosen on the extra views where there are any
         **({"symmetries": symmetries} if symmetries is not None else {}),
     }
     write_text_atomic(out / OBJECT_JSON, json.dumps(info, indent=2))
@@ -375,8 +376,9 @@ def run(args: argparse.Namespace) -> Path:
         symmetries = mesh_symmetries(args.mesh, model.crop_size, args.up_axis, args.seed)
         print(f"symmetries found: {symmetries or 'none'}", file=sys.stderr)
     out = write_object(args.out, model, crops, ref_rotations, source, symmetries, masks, extra)
+    info = json.loads((out / OBJECT_JSON).read_text())
     print(
-        f"onboarded {len(crops)} views as {json.loads((out / OBJECT_JSON).read_text())['num_references']} references -> {out}",
+        f"onboarded {len(crops)} views as {info['num_references']} references (estimate: {info['estimate']}) -> {out}",
         file=sys.stderr,
     )
     return out
