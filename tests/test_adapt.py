@@ -447,31 +447,42 @@ def test_onboarding_with_extra_views_adapts_on_them_as_rendered_and_as_query_cop
         adapting.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R, extra_masks=extra_masks[:2])
 
 
-def test_onboarding_with_extra_views_chooses_the_objects_estimate_on_them_and_saves_it(tmp_path):
+def test_extra_views_are_split_by_viewpoint_every_eighth_held_out():
+    R = _rotations(10, seed=3)
+    extra = adapt.ExtraViews(np.arange(20, dtype=np.float32).reshape(20, 1, 1, 1), np.concatenate([R, R]))
+    kept, held = adapt.split_extra(extra)
+    np.testing.assert_array_equal(held.latents.ravel(), [0, 8, 10, 18])  # viewpoints 0 and 8, each twice
+    np.testing.assert_allclose(held.rotations, R[[0, 8, 0, 8]])
+    chex.assert_shape(kept.latents, (16, 1, 1, 1))
+    with pytest.raises(ValueError, match="leave none to adapt on"):
+        adapt.split_extra(adapt.ExtraViews(extra.latents[:1], R[:1]))
+
+
+def test_onboarding_with_extra_views_chooses_the_objects_estimate_on_held_out_ones_and_saves_it(tmp_path):
     checking = _predictor().with_adapt_steps(2, 3e-3).with_estimate("checked_regression")
-    images, ref_R = _discs(5)[0], _rotations(5)
-    extra_images, extra_R = _discs(7, seed=9)[0], _rotations(7, seed=4)
-    obj = checking.onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
-    regressed, scores = checking.with_estimate("regression").predict_latents(
-        obj, checking.encode(extra_images), return_scores=True
+    dense_R = symmetry.axis_rotations((1.0, 0.0, 0.0), np.deg2rad(np.arange(0, 90, 10))).astype(np.float32)  # dense
+    images = _discs(9)[0]
+    extra_images, extra_R = _discs(9, seed=9)[0], _rotations(9, seed=4)
+    obj = checking.onboard(images, dense_R, extra_images=extra_images, extra_rotations=extra_R)
+    kept, held = adapt.split_extra(adapt.ExtraViews(checking.encode(extra_images), extra_R))
+    direct, _ = adapt.adapt_params(
+        checking.net, checking.variables, checking.encode(images), dense_R, checking.adapt_config, extra=kept
     )
-    assert obj.estimate == estimates.chosen_on_labelled("checked_regression", regressed, scores, obj.rotations, extra_R)
-    assert checking.onboard(images, ref_R).estimate is None  # no extra views: the predictor's
-    assert (
-        checking.with_estimate("regression")
-        .onboard(images, ref_R, extra_images=extra_images, extra_rotations=extra_R)
-        .estimate
-        is None
-    )  # nothing to choose
+    chex.assert_trees_all_close(obj.params, direct, atol=1e-5)  # adapted on the views not held out
+    regressed, scores = checking.with_estimate("regression").predict_latents(obj, held.latents, return_scores=True)
+    assert obj.estimate == estimates.chosen_on_labelled(
+        "checked_regression", regressed, scores, dense_R, held.rotations
+    )
+    sparse = checking.onboard(images[:5], _rotations(5), extra_images=extra_images, extra_rotations=extra_R)
+    assert sparse.estimate is None  # never dense, so nothing to choose: the predictor's
+    assert checking.onboard(images, dense_R).estimate is None  # no extra views
     retrieving = obj._replace(estimate="retrieval")
-    assert checking.estimate_for(retrieving) == "retrieval"
-    queries = _discs(3, seed=11)[0]
-    R, query_scores = checking.predict(retrieving, queries, return_scores=True)
+    assert checking.estimate_for(retrieving) == "retrieval" and checking.estimate_for(sparse) == "checked_regression"
+    R, query_scores = checking.predict(retrieving, _discs(3, seed=11)[0], return_scores=True)
     np.testing.assert_array_equal(R, checking.retrieve(retrieving, query_scores))
     checking.save(tmp_path / "obj", retrieving)
-    _, loaded = load_onboarded(tmp_path / "obj", checking.encoder)
-    assert loaded.estimate == "retrieval"
-    checking.save(tmp_path / "plain", obj._replace(estimate=None))
+    assert load_onboarded(tmp_path / "obj", checking.encoder)[1].estimate == "retrieval"
+    checking.save(tmp_path / "plain", sparse)
     assert load_onboarded(tmp_path / "plain", checking.encoder)[1].estimate is None
 
 

@@ -101,3 +101,11 @@ def test_an_estimate_is_kept_where_it_is_right_as_often_as_the_regression_on_lab
     assert estimates.chosen_on_labelled("regression", lost, retrieved_right, dense, truth) == "regression"
     with pytest.raises(ValueError, match="must be one of"):
         estimates.chosen_on_labelled("nearest", truth, retrieved_far, dense, truth)
+
+
+def test_only_dense_references_let_the_checked_estimates_differ_from_the_regression():
+    dense = jnp.asarray(np.stack([_rotation_about_x(a) for a in range(0, 135, 15)]))
+    assert estimates.differs_from_regression("checked_regression", dense)
+    assert not estimates.differs_from_regression("checked_regression", REFS)  # 40 deg apart
+    assert not estimates.differs_from_regression("regression", dense)
+    assert estimates.differs_from_regression("retrieval", REFS)

@@ -195,9 +195,9 @@ def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path, monkeypatch)
     plain = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "plain"), "--adapt-renders", "0"]))
     extra = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "extra"), "--adapt-renders", "5"]))
     assert extra.info["source"]["adapt_renders"] == 5 and "adapt_renders" not in plain.info["source"]
-    # The estimate is chosen on the renders; 6 references are too sparse for retrieval to overrule anything, so
-    # both answers tie and the model's own is kept.
-    assert extra.onboarded.estimate == extra.info["estimate"] == "checked_regression"
+    # The estimate is chosen on held-out renders only where references are dense enough for it to differ from
+    # the regression; 6 are not, so the model's own stands.
+    assert extra.onboarded.estimate is None and extra.info["estimate"] == "checked_regression"
     assert plain.onboarded.estimate is None and plain.info["estimate"] == "checked_regression"
     monkeypatch.setattr(onboard, "DEFAULT_ADAPT_RENDERS", 3)  # the default renders where the net adapts
     default = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "default")]))

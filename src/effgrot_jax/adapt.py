@@ -37,7 +37,7 @@ half the time from one of its copies (the kept references stay clean, as they ar
 Where more labelled views of the object exist than the references (renders of its mesh), they can be
 the queries instead: given ``extra`` (:class:`ExtraViews`), each split predicts ``config.extra_batch``
 of them from the whole reference set, the set the object is then onboarded with ("Session 41" in
-experiments/RESULTS.md).
+experiments/RESULTS.md). :func:`split_extra` holds some of them out, to check the adapted net on.
 
     extra = adapt.ExtraViews(bundle.encode(extra_images), extra_rotations)  # (N, h, w, C), (N, 3, 3)
     params = adapt.adapt_params(net, variables, ref_latents, ref_rotations, config, extra=extra)[0]
@@ -81,6 +81,24 @@ class ExtraViews(NamedTuple):
 
     latents: np.ndarray
     rotations: np.ndarray
+
+
+CHECK_EVERY = 8  # split_extra: every 8th viewpoint of the extra views is held out of adaptation
+
+
+def split_extra(extra: ExtraViews, every: int = CHECK_EVERY) -> tuple[ExtraViews, ExtraViews]:
+    """``(kept, held)``: ``extra`` split by viewpoint (a render and its query-like copy share a rotation),
+    the views of every ``every``-th viewpoint in order of first appearance held out of adaptation, to
+    check the adapted net on views it has not fitted (``Predictor.onboard_latents`` chooses the
+    object's estimate on them)."""
+    rots = np.asarray(extra.rotations, np.float32)
+    _, first, viewpoint = np.unique(np.round(rots.reshape(-1, 9), 5), axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(np.argsort(first))  # each viewpoint's rank by first appearance
+    held = order[viewpoint.reshape(-1)] % every == 0
+    if held.all():
+        raise ValueError(f"split_extra: extra views of {len(first)} viewpoint(s) leave none to adapt on")
+    pick = lambda mask: ExtraViews(np.asarray(extra.latents)[mask], rots[mask])  # noqa: E731
+    return pick(~held), pick(held)
 
 
 def _check_steps_and_rate(what: str, steps, learning_rate) -> None:

@@ -21,7 +21,8 @@ retrieval head's (model.py), or for a net without one the latent nearest neighbo
 
 Which one suits an object can be checked where it has labelled views besides its references (renders
 of its mesh): :func:`chosen_on_labelled` keeps an estimate only where it is right on as many of them as
-the regression is (``Predictor.onboard`` with ``extra_images`` does this per object).
+the regression is (``Predictor.onboard`` with ``extra_images`` does this per object, on extra views held
+out of adaptation, where :func:`differs_from_regression`).
 
 All are pure and jittable. Are your references dense? ``python -m effgrot_jax.estimates DATA``
 prints their spacing over a data_gen folder's objects.
@@ -91,6 +92,16 @@ def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotation
         overruled = disagree & (reference_spacing_deg(ref_rotations) <= DENSE_DEG)
         return jnp.where(overruled[:, None, None], retrieved, regressed)
     raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
+
+
+def differs_from_regression(estimate: str, ref_rotations) -> bool:
+    """Whether ``estimate`` can answer otherwise than the regression with references (K, 3, 3): the
+    retrieval-checked estimates only where the references are dense."""
+    if not uses_scores(estimate):
+        return False
+    if estimate in ("dense_retrieval", "checked_regression"):
+        return bool(reference_spacing_deg(jnp.asarray(ref_rotations, jnp.float32)) <= DENSE_DEG)
+    return True
 
 
 def chosen_on_labelled(estimate: str, regressed, scores, ref_rotations, true_rotations) -> str:

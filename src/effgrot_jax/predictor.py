@@ -423,7 +423,11 @@ class Predictor:
         """References from latents (K, h, w, C) and rotations (K, 3, 3); with :attr:`adapt_steps`, the
         net is first fine-tuned on them (adapt.py), predicting held-out references half the time from one of
         their query-like copies ``query_latents`` (V, K, h, w, C) where given, else from themselves, or where
-        ``extra`` (adapt.ExtraViews) is given, predicting those views from every reference instead.
+        ``extra`` (adapt.ExtraViews) is given, predicting those views from every reference instead. Where
+        this predictor's estimate can differ from the regression for these references
+        (estimates.differs_from_regression), every 8th viewpoint of the extra views is held out of that
+        (adapt.split_extra) and the object's estimate is chosen on them (:attr:`Onboarded.estimate`,
+        estimates.chosen_on_labelled).
         ``symmetries`` (S, 3, 3), the object's symmetry rotations (``effgrot_jax.symmetry``) where known:
         the references (and extra views) are labelled with their equivalents nearest the identity
         (:func:`symmetry.canonical_rotations`), and predictions are then one of the equivalent rotations."""
@@ -437,6 +441,9 @@ class Predictor:
             ref_rotations = symmetry.canonical_rotations(ref_rotations, symmetries)
             if extra is not None:
                 extra = extra._replace(rotations=symmetry.canonical_rotations(extra.rotations, symmetries))
+        checked_on = None
+        if extra is not None and estimates.differs_from_regression(self.estimate, ref_rotations):
+            extra, checked_on = adapt.split_extra(extra)
         params = None
         if self.adapt_steps:
             config = self.adapt_config
@@ -446,12 +453,13 @@ class Predictor:
         onboarded = Onboarded(None, ref_rotations, jnp.asarray(latents, jnp.float32), params)
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         onboarded = onboarded._replace(references=references)
-        if extra is not None and estimates.uses_scores(self.estimate):
-            onboarded = onboarded._replace(estimate=self._estimate_on(onboarded, extra))
+        if checked_on is not None:
+            onboarded = onboarded._replace(estimate=self._estimate_on(onboarded, checked_on))
         return onboarded
 
     def _estimate_on(self, onboarded: Onboarded, extra: adapt.ExtraViews) -> str:
-        """This predictor's estimate, or the regression where that is right on more of the extra views."""
+        """This predictor's estimate, or the regression where that is right on more of the extra views
+        (held out of adaptation)."""
         regressed, scores = self.with_estimate("regression").predict_latents(
             onboarded, extra.latents, return_scores=True
         )
