@@ -454,8 +454,9 @@ def test_extra_views_are_split_by_viewpoint_every_eighth_held_out():
     np.testing.assert_array_equal(held.latents.ravel(), [0, 8, 10, 18])  # viewpoints 0 and 8, each twice
     np.testing.assert_allclose(held.rotations, R[[0, 8, 0, 8]])
     chex.assert_shape(kept.latents, (16, 1, 1, 1))
-    with pytest.raises(ValueError, match="leave none to adapt on"):
-        adapt.split_extra(adapt.ExtraViews(extra.latents[:1], R[:1]))
+    one = adapt.ExtraViews(extra.latents[[0, 10]], R[[0, 0]])  # one viewpoint: nothing to hold out
+    kept, held = adapt.split_extra(one)
+    assert kept is one and held is None
 
 
 def test_onboarding_with_extra_views_chooses_the_objects_estimate_on_held_out_ones_and_saves_it(tmp_path):
@@ -470,9 +471,12 @@ def test_onboarding_with_extra_views_chooses_the_objects_estimate_on_held_out_on
     )
     chex.assert_trees_all_close(obj.params, direct, atol=1e-5)  # adapted on the views not held out
     regressed, scores = checking.with_estimate("regression").predict_latents(obj, held.latents, return_scores=True)
-    assert obj.estimate == estimates.chosen_on_labelled(
-        "checked_regression", regressed, scores, dense_R, held.rotations
-    )
+    chosen = estimates.chosen_on_labelled("checked_regression", regressed, scores, dense_R, held.rotations)
+    assert obj.estimate == (None if chosen == "checked_regression" else chosen)
+    regressing = obj._replace(estimate="regression")  # the object's estimate is what predict_latents answers by
+    np.testing.assert_array_equal(checking.predict_latents(regressing, held.latents), regressed)
+    one_view = checking.onboard(images, dense_R, extra_images=extra_images[:1], extra_rotations=extra_R[:1])
+    assert one_view.estimate is None and one_view.params is not None  # adapted on its one view, nothing to choose on
     sparse = checking.onboard(images[:5], _rotations(5), extra_images=extra_images, extra_rotations=extra_R)
     assert sparse.estimate is None  # never dense, so nothing to choose: the predictor's
     assert checking.onboard(images, dense_R).estimate is None  # no extra views

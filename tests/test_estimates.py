@@ -109,3 +109,15 @@ def test_only_dense_references_let_the_checked_estimates_differ_from_the_regress
     assert not estimates.differs_from_regression("checked_regression", REFS)  # 40 deg apart
     assert not estimates.differs_from_regression("regression", dense)
     assert estimates.differs_from_regression("retrieval", REFS)
+
+
+def test_the_choice_counts_answers_right_up_to_the_objects_symmetries():
+    dense = jnp.asarray(np.stack([_rotation_about_x(a) for a in range(0, 135, 15)]))
+    truth = jnp.asarray(_rotation_about_x(75))[None]
+    half_turn = jnp.asarray(np.stack([np.eye(3, dtype=np.float32), _rotation_about_x(180)]))
+    regressed = truth @ half_turn[1]  # an equivalent pose: wrong plainly, right up to the half turn
+    scores = jnp.zeros((1, 9)).at[0, 8].set(1.0)  # 120 deg: 45 off, and overruling
+    assert estimates.chosen_on_labelled("checked_regression", regressed, scores, dense, truth) == "checked_regression"
+    assert (
+        estimates.chosen_on_labelled("checked_regression", regressed, scores, dense, truth, half_turn) == "regression"
+    )

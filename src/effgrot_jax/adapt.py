@@ -75,7 +75,8 @@ class AdaptConfig(NamedTuple):
 
 
 class ExtraViews(NamedTuple):
-    """Labelled views of the object besides its references, for adaptation only: latents (N, h, w, C)
+    """Labelled views of the object besides its references, to adapt on (and where the estimate can
+    differ from the regression, a part of them to choose it on, :func:`split_extra`): latents (N, h, w, C)
     (``Predictor.onboard`` encodes them as references are, and their query-like copies as queries are) and
     rotations (N, 3, 3)."""
 
@@ -86,17 +87,17 @@ class ExtraViews(NamedTuple):
 CHECK_EVERY = 8  # split_extra: every 8th viewpoint of the extra views is held out of adaptation
 
 
-def split_extra(extra: ExtraViews, every: int = CHECK_EVERY) -> tuple[ExtraViews, ExtraViews]:
-    """``(kept, held)``: ``extra`` split by viewpoint (a render and its query-like copy share a rotation),
-    the views of every ``every``-th viewpoint in order of first appearance held out of adaptation, to
-    check the adapted net on views it has not fitted (``Predictor.onboard_latents`` chooses the
-    object's estimate on them)."""
+def split_extra(extra: ExtraViews, every: int = CHECK_EVERY) -> tuple[ExtraViews, ExtraViews | None]:
+    """``(kept, held)``: ``extra`` split by viewpoint (a render and its query-like copy carry the same
+    rotation), the views of every ``every``-th viewpoint in order of first appearance held out of
+    adaptation, to check the adapted net on views it has not fitted (``Predictor.onboard_latents``
+    chooses the object's estimate on them); ``(extra, None)`` where there is one viewpoint only."""
     rots = np.asarray(extra.rotations, np.float32)
-    _, first, viewpoint = np.unique(np.round(rots.reshape(-1, 9), 5), axis=0, return_index=True, return_inverse=True)
+    _, first, viewpoint = np.unique(rots.reshape(-1, 9), axis=0, return_index=True, return_inverse=True)
+    if len(first) < 2:
+        return extra, None
     order = np.argsort(np.argsort(first))  # each viewpoint's rank by first appearance
     held = order[viewpoint.reshape(-1)] % every == 0
-    if held.all():
-        raise ValueError(f"split_extra: extra views of {len(first)} viewpoint(s) leave none to adapt on")
     pick = lambda mask: ExtraViews(np.asarray(extra.latents)[mask], rots[mask])  # noqa: E731
     return pick(~held), pick(held)
 

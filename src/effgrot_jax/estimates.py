@@ -24,7 +24,7 @@ of its mesh): :func:`chosen_on_labelled` keeps an estimate only where it is righ
 the regression is (``Predictor.onboard`` with ``extra_images`` does this per object, on extra views held
 out of adaptation, where :func:`differs_from_regression`).
 
-All are pure and jittable. Are your references dense? ``python -m effgrot_jax.estimates DATA``
+The estimates are pure and jittable. Are your references dense? ``python -m effgrot_jax.estimates DATA``
 prints their spacing over a data_gen folder's objects.
 """
 
@@ -32,8 +32,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from effgrot_jax import rotations
+from effgrot_jax import rotations, symmetry
 
 ESTIMATES = ("regression", "retrieval", "top3_by_regression", "snapped", "dense_retrieval", "checked_regression")
 SNAP_DEG = 30.0
@@ -54,6 +55,11 @@ def reference_spacing_deg(ref_rotations: jax.Array) -> jax.Array:
     first = ~jnp.any(same_axis & (jnp.arange(k)[None, :] < jnp.arange(k)[:, None]), axis=1)  # (K,)
     nearest = jnp.min(jnp.where(same_axis | ~first[None, :], jnp.inf, angles), axis=-1)
     return jnp.nanmedian(jnp.where(first, nearest, jnp.nan))
+
+
+def is_dense(ref_rotations: jax.Array) -> jax.Array:
+    """Whether references (K, 3, 3) are dense enough for retrieval to answer: spacing <= ``DENSE_DEG``."""
+    return reference_spacing_deg(ref_rotations) <= DENSE_DEG
 
 
 def check_estimate(estimate: str) -> None:
@@ -84,12 +90,11 @@ def combine(estimate: str, regressed: jax.Array, scores: jax.Array, ref_rotation
         chosen = ref_rotations[jnp.argmax(jnp.where(near, scores, -jnp.inf), axis=-1)]
         return jnp.where(jnp.any(near, axis=-1)[:, None, None], chosen, regressed)
     if estimate == "dense_retrieval":
-        dense = reference_spacing_deg(ref_rotations) <= DENSE_DEG
-        return jnp.where(dense, combine("retrieval", regressed, scores, ref_rotations), regressed)
+        return jnp.where(is_dense(ref_rotations), combine("retrieval", regressed, scores, ref_rotations), regressed)
     if estimate == "checked_regression":
         retrieved = combine("retrieval", regressed, scores, ref_rotations)
         disagree = rotations.geodesic_angle_deg(regressed, retrieved) > OVERRULE_DEG  # (Q,)
-        overruled = disagree & (reference_spacing_deg(ref_rotations) <= DENSE_DEG)
+        overruled = disagree & is_dense(ref_rotations)
         return jnp.where(overruled[:, None, None], retrieved, regressed)
     raise ValueError(f"`estimate` must be one of {ESTIMATES}, got {estimate!r}")
 
@@ -100,26 +105,29 @@ def differs_from_regression(estimate: str, ref_rotations) -> bool:
     if not uses_scores(estimate):
         return False
     if estimate in ("dense_retrieval", "checked_regression"):
-        return bool(reference_spacing_deg(jnp.asarray(ref_rotations, jnp.float32)) <= DENSE_DEG)
+        return bool(is_dense(jnp.asarray(ref_rotations, jnp.float32)))
     return True
 
 
-def chosen_on_labelled(estimate: str, regressed, scores, ref_rotations, true_rotations) -> str:
+def chosen_on_labelled(estimate: str, regressed, scores, ref_rotations, true_rotations, symmetries=None) -> str:
     """``estimate``, or ``"regression"`` where that is right (under ``RIGHT_DEG``) on more of N labelled
     views: their regressed rotations (N, 3, 3), scores (N, K), the references' rotations (K, 3, 3) and the
-    views' true rotations (N, 3, 3). Ties keep ``estimate``."""
+    views' true rotations (N, 3, 3); with the object's ``symmetries`` (S, 3, 3), right up to them. Ties keep
+    ``estimate``. Not jittable: it returns a name."""
     if not uses_scores(estimate):
         return estimate
     combined = combine(estimate, jnp.asarray(regressed), jnp.asarray(scores), jnp.asarray(ref_rotations))
-    right = lambda R: int(jnp.sum(rotations.geodesic_angle_deg(R, jnp.asarray(true_rotations)) < RIGHT_DEG))  # noqa: E731
-    return "regression" if right(jnp.asarray(regressed)) > right(combined) else estimate
+    if symmetries is None:
+        error = lambda R: np.asarray(rotations.geodesic_angle_deg(R, jnp.asarray(true_rotations)))  # noqa: E731
+    else:
+        error = lambda R: symmetry.symmetric_error_deg(R, true_rotations, symmetries)  # noqa: E731
+    right = lambda R: int(np.sum(error(np.asarray(R)) < RIGHT_DEG))  # noqa: E731
+    return "regression" if right(regressed) > right(combined) else estimate
 
 
 def main(argv=None) -> None:
     """Prints the reference spacing of FPS references over a data_gen folder's objects: are they dense?"""
-    import argparse  # the command line's imports stay here: the estimates above need only jax
-
-    import numpy as np
+    import argparse  # the command line's imports stay here
 
     from effgrot_jax import protocol
     from effgrot_jax.datasets import renders

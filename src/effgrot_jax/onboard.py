@@ -24,7 +24,7 @@ mask or the whole image (see there). With more photos than ``--refs``, FPS picks
 The folder (``--out``) is the model's bundle (``effgrot_jax.predictor``: variables, the
 references' cached keys/values and rotations, the encoder fingerprint) plus ``object.json``
 (format, how the object was onboarded, the convention of the stored rotations: always
-``opencv``) and ``reference_crops/NNNN.png`` (what the references look like, for ``--show``). Where
+``opencv``, the estimate its predictions use) and ``reference_crops/NNNN.png`` (what the references look like, for ``--show``). Where
 the in-plane policy (``effgrot_jax.inplane``) rolls the references, the rolled copies are
 references and crops too. Mesh references are rendered upright, so ``auto`` leaves them as they
 are; ``--inplane-aug always`` is for queries that will be seen with camera roll. With
@@ -37,7 +37,9 @@ it put on training photos as a detector would crop it; with ``--adapt-renders N`
 :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without query-like copies) it renders N
 more views at random viewpoints in the same range, and each split of an adaptation step predicts 16 of
 them (drawn from the renders as rendered and as copies on training photos) from every reference instead
-of holding references out. A symmetric object (a brick, a can) looks the
+of holding references out; where the references are dense enough for the model's estimate to differ
+from the regression (64 on the tabletop band), every 8th of those viewpoints is held out of adaptation
+and the object answers by the regression where that is right on more of them (``Predictor.onboard_latents``). A symmetric object (a brick, a can) looks the
 same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
 ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a mesh,
 ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels the

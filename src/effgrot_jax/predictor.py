@@ -38,7 +38,8 @@ reference rotations, an adapted object's net parameters under ``params/`` and it
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
 ``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``,
-``segmenter_adapt_steps``, ``adapt_query_views``), each written atomically, ``predictor.json`` last.
+``segmenter_adapt_steps``, ``adapt_query_views``; with an onboarded object whose estimate onboarding chose,
+``onboarded_estimate``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT [--symmetries 8 --query-symmetries 1]
@@ -99,8 +100,9 @@ class Onboarded(NamedTuple):
     adapted to this object (adapt.py), which ``predict`` uses instead of the model's; None: not adapted;
     ``segmenter``: the variables of the model's segmenter adapted to this object (adapt.adapt_segmenter),
     which its references were encoded through and its queries are; None: the model's segmenter;
-    ``estimate``: how ``predict`` combines regression and retrieval for this object, chosen at onboarding
-    on its extra views (estimates.chosen_on_labelled); None: the predictor's :attr:`Predictor.estimate`."""
+    ``estimate``: how ``predict`` combines regression and retrieval for this object where onboarding
+    chose otherwise than the predictor on its extra views (``"regression"``, estimates.chosen_on_labelled);
+    None: the predictor's :attr:`Predictor.estimate`."""
 
     references: model.References
     rotations: np.ndarray
@@ -443,7 +445,7 @@ class Predictor:
                 extra = extra._replace(rotations=symmetry.canonical_rotations(extra.rotations, symmetries))
         checked_on = None
         if extra is not None and estimates.differs_from_regression(self.estimate, ref_rotations):
-            extra, checked_on = adapt.split_extra(extra)
+            extra, checked_on = adapt.split_extra(extra)  # checked_on None: a single viewpoint, nothing to spare
         params = None
         if self.adapt_steps:
             config = self.adapt_config
@@ -454,16 +456,18 @@ class Predictor:
         references = model.onboard(self.net, self.adapted_variables(onboarded), latents, ref_rotations)
         onboarded = onboarded._replace(references=references)
         if checked_on is not None:
-            onboarded = onboarded._replace(estimate=self._estimate_on(onboarded, checked_on))
+            onboarded = onboarded._replace(estimate=self._estimate_on(onboarded, checked_on, symmetries))
         return onboarded
 
-    def _estimate_on(self, onboarded: Onboarded, extra: adapt.ExtraViews) -> str:
-        """This predictor's estimate, or the regression where that is right on more of the extra views
-        (held out of adaptation)."""
-        regressed, scores = self.with_estimate("regression").predict_latents(
-            onboarded, extra.latents, return_scores=True
+    def _estimate_on(self, onboarded: Onboarded, held: adapt.ExtraViews, symmetries) -> str | None:
+        """``"regression"`` where that is right on more of the extra views held out of adaptation than
+        this predictor's estimate is, else None (this predictor's, which ``with_estimate`` still changes)."""
+        regressing = onboarded._replace(estimate="regression")
+        regressed, scores = self.predict_latents(regressing, held.latents, return_scores=True)
+        chosen = estimates.chosen_on_labelled(
+            self.estimate, regressed, scores, onboarded.rotations, held.rotations, symmetries
         )
-        return estimates.chosen_on_labelled(self.estimate, regressed, scores, onboarded.rotations, extra.rotations)
+        return None if chosen == self.estimate else chosen
 
     def estimate_for(self, onboarded: Onboarded) -> str:
         """The estimate ``predict`` uses for ``onboarded``: its own where onboarding chose one, else :attr:`estimate`."""
@@ -489,9 +493,10 @@ class Predictor:
         of each (adapt.query_views, encoded as queries are).
 
         ``extra_images`` (N, H, W, 3) with ``extra_rotations`` (N, 3, 3): more labelled views of the object
-        (renders of its mesh besides the references), for adaptation only: each step predicts some of them
+        (renders of its mesh besides the references), never references: each step predicts some of them
         from every reference instead of holding references out (adapt.ExtraViews). With ``extra_masks``
-        (N, H, W) each is shown as itself and as a query-like copy (adapt.query_views, one copy each).
+        (N, H, W) each is shown as itself and as a query-like copy (adapt.query_views, one copy each). Where
+        the references are dense enough, some choose the object's estimate instead (:meth:`onboard_latents`).
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
         by which every reference is also rolled in-plane by each of ``inplane.INPLANE_ANGLES_DEG``
@@ -643,7 +648,7 @@ class Predictor:
             query_encoder.apply,
             query_encoder.params,
             self.adapted_variables(onboarded),
-            onboarded._replace(estimate=None),  # a string, not an array: it goes in as a static flag
+            onboarded._replace(estimate=None),  # jit takes no str leaves: it is the static flag below
         )
         return map_in_chunks(
             lambda chunk: predict(chunk, return_attention, return_scores, self.estimate_for(onboarded)),
