@@ -556,6 +556,11 @@ def main(argv: list[str]) -> dict:
         adaptation_words += (
             f"; adapted on {how_many}other renders of each object (never its queries), as rendered and on photos"
         )
+        if predictor.estimate != "regression":
+            adaptation_words += (
+                "; where the references are dense, every 8th of their viewpoints held out to choose between "
+                "the estimate and the regression per object"
+            )
     body = (
         f"Checkpoint `{args.checkpoint}` (estimate: {predictor.estimate}; in-plane augmentation: {policy}, inplane.py; "
         f"test-time adaptation: {predictor.adapt_steps} steps at rate {predictor.adapt_learning_rate:g}, adapt.py"
