@@ -230,6 +230,12 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
             if args.extra_views is not None and predictor.estimate != "regression"
             else {}
         ),
+        # since session 44 an adapted segmenter also adapts on the extra views (Predictor.onboard)
+        **(
+            {"segmenter_adapts_on_extra_views": True}
+            if args.extra_views is not None and predictor.segmenter_adapt_steps
+            else {}
+        ),
     }
 
 

@@ -23,6 +23,7 @@ from effgrot_jax import segmenter_objective
 
 NAME = "segmenter_iou"
 TEST_SETS = ("procedural_test", "procedural_sphere_test", generalisation.DEV_MESHES)
+WORST = 3  # objects named per row
 
 
 def mask_errors(probabilities: np.ndarray, masks: np.ndarray) -> dict:
@@ -59,11 +60,11 @@ def main(argv: list[str]) -> dict:
         for background, shown in (("black", objects), ("photos", on_photos)):
             per_object = {o.name: mask_errors(predictor.foreground(s.images), o.masks) for o, s in zip(objects, shown)}
             mean = {key: float(np.mean([e[key] for e in per_object.values()])) for key in ("iou", "missed", "kept")}
-            worst = min(per_object, key=lambda n: per_object[n]["iou"])
+            worst = sorted(per_object, key=lambda n: per_object[n]["iou"])[:WORST]
             results[f"{name}, {background}"] = {"mean": mean, "per_object": per_object}
             rows.append(
                 [name, background, len(objects), f"{mean['iou']:.3f}", f"{100 * mean['missed']:.1f}",
-                 f"{100 * mean['kept']:.1f}", f"{worst} ({per_object[worst]['iou']:.3f})"]
+                 f"{100 * mean['kept']:.1f}", ", ".join(f"{n} ({per_object[n]['iou']:.3f})" for n in worst)]
             )  # fmt: skip
     body = (
         f"Checkpoint `{args.checkpoint}`; every view of each object (the references of generalisation.py's rows: "
@@ -71,7 +72,7 @@ def main(argv: list[str]) -> dict:
         "(probability > 0.5) with the true mask, mean over views and objects; missed: the share of the object's "
         "area predicted background; kept: background predicted foreground, as a share of the object's area.\n\n"
         + common.markdown_table(
-            ["test set", "background", "objects", "IoU", "missed (%)", "kept (%)", "worst object (IoU)"], rows
+            ["test set", "background", "objects", "IoU", "missed (%)", "kept (%)", f"worst {WORST} objects (IoU)"], rows
         )
     )
     title = "The segmenter against the true masks, per test set"

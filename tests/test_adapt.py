@@ -224,6 +224,21 @@ def test_onboarding_with_masks_adapts_the_segmenter_for_references_and_queries(t
         adapting.with_segmenter(wider).encode_queries(queries, obj)
 
 
+def test_the_segmenter_also_adapts_on_extra_views_with_masks(plain_segmenter_views):
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    adapting = _predictor().with_segmenter(seg).with_segmenter_adapt_steps(3).with_adapt_steps(1, 3e-3)
+    images, masks = _discs(4)
+    extra_images, extra_masks = _discs(5, seed=3)
+    extra = dict(extra_images=extra_images, extra_rotations=_rotations(5, seed=4))
+    on_both = adapting.onboard(images, _rotations(4), masks=masks, **extra, extra_masks=extra_masks).segmenter
+    both_images, both_masks = np.concatenate([images, extra_images]), np.concatenate([masks, extra_masks])
+    direct, _ = adapt.adapt_segmenter(seg, both_images, both_masks, adapting.segmenter_adapt_config)
+    chex.assert_trees_all_close(on_both, direct.variables, atol=1e-6)
+    on_references = adapting.onboard(images, _rotations(4), masks=masks, **extra).segmenter  # extra views without masks
+    references_only, _ = adapt.adapt_segmenter(seg, images, masks, adapting.segmenter_adapt_config)
+    chex.assert_trees_all_close(on_references, references_only.variables, atol=1e-6)
+
+
 def test_segmenter_adaptation_puts_references_where_the_shipped_segmenter_was_trained():
     from effgrot_jax.configs import segmenter_machined
 

@@ -487,8 +487,8 @@ class Predictor:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3); ``symmetries``: see
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
-        (adapt.adapt_segmenter, on the K views as given); the references (rolled copies included) and
-        later queries go through it. Where given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above
+        (adapt.adapt_segmenter, on the K views as given, and on the extra views with ``extra_masks``); the
+        references (rolled copies included) and later queries go through it. Where given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above
         zero, net adaptation predicts held-out references half the time from one of that many query-like copies
         of each (adapt.query_views, encoded as queries are).
 
@@ -520,7 +520,11 @@ class Predictor:
         adapted, encode, encode_queries = None, self._encode, self._encode_queries
         if with_masks:
             masks = self._resized_masks(masks)
-            adapted = self._adapted_segmenter(images, masks)
+            seg_images, seg_masks = images, masks[..., 0] > 0.5
+            if extra_masks is not None:  # renders of the mesh: more of the object's look to adapt on
+                seg_images = np.concatenate([seg_images, extra_images])
+                seg_masks = np.concatenate([seg_masks, extra_masks])
+            adapted = self._adapted_segmenter(seg_images, seg_masks)
         if adapted is not None:
             encode, encode_queries = (
                 encoders.make_batched_encode(self._with_segmenter_variables(encoder, adapted), BATCH_SIZE)
@@ -593,12 +597,12 @@ class Predictor:
         return adapt.ExtraViews(latents, labels)
 
     def _adapted_segmenter(self, images, masks) -> dict | None:
-        """The segmenter's variables fine-tuned on prepared images (K, S, S, 3) and masks (K, S, S, 3) float
-        at the crop size (on the views as given, not their rolled copies), or None without segmenter adaptation."""
+        """The segmenter's variables fine-tuned on prepared images (N, S, S, 3) and masks (N, S, S) bool at
+        the crop size (on the views as given, not their rolled copies), or None without segmenter adaptation."""
         if not self.segmenter_adapt_steps:
             return None
         config = self.segmenter_adapt_config
-        return adapt.adapt_segmenter(self.segmenter, _as_uint8(images), masks[..., 0] > 0.5, config)[0].variables
+        return adapt.adapt_segmenter(self.segmenter, _as_uint8(images), masks, config)[0].variables
 
     def _check_onboarded(self, onboarded, return_scores: bool) -> None:
         if not isinstance(onboarded, Onboarded):
