@@ -6,8 +6,8 @@
     ... [--inplane-aug never|always|auto]   # default: the model's policy (--model's predictor.json)
     ... [--model DIR] [--adapt-steps 200]   # the trained model (default: the shipped one, pretrained/general) and
                                             # its fine-tune on these references (adapt.py; default: the model's)
-    ... [--segmenter-adapt-steps 100]       # mesh: also fine-tune the segmenter on the references' renders and
-                                            # masks over training photos (adapt.adapt_segmenter; default: the model's)
+    ... [--segmenter-adapt-steps 100]       # mesh: also fine-tune the segmenter on the renders (references and
+                                            # --adapt-renders) and masks over training photos (adapt.adapt_segmenter)
     ... [--adapt-query-views 4]             # mesh: adapt the net on 4 query-like copies of each reference, cut out
                                             # by its mask onto training photos (adapt.query_views; default: the model's)
     ... [--adapt-renders 256]               # mesh: adapt the net on 256 more renders besides the references
@@ -30,10 +30,10 @@ references and crops too. Mesh references are rendered upright, so ``auto`` leav
 are; ``--inplane-aug always`` is for queries that will be seen with camera roll. With
 ``--adapt-steps N`` the net is fine-tuned N steps on the references (``effgrot_jax.adapt``) and the
 folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
-references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them first and the
-folder keeps it too; with ``--adapt-query-views V`` (a mesh's references too) the net's adaptation
-predicts each held-out reference half the time from itself and half the time from one of V copies of
-it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh; by default
+references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them and on the
+``--adapt-renders`` renders first and the folder keeps it too; with ``--adapt-query-views V`` (a mesh's
+references too) the net's adaptation predicts each held-out reference half the time from itself and half
+the time from one of V copies of it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh; by default
 :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without query-like copies) it renders N
 more views at random viewpoints in the same range, and each split of an adaptation step predicts 16 of
 them (drawn from the renders as rendered and as copies on training photos) from every reference instead
