@@ -33,8 +33,9 @@ folder keeps the adapted parameters with the references; with ``--segmenter-adap
 references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them and on the
 ``--adapt-renders`` renders first and the folder keeps it too; with ``--adapt-query-views V`` (a mesh's
 references too) the net's adaptation predicts each held-out reference half the time from itself and half
-the time from one of V copies of it put on training photos as a detector would crop it; with ``--adapt-renders N`` (a mesh; by default
-:data:`DEFAULT_ADAPT_RENDERS` where the net adapts without query-like copies) it renders N
+the time from one of V copies of it put on training photos as a detector would crop it; with
+``--adapt-renders N`` (a mesh; by default :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without
+query-like copies) it renders N
 more views at random viewpoints in the same range, and each split of an adaptation step predicts 16 of
 them (drawn from the renders as rendered and as copies on training photos) from every reference instead
 of holding references out; where the references are dense enough for the model's estimate to differ

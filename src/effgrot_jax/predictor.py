@@ -488,9 +488,10 @@ class Predictor:
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
         (adapt.adapt_segmenter, on the K views as given, and on the extra views with ``extra_masks``); the
-        references (rolled copies included) and later queries go through it. Where given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above
-        zero, net adaptation predicts held-out references half the time from one of that many query-like copies
-        of each (adapt.query_views, encoded as queries are).
+        references (rolled copies included) and later queries go through it. Where given and
+        :attr:`adapt_query_views` and :attr:`adapt_steps` are above zero, net adaptation predicts held-out
+        references half the time from one of that many query-like copies of each (adapt.query_views, encoded
+        as queries are).
 
         ``extra_images`` (N, H, W, 3) with ``extra_rotations`` (N, 3, 3): more labelled views of the object
         (renders of its mesh besides the references), never references: each step predicts some of them
