@@ -36,8 +36,8 @@ references too) the net's adaptation predicts each held-out reference half the t
 the time from one of V copies of it put on training photos as a detector would crop it; with
 ``--adapt-renders N`` (a mesh; by default :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without
 query-like copies) it renders N more views at random viewpoints in the same range, and each split of an
-adaptation step predicts 16 of them (drawn from the renders as rendered and as copies on training photos) from every reference instead
-of holding references out; where the references are dense enough for the model's estimate to differ
+adaptation step predicts 16 of them (drawn from the renders as rendered and as copies on training photos)
+from every reference instead of holding references out; where the references are dense enough for the model's estimate to differ
 from the regression (64 on the tabletop band), every 8th of those viewpoints is held out of adaptation
 and the object answers by the regression where that is right on more of them (``Predictor.onboard_latents``). A symmetric object (a brick, a can) looks the
 same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
