@@ -549,9 +549,12 @@ def main(argv: list[str]) -> dict:
     }[args.photo_split]
     adaptation_words = ""
     if predictor.segmenter_adapt_steps:
-        adaptation_words = (
-            f"; segmenter adaptation: {predictor.segmenter_adapt_steps} steps on the references and their masks"
+        on_what = (
+            "the references, the other renders and their masks"
+            if args.extra_views is not None
+            else "the references and their masks"
         )
+        adaptation_words = f"; segmenter adaptation: {predictor.segmenter_adapt_steps} steps on {on_what}"
     if predictor.adapt_query_views:
         copies = predictor.adapt_query_views
         adaptation_words += (

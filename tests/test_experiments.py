@@ -994,7 +994,7 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     assert [row[1] for row in table[1:]] == ["black", "photos"] * len(segmenter_iou.TEST_SETS)
     first_row = results[f"{segmenter_iou.TEST_SETS[0]}, black"]["per_object"]
     named = [cell.split(" (")[0] for cell in table[1][-1].split(", ")]
-    assert named == sorted(first_row, key=lambda name: first_row[name]["iou"])  # the worst first, 2 < WORST objects
+    assert named == sorted(first_row, key=lambda name: first_row[name]["iou"])[: segmenter_iou.WORST]  # the worst first
 
 
 def test_cpu_floors_convolution_as_nine_dots_is_the_convolution():

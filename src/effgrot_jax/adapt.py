@@ -336,9 +336,9 @@ def _segmenter_step(widths, learning_rate, variables, opt_state, images, masks):
 
 
 def adapt_segmenter(seg: seg_lib.Segmenter, images, masks, config: SegmenterAdaptConfig | None = None):
-    """``seg`` after ``config.steps`` steps on one object's references: images (K, S, S, 3) uint8 and
-    their masks (K, S, S) bool (the object's pixels). Returns ``(segmenter, losses (steps,) numpy)``; the
-    segmenter keeps ``seg``'s settings. Deterministic for a given ``config.seed``."""
+    """``seg`` after ``config.steps`` steps on one object's labelled views (its references, and renders
+    besides them): images (N, S, S, 3) uint8 and their masks (N, S, S) bool (the object's pixels). Returns
+    ``(segmenter, losses (steps,) numpy)``; the segmenter keeps ``seg``'s settings. Deterministic for a given ``config.seed``."""
     config = SegmenterAdaptConfig() if config is None else config
     check_segmenter_config(config)
     objects, masks = _cut_out_views("adapt_segmenter", images, masks)

@@ -37,10 +37,10 @@ the time from one of V copies of it put on training photos as a detector would c
 ``--adapt-renders N`` (a mesh; by default :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without
 query-like copies) it renders N more views at random viewpoints in the same range, and each split of an
 adaptation step predicts 16 of them (drawn from the renders as rendered and as copies on training photos)
-from every reference instead of holding references out; where the references are dense enough for the model's estimate to differ
-from the regression (64 on the tabletop band), every 8th of those viewpoints is held out of adaptation
-and the object answers by the regression where that is right on more of them (``Predictor.onboard_latents``). A symmetric object (a brick, a can) looks the
-same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
+from every reference instead of holding references out; where the references are dense enough for the model's
+estimate to differ from the regression (64 on the tabletop band), every 8th of those viewpoints is held out of
+adaptation and the object answers by the regression where that is right on more of them
+(``Predictor.onboard_latents``). A symmetric object (a brick, a can) looks the same in poses ``R`` and ``R @ S``: ``--symmetries FILE`` (one entry of BOP's models_info.json,
 ``symmetries_discrete`` / ``symmetries_continuous`` in the object's frame) or, for a mesh,
 ``--find-symmetries`` (``data_gen.symmetries``: the turns whose renders look the same) labels the
 references by their equivalents nearest the identity (``Predictor.onboard``), and predictions are
@@ -281,8 +281,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--segmenter-adapt-steps",
         type=int,
         default=None,
-        help="mesh: fine-tune the segmenter this many steps on the references' renders and masks first "
-        "(adapt.adapt_segmenter; 0: none; default: the model's)",
+        help="mesh: fine-tune the segmenter this many steps on the renders (references and --adapt-renders) and "
+        "their masks first (adapt.adapt_segmenter; 0: none; default: the model's)",
     )
     parser.add_argument(
         "--adapt-query-views",

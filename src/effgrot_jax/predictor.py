@@ -13,7 +13,8 @@ CLIs) goes through it.
     predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
     predictor.adapt_steps                               # onboard fine-tunes the net on the references (adapt.py)
     obj = predictor.onboard(ref_images, ref_rotations, masks=ref_masks)  # masks (K, H, W): with segmenter_adapt_steps,
-                                                        # the segmenter is fine-tuned on them first (adapt.adapt_segmenter);
+                                                        # the segmenter is fine-tuned on them (and on extra views
+                                                        # with extra_masks) first (adapt.adapt_segmenter);
                                                         # with adapt_query_views, the net adapts on query-like
                                                         # copies (adapt.query_views)
     obj = predictor.onboard(ref_images, ref_rotations, extra_images=views, extra_rotations=R, extra_masks=masks)
@@ -164,7 +165,8 @@ class Predictor:
     references (:mod:`effgrot_jax.adapt`) and the onboarded object carries its own parameters;
     ``adapt_learning_rate``: the rate of those steps; both are read from :attr:`adapt_config` (adapt.AdaptConfig).
     ``segmenter_adapt_steps``: above zero, :meth:`onboard` given the references' masks first fine-tunes the
-    segmenter that many steps on them (adapt.adapt_segmenter, :attr:`segmenter_adapt_config`)."""
+    segmenter that many steps on them and on any extra views with masks (adapt.adapt_segmenter,
+    :attr:`segmenter_adapt_config`)."""
 
     def __init__(
         self,
@@ -487,11 +489,11 @@ class Predictor:
         """References from images (K, H, W, 3) and their rotations (K, 3, 3); ``symmetries``: see
         :meth:`onboard_latents`. ``masks`` (K, H, W), the object's pixels in each image: where given and
         :attr:`segmenter_adapt_steps` is above zero, the segmenter is first fine-tuned on them
-        (adapt.adapt_segmenter, on the K views as given, and on the extra views with ``extra_masks``); the
-        references (rolled copies included) and later queries go through it. Where given and
-        :attr:`adapt_query_views` and :attr:`adapt_steps` are above zero, net adaptation predicts held-out
-        references half the time from one of that many query-like copies of each (adapt.query_views, encoded
-        as queries are).
+        (adapt.adapt_segmenter, on the K views as given, and on the extra views with ``extra_masks``; without
+        ``masks`` it is not adapted); the references (rolled copies included) and later queries go through it. Where
+        given and :attr:`adapt_query_views` and :attr:`adapt_steps` are above zero, net adaptation predicts held-out
+        references half the time from one of that many query-like copies of each (adapt.query_views, encoded as
+        queries are).
 
         ``extra_images`` (N, H, W, 3) with ``extra_rotations`` (N, 3, 3): more labelled views of the object
         (renders of its mesh besides the references), never references: each step predicts some of them
