@@ -70,6 +70,7 @@ def main(argv: list[str]) -> list[list]:
     segmenter_steps, copies = args.segmenter_adapt_steps, args.adapt_query_views
     both = adapted.with_segmenter_adapt_steps(segmenter_steps).with_adapt_query_views(copies)
     both = both if both.uses_masks else None
+    both_on_extra = both is not None and args.extra_views and not copies  # extra views replace query-like copies
     size = predictor.crop_size
     yy, xx = np.mgrid[:size, :size] - (size - 1) / 2.0
     disc = np.hypot(yy, xx) < 0.35 * size
@@ -93,6 +94,9 @@ def main(argv: list[str]) -> list[list]:
                     extra_masks=np.repeat(disc[None], n, 0),
                 )
                 calls.append(functools.partial(adapted.onboard, images, ref_rotations, **extra))
+                if both_on_extra:
+                    masks = np.repeat(disc[None], k, 0)
+                    calls.append(functools.partial(both.onboard, images, ref_rotations, masks=masks, **extra))
             seconds = [np.median(ms) / 1e3 for ms in benchmark.interleaved_ms(calls, args.repeats, 1, 1)]
             rows.append([layout, k, onboarded, *(f"{s:.2f}" for s in seconds)])
             print(rows[-1], flush=True)
@@ -106,6 +110,8 @@ def main(argv: list[str]) -> list[list]:
         header.append(f"s, {steps} adaptation steps{with_masks}")
     if args.extra_views:
         header.append(f"s, {steps} adaptation steps on {args.extra_views} extra views")
+    if both_on_extra:
+        header.append(f"s, {steps} adaptation steps on {args.extra_views} extra views{with_masks}")
     body = (
         f"Checkpoint `{args.checkpoint}` (in-plane policy {predictor.inplane_aug}), on {os.cpu_count()} CPU cores,"
         f" median of {args.repeats} onboardings after one to compile, random images.\n\n"

@@ -820,7 +820,7 @@ def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(works
         generalisation.main(args)
 
 
-def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, trained):
+def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, trained, tmp_path):
     args = ["--checkpoint", str(trained), "--refs", "4", "--repeats", "1", *outputs(workspace)]
     with pytest.raises(ValueError, match="adapts 0 steps"):
         script("onboard_cost").main(args)
@@ -841,6 +841,18 @@ def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, 
     assert len(row) == 6 and all(float(seconds) > 0 for seconds in row[3:])
     ((header, _),) = section_tables(workspace, "onboard_cost_extra_views_5_tabletop")
     assert header[-1] == "s, 2 adaptation steps on 5 extra views"
+    widths = (4, 8)
+    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
+    predictor.load(trained).with_segmenter(seg).save(tmp_path / "with_segmenter")
+    segmenting = [*rendered[2:], "--checkpoint", str(tmp_path / "with_segmenter"), "--segmenter-adapt-steps", "1"]
+    (row,) = script("onboard_cost").main(segmenting)  # a column for the segmenter alone and one beside the renders
+    assert len(row) == 8 and all(float(seconds) > 0 for seconds in row[3:])
+    ((header, _),) = section_tables(workspace, "onboard_cost_segmenter_adapt_1_extra_views_5_tabletop")
+    assert header[-3:] == [
+        "s, 2 adaptation steps after 1 segmenter steps",
+        "s, 2 adaptation steps on 5 extra views",
+        "s, 2 adaptation steps on 5 extra views after 1 segmenter steps",
+    ]
 
 
 def test_onboard_cost_rotations_are_upright_only_on_the_tabletop():
