@@ -83,9 +83,10 @@ def main(argv: list[str]) -> list[list]:
             ref_rotations = reference_rotations(k, elevation_deg, roll_deg, seed=k)
             images = rng.random((k, size, size, 3), np.float32)
             onboarded = len(plain.reference_views(images, ref_rotations)[1])
+            ref_masks = np.repeat(disc[None], k, 0)
             calls = [functools.partial(p.onboard, images, ref_rotations) for p in (plain, adapted)]
             if both is not None:
-                calls.append(functools.partial(both.onboard, images, ref_rotations, masks=np.repeat(disc[None], k, 0)))
+                calls.append(functools.partial(both.onboard, images, ref_rotations, masks=ref_masks))
             if args.extra_views:
                 n = args.extra_views
                 extra = dict(
@@ -95,8 +96,7 @@ def main(argv: list[str]) -> list[list]:
                 )
                 calls.append(functools.partial(adapted.onboard, images, ref_rotations, **extra))
                 if both_on_extra:
-                    masks = np.repeat(disc[None], k, 0)
-                    calls.append(functools.partial(both.onboard, images, ref_rotations, masks=masks, **extra))
+                    calls.append(functools.partial(both.onboard, images, ref_rotations, masks=ref_masks, **extra))
             seconds = [np.median(ms) / 1e3 for ms in benchmark.interleaved_ms(calls, args.repeats, 1, 1)]
             rows.append([layout, k, onboarded, *(f"{s:.2f}" for s in seconds)])
             print(rows[-1], flush=True)
