@@ -1009,6 +1009,49 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     assert named == sorted(first_row, key=lambda name: first_row[name]["iou"])[: segmenter_iou.WORST]  # the worst first
 
 
+def test_segmenter_iou_adapts_the_segmenter_as_onboarding_does_and_scores_the_held_out_views(
+    workspace, trained, tmp_path
+):
+    segmenter_iou = script("segmenter_iou")
+    widths = (4, 8)
+    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
+    model = tmp_path / "with"
+    predictor.load(trained).with_segmenter(seg).save(model)
+    root = tmp_path / "data"
+    root.mkdir()
+    for name in ("procedural_test", "procedural_test_extra"):
+        (root / name).symlink_to(workspace["test"])
+    common_args = ["--checkpoint", str(model), "--data-root", str(root), "--test-sets", "procedural_test"]
+    adapting = [*common_args, "--max-objects", "1", "--segmenter-adapt-steps", "2", "--refs", "4"]
+    with pytest.raises(ValueError, match="give --segmenter-adapt-steps"):
+        segmenter_iou.main([*common_args, "--extra-views"])
+    with pytest.raises(ValueError, match="unknown"):
+        segmenter_iou.main([*common_args[:-1], "procedural"])
+    results = segmenter_iou.main([*adapting, *outputs(workspace)])
+    assert sorted(results) == ["procedural_test, black", "procedural_test, photos"]
+
+    first = common.load_test_objects(str(workspace["test"]), "test", 32, 1)[0]
+    ref_idx, query_idx = protocol.split_references(first.rotations, 4)
+    adapting_model = predictor.load(model).with_segmenter_adapt_steps(2)
+    onboarded = adapting_model.onboard(first.images[ref_idx], first.rotations[ref_idx], masks=first.masks[ref_idx])
+    adapted = adapting_model.with_segmenter(seg._replace(variables=onboarded.segmenter))
+    scored = results["procedural_test, black"]
+    truth = first.masks[query_idx]
+    assert scored["adapted"]["per_object"][first.name] == segmenter_iou.mask_errors(
+        adapted.foreground(first.images[query_idx]), truth
+    )
+    assert scored["shipped"]["per_object"][first.name] == segmenter_iou.mask_errors(
+        adapting_model.foreground(first.images[query_idx]), truth
+    )
+    (table,) = section_tables(workspace, "segmenter_iou_adapt_2")
+    assert [row[1] for row in table[1:]] == ["black", "photos"]
+    assert table[1][3:5] == [f"{scored[key]['mean']['iou']:.3f}" for key in ("shipped", "adapted")]
+
+    with_renders = segmenter_iou.main([*adapting, "--extra-views", *outputs(workspace)])
+    assert with_renders["procedural_test, black"]["shipped"] == scored["shipped"]
+    section_tables(workspace, "segmenter_iou_adapt_2_extra_views")
+
+
 def test_cpu_floors_convolution_as_nine_dots_is_the_convolution():
     cpu_floors = script("cpu_floors")
     rng = np.random.default_rng(0)
