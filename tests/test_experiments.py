@@ -973,6 +973,19 @@ def test_mask_ceiling_puts_views_on_black_and_centres_them(workspace, trained, t
     assert len(table) == 1 + len(results)
 
 
+def with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets):
+    """(a random segmenter, the trained model saved with it, a data root whose ``test_sets`` are the test split)."""
+    widths = (4, 8)
+    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
+    model = tmp_path / "with"
+    predictor.load(trained).with_segmenter(seg).save(model)
+    root = tmp_path / "data"
+    root.mkdir()
+    for name in test_sets:
+        (root / name).symlink_to(workspace["test"])
+    return seg, model, root
+
+
 def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set(workspace, trained, tmp_path):
     segmenter_iou = script("segmenter_iou")
     truth = np.zeros((1, 4, 4), np.float32)
@@ -986,14 +999,7 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     predictor.load(trained).save(without)
     with pytest.raises(ValueError, match="has no segmenter"):
         segmenter_iou.main(["--checkpoint", str(without)])
-    widths = (4, 8)
-    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
-    model = tmp_path / "with"
-    predictor.load(trained).with_segmenter(seg).save(model)
-    root = tmp_path / "data"
-    root.mkdir()
-    for name in segmenter_iou.TEST_SETS:
-        (root / name).symlink_to(workspace["test"])
+    _, model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, segmenter_iou.TEST_SETS)
     results = segmenter_iou.main(["--checkpoint", str(model), "--data-root", str(root), *outputs(workspace)])
     assert len(results) == 2 * len(segmenter_iou.TEST_SETS)
     for result in results.values():
@@ -1013,14 +1019,8 @@ def test_segmenter_iou_adapts_the_segmenter_as_onboarding_does_and_scores_the_he
     workspace, trained, tmp_path
 ):
     segmenter_iou = script("segmenter_iou")
-    widths = (4, 8)
-    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
-    model = tmp_path / "with"
-    predictor.load(trained).with_segmenter(seg).save(model)
-    root = tmp_path / "data"
-    root.mkdir()
-    for name in ("procedural_test", "procedural_test_extra"):
-        (root / name).symlink_to(workspace["test"])
+    test_sets = ("procedural_test", "procedural_test_extra")
+    seg, model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets)
     common_args = ["--checkpoint", str(model), "--data-root", str(root), "--test-sets", "procedural_test"]
     adapting = [*common_args, "--max-objects", "1", "--segmenter-adapt-steps", "2", "--refs", "4"]
     with pytest.raises(ValueError, match="give --segmenter-adapt-steps"):
