@@ -261,6 +261,18 @@ def first_views(views, count: int | None):
     )
 
 
+def other_renders(folder: Path, objects, crop_size: int, count: int | None) -> dict:
+    """``{object name: ObjectViews}``: the first ``count`` (all if None) renders of each of ``objects`` in
+    ``folder`` (an :data:`EXTRA_VIEWS` test set); ValueError naming the objects it has none of."""
+    names = {obj.name for obj in objects}
+    extras = common.load_test_objects(str(folder), "test", crop_size, None)
+    found = {o.name: first_views(o, count) for o in extras if o.name in names}
+    missing = sorted(names - set(found))
+    if missing:
+        raise ValueError(f"--extra-views: {folder} has no renders of {missing}")
+    return found
+
+
 def run_paths(args) -> dict:
     """Where the results came from (kept beside the settings; a resumed run need not match them)."""
     return {
@@ -506,16 +518,9 @@ def main(argv: list[str]) -> dict:
             objects, condition.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black
         )
         extra_views = None
-        if args.extra_views is not None:
-            extras = common.load_test_objects(
-                str(folders[EXTRA_VIEWS[condition.data]]), "test", predictor.crop_size, None
-            )
-            names = {obj.name for obj in objects}
+        if args.extra_views is not None:  # before any object runs
             count = None if args.extra_views == ALL_EXTRA_VIEWS else args.extra_views
-            extra_views = {o.name: first_views(o, count) for o in extras if o.name in names}
-            missing = sorted(names - set(extra_views))
-            if missing:  # before any object runs
-                raise ValueError(f"--extra-views: {folders[EXTRA_VIEWS[condition.data]]} has no renders of {missing}")
+            extra_views = other_renders(folders[EXTRA_VIEWS[condition.data]], objects, predictor.crop_size, count)
 
         def save(errors, label=condition.label, symmetries=symmetries):
             unfinished[label] = Unfinished(symmetries, errors)

@@ -22,7 +22,7 @@ from conftest import write_renders
 from data_gen import api as data_gen_api
 from data_gen.__main__ import parser, settings_from_args
 from data_gen.meshes import find_meshes
-from effgrot_jax import checkpoint, inplane, predictor, protocol, rotations, segmenter
+from effgrot_jax import adapt, checkpoint, inplane, predictor, protocol, rotations, segmenter
 from effgrot_jax.datasets.types import ObjectViews
 
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "experiments"
@@ -1018,37 +1018,49 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
 def test_segmenter_iou_adapts_the_segmenter_as_onboarding_does_and_scores_the_held_out_views(
     workspace, trained, tmp_path
 ):
-    segmenter_iou = script("segmenter_iou")
+    segmenter_iou, generalisation = script("segmenter_iou"), script("generalisation")
     test_sets = ("procedural_test", "procedural_test_extra")
-    seg, model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets)
+    _, model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets)
     common_args = ["--checkpoint", str(model), "--data-root", str(root), "--test-sets", "procedural_test"]
     adapting = [*common_args, "--max-objects", "1", "--segmenter-adapt-steps", "2", "--refs", "4"]
     with pytest.raises(ValueError, match="give --segmenter-adapt-steps"):
         segmenter_iou.main([*common_args, "--extra-views"])
-    with pytest.raises(ValueError, match="unknown"):
-        segmenter_iou.main([*common_args[:-1], "procedural"])
+    with pytest.raises(ValueError, match="each once"):
+        segmenter_iou.main([*common_args, "--test-sets", "procedural_test,procedural_test"])
+    with pytest.raises(ValueError, match="leave views to score"):
+        segmenter_iou.main([*adapting, "--refs", "100000"])
     results = segmenter_iou.main([*adapting, *outputs(workspace)])
     assert sorted(results) == ["procedural_test, black", "procedural_test, photos"]
 
-    first = common.load_test_objects(str(workspace["test"]), "test", 32, 1)[0]
-    ref_idx, query_idx = protocol.split_references(first.rotations, 4)
     adapting_model = predictor.load(model).with_segmenter_adapt_steps(2)
+    first = common.load_test_objects(str(workspace["test"]), "test", adapting_model.crop_size, 1)[0]
+    on_photos = generalisation.condition_objects([first], True, 0.0, 0)[0]
+    ref_idx, query_idx = protocol.split_references(first.rotations, 4)
     onboarded = adapting_model.onboard(first.images[ref_idx], first.rotations[ref_idx], masks=first.masks[ref_idx])
-    adapted = adapting_model.with_segmenter(seg._replace(variables=onboarded.segmenter))
-    scored = results["procedural_test, black"]
+    adapted = adapting_model.with_segmenter(adapting_model.segmenter._replace(variables=onboarded.segmenter))
     truth = first.masks[query_idx]
-    assert scored["adapted"]["per_object"][first.name] == segmenter_iou.mask_errors(
-        adapted.foreground(first.images[query_idx]), truth
-    )
-    assert scored["shipped"]["per_object"][first.name] == segmenter_iou.mask_errors(
-        adapting_model.foreground(first.images[query_idx]), truth
-    )
+    for background, queries in (("black", first.images), ("photos", on_photos.query_images)):
+        scored = results[f"procedural_test, {background}"]
+        for which, scorer in (("shipped", adapting_model), ("adapted", adapted)):
+            expected = segmenter_iou.mask_errors(scorer.foreground(queries[query_idx]), truth)
+            assert scored[which]["per_object"][first.name] == expected
     (table,) = section_tables(workspace, "segmenter_iou_adapt_2")
     assert [row[1] for row in table[1:]] == ["black", "photos"]
-    assert table[1][3:5] == [f"{scored[key]['mean']['iou']:.3f}" for key in ("shipped", "adapted")]
+    black = results["procedural_test, black"]
+    assert table[1][3:5] == [f"{black[which]['mean']['iou']:.3f}" for which in ("shipped", "adapted")]
 
     with_renders = segmenter_iou.main([*adapting, "--extra-views", *outputs(workspace)])
-    assert with_renders["procedural_test, black"]["shipped"] == scored["shipped"]
+    (renders,) = common.load_test_objects(str(workspace["test"]), "test", adapting_model.crop_size, 1)
+    on_both, _ = adapt.adapt_segmenter(
+        adapting_model.segmenter,
+        np.concatenate([first.images[ref_idx], renders.images]),
+        np.concatenate([first.masks[ref_idx], renders.masks]),
+        adapting_model.segmenter_adapt_config,
+    )
+    expected = segmenter_iou.mask_errors(
+        adapting_model.with_segmenter(on_both).foreground(first.images[query_idx]), truth
+    )
+    assert with_renders["procedural_test, black"]["adapted"]["per_object"][first.name] == expected
     section_tables(workspace, "segmenter_iou_adapt_2_extra_views")
 
 
