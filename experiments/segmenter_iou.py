@@ -187,9 +187,7 @@ def adapted_main(args, argv, predictor, shown) -> dict:
                  f"{100 * adapted['mean']['missed']:.1f}", f"{100 * adapted['mean']['kept']:.1f}",
                  worst_named(adapted["per_object"], shipped["per_object"])]
             )  # fmt: skip
-    on_what = f"its K = {k} FPS references" + (
-        " and the test set's other renders of it (on black, with their masks)" if args.extra_views else ""
-    )
+    on_what = f"its K = {k} FPS references" + (" and the test set's other renders of it" if args.extra_views else "")
     body = (
         f"Checkpoint `{args.checkpoint}`; each object's segmenter adapted {args.segmenter_adapt_steps} steps on "
         f"{on_what} (cut out by their masks, so their background does not matter), as `Predictor.onboard` adapts it, "
