@@ -974,7 +974,7 @@ def test_mask_ceiling_puts_views_on_black_and_centres_them(workspace, trained, t
 
 
 def with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets):
-    """(a random segmenter, the trained model saved with it, a data root whose ``test_sets`` are the test split)."""
+    """(the trained model saved with a random segmenter, a data root whose ``test_sets`` are the test split)."""
     widths = (4, 8)
     seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, 32))
     model = tmp_path / "with"
@@ -983,7 +983,7 @@ def with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets):
     root.mkdir()
     for name in test_sets:
         (root / name).symlink_to(workspace["test"])
-    return seg, model, root
+    return model, root
 
 
 def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set(workspace, trained, tmp_path):
@@ -999,7 +999,7 @@ def test_segmenter_iou_scores_masks_and_measures_a_models_segmenter_per_test_set
     predictor.load(trained).save(without)
     with pytest.raises(ValueError, match="has no segmenter"):
         segmenter_iou.main(["--checkpoint", str(without)])
-    _, model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, segmenter_iou.TEST_SETS)
+    model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, segmenter_iou.TEST_SETS)
     results = segmenter_iou.main(["--checkpoint", str(model), "--data-root", str(root), *outputs(workspace)])
     assert len(results) == 2 * len(segmenter_iou.TEST_SETS)
     for result in results.values():
@@ -1020,7 +1020,7 @@ def test_segmenter_iou_adapts_the_segmenter_as_onboarding_does_and_scores_the_he
 ):
     segmenter_iou, generalisation = script("segmenter_iou"), script("generalisation")
     test_sets = ("procedural_test", "procedural_test_extra")
-    _, model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets)
+    model, root = with_a_segmenter_and_test_sets(workspace, trained, tmp_path, test_sets)
     common_args = ["--checkpoint", str(model), "--data-root", str(root), "--test-sets", "procedural_test"]
     adapting = [*common_args, "--max-objects", "1", "--segmenter-adapt-steps", "2", "--refs", "4"]
     with pytest.raises(ValueError, match="give --segmenter-adapt-steps"):
