@@ -21,6 +21,12 @@ Rows run side by side (``--only``, each into its own ``--out-json``) come togeth
         --merge ~/runs/black.json ~/runs/photos.json
 
 Two such files (two checkpoints) are compared object by object by ``compare_results.py``.
+
+With ``--references-on-black`` (references as rendered from a mesh, ``onboard --mesh``) a test set's black
+row and photo row onboard the same references: run together, each object is onboarded once for both:
+
+    python experiments/generalisation.py --checkpoint CKPT --references-on-black \
+        --only 'dev meshes, tabletop, black;dev meshes, tabletop, photos'
 """
 
 from __future__ import annotations
@@ -376,7 +382,7 @@ def _arrays(tree: dict) -> dict:
 
 def condition_errors(
     predictor,
-    objects,
+    objects: dict,
     refs: list[int],
     inplane_aug,
     errors: dict,
@@ -384,20 +390,53 @@ def condition_errors(
     onboard_symmetries: bool = False,
     extra_views: dict | None = None,
 ) -> dict:
-    """:func:`protocol.per_query_errors` of ``objects``, object by object: those ``errors`` already
-    holds are kept, and ``save(errors)`` runs after each new one; ``extra_views``: see per_query_errors."""
-    errors = {k: dict(errors.get(k, {})) for k in refs}
-    for number, obj in enumerate(objects):
-        if all(obj.name in errors[k] for k in refs):
+    """:func:`protocol.per_query_errors` of conditions onboarded alike (:func:`onboarding_groups`), object by
+    object: ``objects`` ``{label: objects}``, the same objects in the same order; the first label's are
+    onboarded and every other's queries are predicted by that onboarding (:func:`protocol.twin_predictions`).
+    Returns ``{label: errors}``: those ``errors`` (the same form) already holds are kept, an object is
+    onboarded where any label lacks it, and ``save(errors)`` runs after each; ``extra_views``: see
+    per_query_errors."""
+    labels = list(objects)
+    errors = {label: {k: dict(errors.get(label, {}).get(k, {})) for k in refs} for label in labels}
+    onboarded_label, twin_labels = labels[0], labels[1:]
+    for number, obj in enumerate(objects[onboarded_label]):
+        if all(obj.name in errors[label][k] for label in labels for k in refs):
             continue
+
+        def predict_twins(name, k, predictions, number=number):
+            for label in twin_labels:
+                twin = objects[label][number]
+                twin_predictions = protocol.twin_predictions(predictor, predictions, twin, k)
+                errors[label][k][name] = protocol.query_errors(predictor, twin_predictions, twin)
+
         found = protocol.per_query_errors(
-            predictor, [obj], refs, inplane_aug, onboard_symmetries=onboard_symmetries, extra_views=extra_views
+            predictor,
+            [obj],
+            refs,
+            inplane_aug,
+            onboard_symmetries=onboard_symmetries,
+            on_predictions=predict_twins,
+            extra_views=extra_views,
         )
         for k, by_object in found.items():
-            errors[k].update(by_object)
+            errors[onboarded_label][k].update(by_object)
         save(errors)
-        print(f"  [{number + 1}/{len(objects)}] {obj.name}", file=sys.stderr, flush=True)
+        print(f"  [{number + 1}/{len(objects[onboarded_label])}] {obj.name}", file=sys.stderr, flush=True)
     return errors
+
+
+def onboarding_groups(conditions: list[Condition], references_on_black: bool) -> list[list[Condition]]:
+    """The conditions, in order, grouped by how their objects are onboarded: with ``references_on_black``
+    a test set's black row and its photo row onboard the same references (on black, with the same masks and
+    renders), so that the photo row's queries are predicted by the black row's onboarding; else one each."""
+    groups = []
+    for condition in conditions:
+        shared = next((g for g in groups if references_on_black and g[0].data == condition.data), None)
+        if shared is None:
+            groups.append([condition])
+        else:
+            shared.append(condition)
+    return [sorted(group, key=lambda c: c.photos) for group in groups]
 
 
 def main(argv: list[str]) -> dict:
@@ -501,29 +540,36 @@ def main(argv: list[str]) -> dict:
         files.write_text_atomic(args.out_json, json.dumps(record, indent=1))
 
     results = {}
-    for condition in conditions:
-        print(f"== {condition.label}", file=sys.stderr)
-        if condition.label in done:
-            results[condition.label] = done[condition.label]
-            print("reused (--out-json with --resume, or --merge)", file=sys.stderr)
+    for group in onboarding_groups(conditions, args.references_on_black):
+        for condition in group:
+            if condition.label in done:
+                print(f"== {condition.label}\nreused (--out-json with --resume, or --merge)", file=sys.stderr)
+                results[condition.label] = done[condition.label]
+        group = [c for c in group if c.label not in done]
+        if not group:
             continue
-        symmetries = symmetries_digest(folders[condition.data])
-        resumed = unfinished.get(condition.label)
-        if resumed is not None and resumed.symmetries != symmetries:
-            print("its test set's symmetries changed: its finished objects computed again", file=sys.stderr)
-            del unfinished[condition.label]
-            resumed = None
-        objects = common.load_test_objects(str(folders[condition.data]), "test", predictor.crop_size, args.max_objects)
-        objects = condition_objects(
-            objects, condition.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black
-        )
+        print("== " + "\n== ".join(c.label for c in group), file=sys.stderr)
+        data = group[0].data
+        symmetries = symmetries_digest(folders[data])
+        for condition in group:
+            resumed = unfinished.get(condition.label)
+            if resumed is not None and resumed.symmetries != symmetries:
+                print(f"{condition.label}: its test set's symmetries changed: computed again", file=sys.stderr)
+                del unfinished[condition.label]
+        loaded = common.load_test_objects(str(folders[data]), "test", predictor.crop_size, args.max_objects)
+        objects = {
+            c.label: condition_objects(
+                loaded, c.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black
+            )
+            for c in group
+        }
         extra_views = None
         if args.extra_views is not None:  # before any object runs
             count = None if args.extra_views == ALL_EXTRA_VIEWS else args.extra_views
-            extra_views = other_renders(folders[EXTRA_VIEWS[condition.data]], objects, predictor.crop_size, count)
+            extra_views = other_renders(folders[EXTRA_VIEWS[data]], loaded, predictor.crop_size, count)
 
-        def save(errors, label=condition.label, symmetries=symmetries):
-            unfinished[label] = Unfinished(symmetries, errors)
+        def save(errors, symmetries=symmetries):
+            unfinished.update({label: Unfinished(symmetries, found) for label, found in errors.items()})
             write_record()
 
         errors = condition_errors(
@@ -531,18 +577,19 @@ def main(argv: list[str]) -> dict:
             objects,
             refs,
             args.inplane_aug,
-            resumed.errors if resumed is not None else {},
+            {label: found.errors for label, found in unfinished.items() if label in objects},
             save,
             args.onboard_symmetries,
             extra_views,
         )
-        results[condition.label] = {
-            **protocol.results_of_errors(predictor, errors, args.inplane_aug),
-            "symmetries": symmetries,
-        }
+        for condition in group:
+            results[condition.label] = {
+                **protocol.results_of_errors(predictor, errors[condition.label], args.inplane_aug),
+                "symmetries": symmetries,
+            }
+            done[condition.label] = results[condition.label]
+            unfinished.pop(condition.label, None)
         print(table(results, refs), file=sys.stderr)
-        done[condition.label] = results[condition.label]
-        unfinished.pop(condition.label, None)
         write_record()
     if args.merge:  # the merged rows are written even where none of them ran
         write_record()

@@ -137,6 +137,24 @@ def test_per_query_errors_match_oracle_definition(tiny_setup):
     assert errors[4]["obj0"]["model"].shape == (16,)
 
 
+def test_twin_predictions_predict_other_queries_with_the_same_onboarding(tiny_setup):
+    """An object with other query crops (and the same references) is predicted from the first one's
+    onboarding as it would be onboarding it afresh."""
+    trained, encoder, objects = tiny_setup
+    obj = objects[0]
+    twin = obj._replace(query_images=np.ascontiguousarray(obj.images[:, ::-1]))  # other crops, same references
+    first = protocol.object_predictions(trained, obj, 4)
+    from_first = protocol.twin_predictions(trained, first, twin, 4)
+    afresh = protocol.object_predictions(trained, twin, 4)
+    for key in ("model", "oracle", "latent_nn", "query_rotations", "ref_rotations"):
+        np.testing.assert_allclose(from_first[key], afresh[key], atol=1e-5)
+    assert not np.allclose(from_first["model"], first["model"], atol=1e-3)  # its own queries, not the first's
+    errors = protocol.query_errors(trained, from_first, twin)
+    np.testing.assert_allclose(
+        errors["model"], protocol.per_query_errors(trained, [twin], [4])[4]["obj0"]["model"], atol=1e-4
+    )
+
+
 def test_a_net_with_a_retrieval_head_adds_the_retrieval_method(tiny_setup):
     trained, encoder, objects = tiny_setup
     net = trained.net.clone(retrieval_dim=8)

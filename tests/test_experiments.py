@@ -899,6 +899,34 @@ def test_references_on_black_keep_their_renders_and_the_queries_of_the_photo_row
         assert not np.array_equal(photo.images, obj.images)
 
 
+def test_references_on_black_onboard_the_black_row_and_the_photo_row_once(workspace, trained, tmp_path, monkeypatch):
+    """With ``--references-on-black`` a test set's black row and photo row share their references: each
+    object is onboarded once for both, and each row equals the row run alone; killed between objects, both
+    rows resume at the same object."""
+    generalisation = script("generalisation")
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4")
+    args = [*args, "--references-on-black"]
+    black, photos = "procedural, tabletop, black", "procedural, tabletop, photos, jittered queries"
+    alone = {
+        label: generalisation.main([*args, "--only", label, "--out-json", str(tmp_path / "alone.json")])[label]
+        for label in (black, photos)
+    }
+    assert generalisation.onboarding_groups(generalisation.select_conditions(None), True) == [
+        [c for c in generalisation.CONDITIONS if c.data == data]
+        for data in ("procedural_test", "procedural_sphere_test", generalisation.DEV_MESHES)
+    ]
+    evaluate, evaluated = generalisation.protocol.per_query_errors, []
+    both = [*args, "--only", f"{black};{photos}"]
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated, killed_after=1))
+    with pytest.raises(KeyboardInterrupt):
+        generalisation.main(both)
+    unfinished = json.loads(out.read_text())["unfinished"]
+    assert list(unfinished[black]["4"]) == list(unfinished[photos]["4"]) == evaluated
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated))
+    assert generalisation.main(both) == alone
+    assert len(evaluated) == alone[black]["objects"] > 1 and len(set(evaluated)) == len(evaluated)
+
+
 def test_test_time_options_average_crops_and_rolls_snap_to_references_and_write_their_table(
     workspace, trained, tmp_path
 ):

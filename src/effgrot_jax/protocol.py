@@ -229,20 +229,14 @@ def object_predictions(
     ``adapt.ExtraViews`` (``Predictor.encode_extra_views``) to reuse across K. A predictor that onboards
     with masks (:func:`onboards_with_masks`) encodes the object again from its images, ignoring ``latents``,
     and takes ``extra`` as ObjectViews only. Returns
-    ``{"ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle", "latent_nn" (Q, 3, 3),
-    "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
+    ``{"ref_latents" (K', h, w, C), "ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle",
+    "latent_nn" (Q, 3, 3), "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
     ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
     predictor's ``Onboarded`` object, to predict more queries without onboarding again.
     """
-    obj_name, pool, queries = pool_and_queries(obj)
+    _, pool, queries = pool_and_queries(obj)
     symmetries = object_symmetries(obj) if onboard_symmetries else None
-    if queries is None:
-        ref_idx, query_idx = split_references(pool.rotations, k)
-        query_rotations = pool.rotations[query_idx]
-    else:
-        ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
-        query_rotations = queries.rotations
-    query_rotations = np.asarray(query_rotations, np.float32)
+    ref_idx, query_idx, query_rotations = _split(obj, k)
     if onboards_with_masks(predictor, obj):
         masks = None if pool.masks is None else pool.masks[ref_idx]
         extra_views = {}
@@ -256,12 +250,7 @@ def object_predictions(
         ref_latents = onboarded.latents
         _, ref_rotations = predictor.reference_views(pool.images[ref_idx], pool.rotations[ref_idx], inplane_aug)
         ref_rotations = np.asarray(ref_rotations, np.float32)
-        query_images = query_images_of(obj)
-        if query_images is None:
-            query_images = pool.images
-        if queries is None:
-            query_images = query_images[query_idx]
-        query_latents = predictor.encode_queries(query_images, onboarded)
+        query_latents = predictor.encode_queries(_query_crops(obj, query_idx), onboarded)
     else:
         pool_latents, query_latents = encode_object(predictor, obj) if latents is None else latents
         if queries is None:
@@ -270,9 +259,45 @@ def object_predictions(
         if extra is not None and not isinstance(extra, adapt.ExtraViews):
             extra = encoded_extra_views(predictor, extra)
         onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries, extra=extra)
+    return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations)
+
+
+def twin_predictions(predictor, predictions: dict, twin, k: int) -> dict:
+    """:func:`object_predictions` output for ``twin`` with ``k`` references, its queries predicted by the
+    onboarding in ``predictions``: object_predictions' output, with ``k`` references, for the same object
+    with other queries (the same reference pool, masks and extra views; e.g. the photo copies of views on
+    black), so that both query sets are scored without onboarding twice."""
+    _, query_idx, query_rotations = _split(twin, k)
+    onboarded = predictions["onboarded"]
+    query_latents = predictor.encode_queries(_query_crops(twin, query_idx), onboarded)
+    ref_latents, ref_rotations = predictions["ref_latents"], predictions["ref_rotations"]
+    return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations)
+
+
+def _split(obj, k: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """(reference indices (k,) into the pool by FPS, query indices into the pool or None where the
+    queries are separate, query rotations (Q, 3, 3) float32) of an ObjectViews or EvalObject."""
+    _, pool, queries = pool_and_queries(obj)
+    if queries is None:
+        ref_idx, query_idx = split_references(pool.rotations, k)
+        return ref_idx, query_idx, np.asarray(pool.rotations[query_idx], np.float32)
+    ref_idx = rotations.farthest_point_sampling(pool.rotations, k, start=0)
+    return ref_idx, None, np.asarray(queries.rotations, np.float32)
+
+
+def _query_crops(obj, query_idx: np.ndarray | None) -> np.ndarray:
+    """The query images (Q, S, S, 3) of an ObjectViews or EvalObject, given :func:`_split`'s query indices."""
+    query_images = query_images_of(obj)
+    if query_images is None:
+        query_images = pool_and_queries(obj)[1].images
+    return query_images if query_idx is None else query_images[query_idx]
+
+
+def _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations) -> dict:
     stats = predictor.latent_stats
     out = {
         "onboarded": onboarded,
+        "ref_latents": ref_latents,
         "ref_rotations": ref_rotations,
         "query_rotations": query_rotations,
         "oracle": np.asarray(_oracle(ref_rotations, query_rotations)),
@@ -284,6 +309,19 @@ def object_predictions(
     else:
         out["model"] = predictor.predict_latents(onboarded, query_latents)
     return out
+
+
+def query_errors(predictor, predictions: dict, obj) -> dict:
+    """One object's entry of :func:`per_query_errors` at one K, from :func:`object_predictions` output for
+    ``obj``: ``{method: (Q,) float64 degrees}``, and ``"symmetry_aware"`` where ``obj`` is symmetric."""
+    errors = {
+        m: np.asarray(angular_errors_deg(predictions[m], predictions["query_rotations"]), np.float64)
+        for m in methods_of(predictor)
+    }
+    symmetries = object_symmetries(obj)
+    if symmetries is not None:
+        errors["symmetry_aware"] = symmetry_aware_errors(predictions, symmetries)
+    return errors
 
 
 def per_query_errors(
@@ -332,13 +370,7 @@ def per_query_errors(
             out = object_predictions(predictor, obj, k, inplane_aug, object_latents, onboard_symmetries, extra)
             if on_predictions is not None:
                 on_predictions(name, k, out)
-            errors[k][name] = {
-                m: np.asarray(angular_errors_deg(out[m], out["query_rotations"]), np.float64)
-                for m in methods_of(predictor)
-            }
-            symmetries = object_symmetries(obj)
-            if symmetries is not None:
-                errors[k][name]["symmetry_aware"] = symmetry_aware_errors(out, symmetries)
+            errors[k][name] = query_errors(predictor, out, obj)
         if progress:
             print(f"  [{number + 1}/{len(objects)}] {name}", file=sys.stderr, flush=True)
     return errors
