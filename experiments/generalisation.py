@@ -393,9 +393,9 @@ def condition_errors(
     """:func:`protocol.per_query_errors` of conditions onboarded alike (:func:`onboarding_groups`), object by
     object: ``objects`` ``{label: objects}``, the same objects in the same order; the first label's are
     onboarded and every other's queries are predicted by that onboarding (:func:`protocol.twin_predictions`).
-    Returns ``{label: errors}``: those ``errors`` (the same form) already holds are kept, an object is
-    onboarded where any label lacks it, and ``save(errors)`` runs after each; ``extra_views``: see
-    per_query_errors."""
+    Returns ``{label: errors}``, starting from ``errors`` (the same form): an object is skipped where every
+    label holds it, else computed for every label (the run is deterministic: the same errors), and
+    ``save(errors)`` runs after each; ``extra_views``: see per_query_errors."""
     labels = list(objects)
     errors = {label: {k: dict(errors.get(label, {}).get(k, {})) for k in refs} for label in labels}
     onboarded_label, twin_labels = labels[0], labels[1:]
@@ -406,6 +406,8 @@ def condition_errors(
         def predict_twins(name, k, predictions, number=number):
             for label in twin_labels:
                 twin = objects[label][number]
+                if twin.name != name:
+                    raise ValueError(f"{label!r}: object {number} is {twin.name!r}, onboarded as {name!r}")
                 twin_predictions = protocol.twin_predictions(predictor, predictions, twin, k)
                 errors[label][k][name] = protocol.query_errors(predictor, twin_predictions, twin)
 
@@ -429,9 +431,11 @@ def onboarding_groups(conditions: list[Condition], references_on_black: bool) ->
     """The conditions, in order, grouped by how their objects are onboarded: with ``references_on_black``
     a test set's black row and its photo row onboard the same references (on black, with the same masks and
     renders), so that the photo row's queries are predicted by the black row's onboarding; else one each."""
+    if not references_on_black:
+        return [[condition] for condition in conditions]
     groups = []
     for condition in conditions:
-        shared = next((g for g in groups if references_on_black and g[0].data == condition.data), None)
+        shared = next((g for g in groups if g[0].data == condition.data), None)
         if shared is None:
             groups.append([condition])
         else:
@@ -494,7 +498,7 @@ def main(argv: list[str]) -> dict:
         "--references-on-black",
         action="store_true",
         help="photo rows: references on their black background, as rendered from a mesh (onboard --mesh); "
-        "the queries as in the plain row; own section",
+        "the queries as in the plain row; own section (a test set's black row run beside shares its onboarding)",
     )
     parser.add_argument(
         "--extra-views",
@@ -591,6 +595,7 @@ def main(argv: list[str]) -> dict:
             unfinished.pop(condition.label, None)
         print(table(results, refs), file=sys.stderr)
         write_record()
+    results = {c.label: results[c.label] for c in conditions}
     if args.merge:  # the merged rows are written even where none of them ran
         write_record()
 

@@ -263,6 +263,12 @@ def test_the_protocol_onboards_views_with_masks_through_the_adapted_segmenter(pl
     onboarded = adapting.onboard(images[ref_idx], obj.rotations[ref_idx], masks=masks[ref_idx])
     expected = rotations.geodesic_angle_deg(adapting.predict(onboarded, images[query_idx]), obj.rotations[query_idx])
     np.testing.assert_allclose(errors["model"], expected, atol=1e-3)
+    # Other query crops of the same references, through the segmenter this onboarding adapted.
+    twin = obj._replace(query_images=np.ascontiguousarray(images[:, ::-1]))
+    from_obj = protocol.twin_predictions(adapting, protocol.object_predictions(adapting, obj, 4), twin, 4)
+    afresh = protocol.object_predictions(adapting, twin, 4)
+    np.testing.assert_allclose(from_obj["model"], afresh["model"], atol=1e-5)
+    assert from_obj["onboarded"].segmenter is not None
 
 
 def test_query_views_put_each_reference_cut_out_by_its_mask_on_a_background(plain_segmenter_views):

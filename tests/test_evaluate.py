@@ -149,6 +149,8 @@ def test_twin_predictions_predict_other_queries_with_the_same_onboarding(tiny_se
     for key in ("model", "oracle", "latent_nn", "query_rotations", "ref_rotations"):
         np.testing.assert_allclose(from_first[key], afresh[key], atol=1e-5)
     assert not np.allclose(from_first["model"], first["model"], atol=1e-3)  # its own queries, not the first's
+    with pytest.raises(ValueError, match="other references than 'obj0'.s 8"):
+        protocol.twin_predictions(trained, first, twin, 8)
     errors = protocol.query_errors(trained, from_first, twin)
     np.testing.assert_allclose(
         errors["model"], protocol.per_query_errors(trained, [twin], [4])[4]["obj0"]["model"], atol=1e-4

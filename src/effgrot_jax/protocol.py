@@ -229,9 +229,9 @@ def object_predictions(
     ``adapt.ExtraViews`` (``Predictor.encode_extra_views``) to reuse across K. A predictor that onboards
     with masks (:func:`onboards_with_masks`) encodes the object again from its images, ignoring ``latents``,
     and takes ``extra`` as ObjectViews only. Returns
-    ``{"ref_latents" (K', h, w, C), "ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model", "oracle",
-    "latent_nn" (Q, 3, 3), "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or ``k * len(INPLANE_ANGLES_DEG)`` where
-    ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
+    ``{"ref_latents" (K', h, w, C), "ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model",
+    "oracle", "latent_nn" (Q, 3, 3), "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or
+    ``k * len(INPLANE_ANGLES_DEG)`` where ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
     predictor's ``Onboarded`` object, to predict more queries without onboarding again.
     """
     _, pool, queries = pool_and_queries(obj)
@@ -263,11 +263,16 @@ def object_predictions(
 
 
 def twin_predictions(predictor, predictions: dict, twin, k: int) -> dict:
-    """:func:`object_predictions` output for ``twin`` with ``k`` references, its queries predicted by the
-    onboarding in ``predictions``: object_predictions' output, with ``k`` references, for the same object
-    with other queries (the same reference pool, masks and extra views; e.g. the photo copies of views on
-    black), so that both query sets are scored without onboarding twice."""
-    _, query_idx, query_rotations = _split(twin, k)
+    """:func:`object_predictions` output for ``twin`` with ``k`` references, predicted by the onboarding in
+    ``predictions`` (that function's output for ``k`` references of an object with the same reference pool,
+    masks, symmetries and extra views, and other queries; e.g. views on black, and ``twin`` their photo
+    copies) without onboarding again."""
+    ref_idx, query_idx, query_rotations = _split(twin, k)
+    onboarded_rotations = np.asarray(predictions["ref_rotations"])
+    twin_rotations = np.asarray(pool_and_queries(twin)[1].rotations[ref_idx])
+    nearest = np.abs(onboarded_rotations[None] - twin_rotations[:, None]).max(axis=(2, 3)).min(axis=1)
+    if len(onboarded_rotations) % k or np.any(nearest > 1e-5):
+        raise ValueError(f"`predictions` were onboarded with other references than {twin.name!r}'s {k}")
     onboarded = predictions["onboarded"]
     query_latents = predictor.encode_queries(_query_crops(twin, query_idx), onboarded)
     ref_latents, ref_rotations = predictions["ref_latents"], predictions["ref_rotations"]
