@@ -231,8 +231,9 @@ def object_predictions(
     and takes ``extra`` as ObjectViews only. Returns
     ``{"ref_latents" (K', h, w, C), "ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model",
     "oracle", "latent_nn" (Q, 3, 3), "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or
-    ``k * len(INPLANE_ANGLES_DEG)`` where ``inplane_aug`` (a policy, see the module docstring) rolls the references; "onboarded" is the
-    predictor's ``Onboarded`` object, to predict more queries without onboarding again.
+    ``k * len(INPLANE_ANGLES_DEG)`` where ``inplane_aug`` (a policy, see the module docstring) rolls the
+    references; "onboarded" is the predictor's ``Onboarded`` object, to predict more queries without
+    onboarding again (:func:`twin_predictions`).
     """
     _, pool, queries = pool_and_queries(obj)
     symmetries = object_symmetries(obj) if onboard_symmetries else None
