@@ -21,7 +21,7 @@ import common
 import cv2
 import numpy as np
 
-from effgrot_jax import backgrounds, confidence, onboard, photos, predict
+from effgrot_jax import backgrounds, confidence, onboard, photos, predict, predictor
 from effgrot_jax.datasets import crops
 
 RENDER_SIZE = 128
@@ -126,9 +126,7 @@ def main(argv: list[str]) -> dict:
     parser.add_argument("--refs", type=int, default=64)
     parser.add_argument("--photos", type=int, default=8, help="held-back photos to predict")
     parser.add_argument("--model", default=str(onboard.DEFAULT_MODEL), help="trained model (default: onboard's)")
-    parser.add_argument(
-        "--segmenter-adapt-steps", type=int, default=None, help="onboard's option (default: the model's)"
-    )
+    parser.add_argument("--segmenter-adapt-steps", type=int, default=None, help="onboard's option (default: onboard's)")
     parser.add_argument("--adapt-renders", type=int, default=None, help="onboard's option (default: onboard's)")
     parser.add_argument("--figure", default=str(FIGURE))
     parser.add_argument("--results", default=str(common.DEFAULT_RESULTS))
@@ -142,6 +140,7 @@ def main(argv: list[str]) -> dict:
         ["--mesh", str(mesh), "--out", str(out / "mug"), "--refs", str(args.refs), "--model", args.model, *options]
     )
     renders = json.loads((object_dir / onboard.OBJECT_JSON).read_text())["source"].get("adapt_renders", 0)
+    segmenter_steps = json.loads((object_dir / predictor.METADATA).read_text())["segmenter_adapt_steps"]
     write_photos(mesh, out / "photos", args.photos, seed=123)
     lines = predict.main(
         [
@@ -163,7 +162,7 @@ def main(argv: list[str]) -> dict:
     errors_on_photos, trusted_on_photos, table_on_photos = _prediction_table(lines_on_photos)
     body = (
         f"A mug mesh onboarded with {args.refs} rendered references (model `{_shown(args.model)}`"
-        + (f", the segmenter adapted {args.segmenter_adapt_steps} steps" if args.segmenter_adapt_steps else "")
+        + (f", the segmenter adapted {segmenter_steps} steps" if segmenter_steps else "")
         + (f", the net adapted on {renders} more renders" if renders else "")
         + f"), {args.photos} held-back "
         f"photos (elevation 0..60, ground truth in a JSON table). Median error {np.median(errors):.1f} deg; "

@@ -192,18 +192,24 @@ def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path, monkeypatch)
         )
     assert not (tmp_path / "bad").exists()
     args = ["--mesh", str(mug), "--refs", "6", "--adapt-steps", "2"]
-    plain = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "plain"), "--adapt-renders", "0"]))
-    extra = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "extra"), "--adapt-renders", "5"]))
+    unsegmented = [*args, "--segmenter-adapt-steps", "0"]
+    plain = onboard.load_object(onboard.main([*unsegmented, "--out", str(tmp_path / "plain"), "--adapt-renders", "0"]))
+    extra = onboard.load_object(onboard.main([*unsegmented, "--out", str(tmp_path / "extra"), "--adapt-renders", "5"]))
+    assert extra.onboarded.segmenter is None and extra.predictor.segmenter_adapt_steps == 0
     assert extra.info["source"]["adapt_renders"] == 5 and "adapt_renders" not in plain.info["source"]
     # The estimate is chosen on held-out renders only where references are dense enough for it to differ from
     # the regression; 6 are not, so the model's own stands.
     assert extra.onboarded.estimate is None and extra.info["estimate"] == "checked_regression"
     assert plain.onboarded.estimate is None and plain.info["estimate"] == "checked_regression"
-    monkeypatch.setattr(onboard, "DEFAULT_ADAPT_RENDERS", 3)  # the default renders where the net adapts
+    # Where the net adapts, the default renders more views and adapts the segmenter on them first.
+    monkeypatch.setattr(onboard, "DEFAULT_ADAPT_RENDERS", 3)
+    monkeypatch.setattr(onboard, "DEFAULT_SEGMENTER_ADAPT_STEPS", 2)
     default = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "default")]))
     assert default.info["source"]["adapt_renders"] == 3
+    assert default.predictor.segmenter_adapt_steps == 2 and default.onboarded.segmenter is not None
     unadapted = onboard.load_object(onboard.main([*args[:-1], "0", "--out", str(tmp_path / "unadapted")]))
     assert "adapt_renders" not in unadapted.info["source"]
+    assert unadapted.predictor.segmenter_adapt_steps == 0 and unadapted.onboarded.segmenter is None
     kernel = lambda obj: np.asarray(obj.onboarded.params["head_fc2"]["kernel"])  # noqa: E731
     assert not np.allclose(kernel(extra), kernel(plain))
     np.testing.assert_array_equal(extra.onboarded.rotations, plain.onboarded.rotations)  # the same references

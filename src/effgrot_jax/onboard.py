@@ -7,7 +7,8 @@
     ... [--model DIR] [--adapt-steps 200]   # the trained model (default: the shipped one, pretrained/general) and
                                             # its fine-tune on these references (adapt.py; default: the model's)
     ... [--segmenter-adapt-steps 100]       # mesh: also fine-tune the segmenter on the renders (references and
-                                            # --adapt-renders) and masks over training photos (adapt.adapt_segmenter)
+                                            # --adapt-renders) and masks over training photos (adapt.adapt_segmenter;
+                                            # default 100 where the net adapts and the model has a segmenter)
     ... [--adapt-query-views 4]             # mesh: adapt the net on 4 query-like copies of each reference, cut out
                                             # by its mask onto training photos (adapt.query_views; default: the model's)
     ... [--adapt-renders 256]               # mesh: adapt the net on 256 more renders besides the references
@@ -30,8 +31,9 @@ references and crops too. Mesh references are rendered upright, so ``auto`` leav
 are; ``--inplane-aug always`` is for queries that will be seen with camera roll. With
 ``--adapt-steps N`` the net is fine-tuned N steps on the references (``effgrot_jax.adapt``) and the
 folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
-references, whose masks the renderer gives) the segmenter is fine-tuned N steps on them and on the
-``--adapt-renders`` renders first and the folder keeps it too; with ``--adapt-query-views V`` (a mesh's
+references, whose masks the renderer gives; by default :data:`DEFAULT_SEGMENTER_ADAPT_STEPS` where the net
+adapts, the model has a segmenter and does not set its own steps) the segmenter is fine-tuned N steps on them
+and on the ``--adapt-renders`` renders first and the folder keeps it too; with ``--adapt-query-views V`` (a mesh's
 references too) the net's adaptation predicts each held-out reference half the time from itself and half
 the time from one of V copies of it put on training photos as a detector would crop it; with
 ``--adapt-renders N`` (a mesh; by default :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without
@@ -68,6 +70,9 @@ OBJECT_JSON, CROPS = "object.json", "reference_crops"
 CANDIDATES_PER_REFERENCE = 50
 DEFAULT_MODEL = predictor.DEFAULT_MODEL
 DEFAULT_ADAPT_RENDERS = 256  # RESULTS.md "Session 42": +28 Acc@15 at K = 16 on the real meshes, about 36 s more
+# RESULTS.md "Session 46": ahead or level on every mesh-user row of the real meshes at every K (+1.3 to +3.7
+# Acc@15 at K = 64 on photo queries), about 75 s more onboarding at K = 64
+DEFAULT_SEGMENTER_ADAPT_STEPS = 100
 
 
 class OnboardedObject(NamedTuple):
@@ -282,7 +287,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         type=int,
         default=None,
         help="mesh: fine-tune the segmenter this many steps on the renders (references and --adapt-renders) and "
-        "their masks first (adapt.adapt_segmenter; 0: none; default: the model's)",
+        f"their masks first (adapt.adapt_segmenter; 0: none; default: the model's, or {DEFAULT_SEGMENTER_ADAPT_STEPS} "
+        "where it is 0, the net adapts and the model has a segmenter; photos: 0)",
     )
     parser.add_argument(
         "--adapt-query-views",
@@ -335,8 +341,11 @@ def run(args: argparse.Namespace) -> Path:
     model = predictor.load(args.model)
     model = model if args.inplane_aug is None else model.with_inplane_aug(args.inplane_aug)
     model = model if args.adapt_steps is None else model.with_adapt_steps(args.adapt_steps)
-    if args.segmenter_adapt_steps is not None:
-        model = model.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
+    segmenter_steps = args.segmenter_adapt_steps
+    if segmenter_steps is None and args.mesh is not None and model.adapt_steps and model.segmenter is not None:
+        segmenter_steps = model.segmenter_adapt_steps or DEFAULT_SEGMENTER_ADAPT_STEPS
+    if segmenter_steps is not None:
+        model = model.with_segmenter_adapt_steps(segmenter_steps)
     if args.adapt_query_views is not None:
         model = model.with_adapt_query_views(args.adapt_query_views)
     renders = args.adapt_renders
@@ -380,7 +389,8 @@ def run(args: argparse.Namespace) -> Path:
     out = write_object(args.out, model, crops, ref_rotations, source, symmetries, masks, extra)
     info = json.loads((out / OBJECT_JSON).read_text())
     print(
-        f"onboarded {len(crops)} views as {info['num_references']} references (estimate: {info['estimate']}) -> {out}",
+        f"onboarded {len(crops)} views as {info['num_references']} references (estimate: {info['estimate']}; "
+        f"net adapted {model.adapt_steps} steps, segmenter {model.segmenter_adapt_steps}) -> {out}",
         file=sys.stderr,
     )
     return out
