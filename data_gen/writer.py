@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from effgrot_jax.datasets.renders import FORMAT, FORMAT_VERSION  # noqa: F401 - one definition, shared
-from effgrot_jax.files import write_text_atomic
+from effgrot_jax.files import remove_stale_temporaries, write_text_atomic
 
 TMP_PREFIX = ".tmp-"
 _PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 3]
@@ -96,10 +96,11 @@ def write_object(objects_dir: Path, name: str, files: dict[str, bytes], arrays: 
         shutil.rmtree(tmp)
 
 
-def remove_partial_objects(objects_dir: Path) -> None:
-    """Deletes the temporary folders a killed run left behind."""
+def remove_partial_writes(objects_dir: Path, manifest: Path) -> None:
+    """Deletes what a run killed mid-write left behind: temporary object folders and manifests."""
     for path in objects_dir.glob(f"{TMP_PREFIX}*"):
         shutil.rmtree(path, ignore_errors=True)
+    remove_stale_temporaries(manifest)
 
 
 def write_json_atomic(path: Path, data: dict) -> None:

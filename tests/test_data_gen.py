@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,9 +21,10 @@ import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-from data_gen import cameras, job, meshes, procedural, procedural_v2, procedural_v3  # noqa: E402
+from data_gen import cameras, job, meshes, procedural, procedural_v2, procedural_v3, writer  # noqa: E402
 from data_gen.__main__ import main, parser, settings_from_args  # noqa: E402
 from effgrot_jax.datasets.renders import open_renders  # noqa: E402
+from effgrot_jax.files import write_atomic  # noqa: E402
 from effgrot_jax.rotations import check_rotations  # noqa: E402
 
 SEED = 3
@@ -172,7 +174,33 @@ def test_resume_after_kill_gives_the_same_bytes(tmp_path):
     done = [p for p in (resumed / "objects").glob("proc_*")]
     assert 1 <= len(done) < 8, "the kill came too late to test resuming"
     subprocess.run([*command, "--out", str(resumed), "--workers", "2"], check=True, timeout=300)
-    assert _all_files(resumed) == _all_files(clean)  # same bytes, other worker count, no leftovers
+    _assert_same_files(resumed, clean)  # same bytes, other worker count, no leftovers
+
+
+def test_resume_removes_what_a_killed_run_left_mid_write(rendered, tmp_path):
+    resumed = tmp_path / "resumed"
+    shutil.copytree(rendered, resumed)
+    shutil.rmtree(resumed / "objects/proc_000001")
+    partial = resumed / f"objects/{writer.TMP_PREFIX}proc_000001-12345/views"
+    partial.mkdir(parents=True)
+    (partial / "0000.png").write_bytes(b"half a png")
+    names = []
+
+    def interrupted(tmp):
+        names.append(tmp.name)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_atomic(resumed / "manifest.json", interrupted)
+    (resumed / names[0]).write_text('{"complete": fa')  # the manifest write that SIGKILL cut short
+    job.run(SETTINGS, SEED, resumed, workers=1, progress=False)
+    _assert_same_files(resumed, rendered)
+
+
+def _assert_same_files(folder: Path, expected: Path) -> None:
+    got, want = _all_files(folder), _all_files(expected)
+    assert sorted(got) == sorted(want), "other files"
+    assert [name for name in want if got[name] != want[name]] == [], "files with other bytes"
 
 
 def _write_mesh_folder(root: Path) -> None:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from effgrot_jax.batching import map_in_chunks
-from effgrot_jax.files import write_atomic, write_text_atomic
+from effgrot_jax.files import remove_stale_temporaries, write_atomic, write_text_atomic
 
 
 def test_map_in_chunks_matches_one_call_and_sees_one_shape():
@@ -52,3 +52,21 @@ def test_write_atomic_gives_the_permissions_of_a_plain_write(tmp_path):
     plain.write_text("x")
     atomic = write_text_atomic(tmp_path / "atomic.txt", "x")
     assert atomic.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+
+
+def test_remove_stale_temporaries_removes_only_the_files_own_leftovers(tmp_path):
+    path = write_text_atomic(tmp_path / "manifest.json", "{}")
+    names = []
+
+    def interrupted(tmp):
+        names.append(tmp.name)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        write_atomic(path, interrupted)
+    (tmp_path / names[0]).write_text("partial")  # what SIGKILL leaves: no cleanup ran
+    others = [".manifest.json.notes", names[0].replace("manifest", "other")]  # not this file's temporaries
+    for name in others:
+        (tmp_path / name).write_text("kept")
+    remove_stale_temporaries(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*others, "manifest.json"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import glob
 import os
 import tempfile
 from collections.abc import Callable
@@ -17,6 +18,20 @@ def _umask() -> int:
     return mask
 
 
+def _temporary_prefix(path: Path) -> str:
+    return f".{path.name}."
+
+
+def remove_stale_temporaries(path) -> None:
+    """Deletes the temporary files that runs killed while writing ``path`` atomically left beside it.
+
+    Call it only where no other process is writing ``path`` (e.g. when a job resumes its own folder).
+    """
+    path = Path(path)
+    for stale in path.parent.glob(f"{glob.escape(_temporary_prefix(path))}*.tmp"):
+        stale.unlink(missing_ok=True)
+
+
 def write_atomic(path, write: Callable[[Path], None]) -> Path:
     """Calls ``write(tmp)`` on a temporary path beside ``path``, then renames it to ``path``.
 
@@ -24,7 +39,7 @@ def write_atomic(path, write: Callable[[Path], None]) -> Path:
     The temporary file is removed if ``write`` raises. Returns ``path``.
     """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_temporary_prefix(path), suffix=".tmp")
     os.close(fd)
     try:
         write(Path(tmp))
