@@ -6,7 +6,8 @@ The two must have been scored on the same views (:data:`VIEW_SETTINGS`); the mod
 
     python experiments/compare_results.py experiments/results/general_machined.json ~/runs/stage8.json
 
-``--per-object`` also lists every object; ``--only`` picks conditions as generalisation.py's does.
+``--per-object`` also lists every object; ``--only`` picks conditions as generalisation.py's does. Objects
+whose renders differ between the two files (their view digests, where both files hold them) are named below the table.
 """
 
 from __future__ import annotations
@@ -40,6 +41,20 @@ def check_same_views(first: dict, second: dict) -> None:
     changed = [key for key in VIEW_SETTINGS if a.get(key) != b.get(key)]
     if changed:
         raise ValueError(f"the two files were scored on other views ({', '.join(changed)} differ): not comparable")
+
+
+def other_renders(first: dict, second: dict, only: str | None) -> dict[str, list[str]]:
+    """``{condition: objects}`` whose views the two files' finished conditions digested differently
+    (generalisation.view_digests; files before session 50 hold none): there the renders differ, so a
+    difference need not be the models'."""
+    found = {}
+    for label in [c.label for c in generalisation.select_conditions(only)]:
+        a = first["conditions"].get(label, {}).get("view_digests", {})
+        b = second["conditions"].get(label, {}).get("view_digests", {})
+        differing = sorted(name for name in set(a) & set(b) if a[name] != b[name])
+        if differing:
+            found[label] = differing
+    return found
 
 
 def per_object(saved: dict, method: str, metric: str) -> dict:
@@ -95,6 +110,8 @@ def main(argv: list[str]) -> list[list]:
     header = ["condition", "K", "objects", "first", "second", "second - first", "paired SE", "second ahead / behind"]
     print(f"{args.method} {args.metric}: first {args.first}, second {args.second}\n")
     print(common.markdown_table(header, rows))
+    for label, names in other_renders(*saved, args.only).items():
+        print(f"\n{label}: the two files saw other renders of {', '.join(names)}")
     return rows
 
 

@@ -108,6 +108,21 @@ def symmetries_digest(folder: Path) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
+def view_digests(objects, extra_views: dict | None) -> dict[str, str]:
+    """``{object name: SHA-256}`` of each object's views as loaded (images and rotations; its other renders'
+    too where it adapts on them): two results files whose digests agree saw the same renders, so where their
+    numbers differ, the model or the machine's arithmetic made the difference (the photos and jitter come
+    from the seed and the code)."""
+    found = {}
+    for obj in objects:
+        digest = hashlib.sha256()
+        for views in [obj] + ([extra_views[obj.name]] if extra_views is not None else []):
+            digest.update(np.ascontiguousarray(views.images).tobytes())
+            digest.update(np.ascontiguousarray(views.rotations, np.float32).tobytes())
+        found[obj.name] = digest.hexdigest()
+    return found
+
+
 def condition_objects(
     objects,
     with_photos: bool,
@@ -590,6 +605,7 @@ def main(argv: list[str]) -> dict:
             results[condition.label] = {
                 **protocol.results_of_errors(predictor, errors[condition.label], args.inplane_aug),
                 "symmetries": symmetries,
+                "view_digests": view_digests(loaded, extra_views),
             }
             done[condition.label] = results[condition.label]
             unfinished.pop(condition.label, None)

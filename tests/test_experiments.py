@@ -553,6 +553,25 @@ def test_generalisation_runs_every_condition_and_writes_its_table(workspace, tra
     assert section_tables(workspace, "generalisation") == [table]
 
 
+def test_view_digests_tell_which_objects_renders_differ():
+    rng = np.random.default_rng(0)
+    views = [
+        ObjectViews(
+            f"o{i}", rng.integers(0, 256, (3, 8, 8, 3), np.uint8), np.stack([np.eye(3, dtype=np.float32)] * 3), None
+        )
+        for i in range(2)
+    ]
+    digests = script("generalisation").view_digests(views, None)
+    assert list(digests) == ["o0", "o1"] and digests["o0"] != digests["o1"]
+    changed = views[1].images.copy()
+    changed[0, 0, 0, 0] ^= 1
+    again = script("generalisation").view_digests([views[0], views[1]._replace(images=changed)], None)
+    assert again["o0"] == digests["o0"] and again["o1"] != digests["o1"]
+    extra = {v.name: v for v in views}
+    with_extra = script("generalisation").view_digests(views, extra)
+    assert with_extra["o0"] != digests["o0"]  # the other renders it adapts on count too
+
+
 def test_generalisation_adapts_on_the_first_extra_views_asked_for():
     views = ObjectViews(
         "brick",
@@ -632,6 +651,7 @@ def test_generalisation_scores_symmetric_objects_and_recomputes_when_their_symme
     shutil.copytree(workspace["test"], test_set)  # a copy: its models_info.json stays in this test
     plain = generalisation.main(args)["procedural, tabletop, black"]
     assert plain["symmetries"] is None and not any(o["symmetric"] for o in plain["refs"]["4"]["per_object"].values())
+    assert set(plain["view_digests"]) == set(plain["refs"]["4"]["per_object"])  # each scored object's renders
     first = generalisation.renders.open_renders(test_set).object_names("test")[0]
     about_z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
     (test_set / "models_info.json").write_text(json.dumps({first: about_z}))
@@ -710,6 +730,12 @@ def test_compare_results_pairs_the_objects_both_files_scored(tmp_path, capsys):
     assert "| procedural, tabletop, black | 4 | 2 | 25.0 | 50.0 | +25.0 | 25.0 | 1 / 0 |" in capsys.readouterr().out
     with pytest.raises(ValueError, match="share no scored object"):
         script("compare_results").main([*paths, "--only", "whole sphere"])
+    capsys.readouterr()
+    for name, digests in (("first.json", {"a": "1", "b": "2", "c": "3"}), ("rerendered.json", {"a": "1", "b": "9"})):
+        first["conditions"][label]["view_digests"] = digests  # c: in one file only, so not compared
+        (tmp_path / name).write_text(json.dumps(first, default=lambda a: a.tolist()))
+    script("compare_results").main([paths[0], str(tmp_path / "rerendered.json")])
+    assert capsys.readouterr().out.endswith(f"{label}: the two files saw other renders of b\n")
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(ValueError, match="not a generalisation.py --out-json file"):
         script("compare_results").main([paths[0], str(tmp_path / "other.json")])

@@ -111,6 +111,38 @@ def test_query_symmetries_are_stored_and_give_the_queries_segmenter(tmp_path, se
         segmenter.load(tmp_path / "s")
 
 
+def test_mask_power_fades_background_faster_and_is_stored_for_queries(tmp_path, seg):
+    images = np.random.default_rng(4).random((2, 16, 16, 3), np.float32)
+    p = np.asarray(segmenter.foreground(WIDTHS, seg.variables, images))
+    plain = seg._replace(recentre=False)
+    np.testing.assert_allclose(
+        segmenter.prepare(plain._replace(mask_power=3.0), images), images * p[..., None] ** 3, rtol=1e-5, atol=1e-7
+    )
+    np.testing.assert_array_equal(segmenter.prepare(plain, images), images * p[..., None])  # power 1: as before
+    np.testing.assert_allclose(  # recentred on p > 0.5 whatever the power
+        segmenter.prepare(seg._replace(mask_power=3.0), images),
+        segmenter.centre_foreground(images * p[..., None] ** 3, p),
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    queries_only = seg._replace(query_mask_power=3.0)
+    segmenter.save(tmp_path / "s", queries_only)
+    loaded = segmenter.load(tmp_path / "s")
+    assert (loaded.mask_power, loaded.query_mask_power) == (1.0, 3.0) and segmenter.queries_apart(loaded)
+    assert segmenter.for_queries(loaded).mask_power == 3.0 and not segmenter.queries_apart(seg)
+    assert not segmenter.queries_apart(seg._replace(query_mask_power=1.0))
+    encoder = make_stub_encoder()
+    assert (
+        segmenter.in_front_of(encoder, loaded).fingerprint  # references as before: their caches stay valid
+        == segmenter.in_front_of(encoder, seg).fingerprint
+        != segmenter.in_front_of(encoder, segmenter.for_queries(loaded)).fingerprint
+    )
+    meta = json.loads((tmp_path / "s" / segmenter.METADATA).read_text())
+    (tmp_path / "s" / segmenter.METADATA).write_text(json.dumps({**meta, "query_mask_power": -2}))
+    with pytest.raises(ValueError, match="mask_power"):
+        segmenter.load(tmp_path / "s")
+
+
 def test_centre_foreground_moves_the_centroid_to_the_centre_and_leaves_empty_crops():
     images = np.zeros((3, 16, 16, 3), np.float32)
     images[0, 2:6, 3:9] = 1.0  # centroid (3.5, 5.5)

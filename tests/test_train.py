@@ -283,6 +283,15 @@ def test_queries_go_through_the_segmenter_at_their_own_symmetries(reference_run,
     query_latents = apart.encode_queries(images)
     np.testing.assert_allclose(query_latents, trained.with_segmenter(seg).encode(images), atol=1e-5)
     assert np.abs(query_latents - apart.encode(images)).max() > 1e-3  # 8 symmetries are not 1
+    predictor.main([*attach, str(tmp_path / "sharper"), "--query-mask-power", "3"])
+    sharper = predictor.load(tmp_path / "sharper")
+    assert sharper.encodes_queries_apart and sharper.segmenter.query_mask_power == 3.0
+    assert sharper.image_encoder.fingerprint == trained.with_segmenter(seg).image_encoder.fingerprint
+    np.testing.assert_allclose(
+        sharper.encode_queries(images), trained.with_segmenter(seg._replace(mask_power=3.0)).encode(images), atol=1e-5
+    )
+    with pytest.raises(ValueError, match="mask_power"):
+        predictor.main([*attach, str(tmp_path / "bad"), "--query-mask-power", "0"])
     onboarded = apart.onboard(images, np.broadcast_to(np.eye(3), (4, 3, 3)))
     np.testing.assert_allclose(
         apart.predict(onboarded, images), apart.predict_latents(onboarded, query_latents), atol=1e-5

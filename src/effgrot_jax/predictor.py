@@ -120,10 +120,10 @@ class Onboarded(NamedTuple):
 _combine = jax.jit(estimates.combine, static_argnums=0)
 _foreground = jax.jit(seg_lib.foreground, static_argnums=(0, 3))
 _segmented = jax.jit(
-    lambda variables, images, widths, recentre, symmetries: seg_lib.prepare(
-        seg_lib.Segmenter(widths, variables, recentre, symmetries), images
+    lambda variables, images, widths, recentre, symmetries, mask_power: seg_lib.prepare(
+        seg_lib.Segmenter(widths, variables, recentre, symmetries, mask_power=mask_power), images
     ),
-    static_argnums=(2, 3, 4),
+    static_argnums=(2, 3, 4, 5),
 )
 
 
@@ -219,9 +219,8 @@ class Predictor:
         self._image_encoder = encoder if segmenter is None else seg_lib.in_front_of(encoder, segmenter)
         self._encode = encoders.make_batched_encode(self._image_encoder, BATCH_SIZE)
         self._query_encoder, self._encode_queries = self._image_encoder, self._encode
-        query_segmenter = None if segmenter is None else seg_lib.for_queries(segmenter)
-        if query_segmenter is not None and query_segmenter.symmetries != segmenter.symmetries:
-            self._query_encoder = seg_lib.in_front_of(encoder, query_segmenter)
+        if segmenter is not None and seg_lib.queries_apart(segmenter):
+            self._query_encoder = seg_lib.in_front_of(encoder, seg_lib.for_queries(segmenter))
             self._encode_queries = encoders.make_batched_encode(self._query_encoder, BATCH_SIZE)
 
     def _replace(self, **changes) -> Predictor:
@@ -334,7 +333,9 @@ class Predictor:
             return images
         seg = self.segmenter
         return map_in_chunks(
-            lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre, seg.symmetries), images, BATCH_SIZE
+            lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre, seg.symmetries, seg.mask_power),
+            images,
+            BATCH_SIZE,
         )
 
     # ------------------------------------------------------------------ what the model expects
@@ -370,7 +371,8 @@ class Predictor:
     @property
     def query_encoder(self) -> encoders.Encoder:
         """What turns query crops into latents: :attr:`image_encoder`, or where the segmenter has its own
-        ``query_symmetries``, the encoder behind the segmenter at those (``segmenter.for_queries``)."""
+        ``query_symmetries`` or ``query_mask_power``, the encoder behind the segmenter at those
+        (``segmenter.for_queries``)."""
         return self._query_encoder
 
     @property
@@ -930,6 +932,11 @@ def main(argv=None) -> None:
         choices=seg_lib.SYMMETRIES,
         help="queries at this many symmetries instead (default: as --symmetries; references are encoded once)",
     )
+    attach.add_argument(
+        "--query-mask-power",
+        type=float,
+        help="multiply query crops by foreground ** this (default 1: the probability; 3 fades background faster)",
+    )
     configure = sub.add_parser(
         "configure",
         help="write MODEL with another estimate, in-plane policy, flag threshold and/or adaptation "
@@ -963,6 +970,7 @@ def main(argv=None) -> None:
             "recentre": not args.no_recentre,
             "symmetries": args.symmetries,
             "query_symmetries": None if args.query_symmetries in (None, args.symmetries) else args.query_symmetries,
+            "query_mask_power": None if args.query_mask_power in (None, 1.0) else args.query_mask_power,
         }
         seg = None if args.segmenter == "none" else seg_lib.load(args.segmenter)._replace(**settings)
         print(

@@ -15,7 +15,7 @@ effgrot_jax.train_segmenter``); the crop's centre is the object, the rest is bac
     seg = segmenter.Segmenter(widths, variables)
     segmenter.save(folder, seg); seg = segmenter.load(folder)
     encoder = segmenter.in_front_of(encoder, seg)  # an encoders.Encoder that removes the background first
-    query_encoder = segmenter.in_front_of(encoder, segmenter.for_queries(seg))  # at seg.query_symmetries
+    query_encoder = segmenter.in_front_of(encoder, segmenter.for_queries(seg))  # at the query_* settings
 
 Pure functions of (widths, variables, images); jittable. Sides must be multiples of
 ``2 ** (len(widths) - 1)``.
@@ -49,6 +49,10 @@ class Segmenter(NamedTuple):
     recentre: bool = True  # also move each crop so its foreground's centroid is centred
     symmetries: int = 1  # average the foreground over this many of the square's symmetries (foreground)
     query_symmetries: int | None = None  # queries at this many instead (None: as the references)
+    mask_power: float = (
+        1.0  # the crop is multiplied by foreground ** mask_power (above 1: background pixels fade faster)
+    )
+    query_mask_power: float | None = None  # queries at this power instead (None: as the references)
 
 
 def _coordinates(batch: int, size: int) -> jax.Array:
@@ -144,12 +148,27 @@ def foreground(widths: Sequence[int], variables: dict, images: jax.Array, symmet
     return sum(_untransform(probabilities[k * batch : (k + 1) * batch], k) for k in range(symmetries)) / symmetries
 
 
+def check_mask_power(power: float) -> None:
+    if not (np.isfinite(power) and power > 0):
+        raise ValueError(f"segmenter `mask_power` must be a positive number, got {power}")
+
+
 def for_queries(seg: Segmenter) -> Segmenter:
-    """The segmenter queries go through: ``seg`` at ``seg.query_symmetries`` where set. References are
-    encoded once, at onboarding, so they can afford more symmetries than a query on its hot path."""
-    if seg.query_symmetries is None:
-        return seg
-    return seg._replace(symmetries=seg.query_symmetries, query_symmetries=None)
+    """The segmenter queries go through: ``seg`` at ``seg.query_symmetries`` and ``seg.query_mask_power``
+    where set. References are encoded once, at onboarding, so they can afford more symmetries than a
+    query on its hot path; a query's crop is a detector's, with more background in it than a render's."""
+    changes = {}
+    if seg.query_symmetries is not None:
+        changes["symmetries"] = seg.query_symmetries
+    if seg.query_mask_power is not None:
+        changes["mask_power"] = seg.query_mask_power
+    return seg._replace(**changes, query_symmetries=None, query_mask_power=None) if changes else seg
+
+
+def queries_apart(seg: Segmenter) -> bool:
+    """Whether queries go through the segmenter with other settings than references (:func:`for_queries`)."""
+    queries = for_queries(seg)
+    return (queries.symmetries, queries.mask_power) != (seg.symmetries, seg.mask_power)
 
 
 def remove_background(widths: Sequence[int], variables: dict, images: jax.Array) -> jax.Array:
@@ -181,9 +200,11 @@ def centre_foreground(images: jax.Array, probabilities: jax.Array) -> jax.Array:
 
 
 def prepare(seg: Segmenter, images: jax.Array) -> jax.Array:
-    """What the encoder gets: images (B, S, S, 3) in [0, 1] on black, centred if ``seg.recentre``."""
+    """What the encoder gets: images (B, S, S, 3) in [0, 1] times foreground ** ``seg.mask_power`` (on
+    black), centred if ``seg.recentre`` (on the foreground's ``> 0.5`` whatever the power)."""
     probabilities = foreground(tuple(seg.widths), seg.variables, images, seg.symmetries)
-    on_black = images * probabilities[..., None]
+    mask = probabilities if seg.mask_power == 1 else jnp.power(probabilities, seg.mask_power)
+    on_black = images * mask[..., None]
     return centre_foreground(on_black, probabilities) if seg.recentre else on_black
 
 
@@ -196,6 +217,10 @@ def save(directory, seg: Segmenter) -> Path:
     meta = {"widths": list(seg.widths), "recentre": seg.recentre, "symmetries": seg.symmetries}
     if seg.query_symmetries is not None:
         meta["query_symmetries"] = seg.query_symmetries
+    if seg.mask_power != 1:
+        meta["mask_power"] = seg.mask_power
+    if seg.query_mask_power is not None:
+        meta["query_mask_power"] = seg.query_mask_power
     write_text_atomic(directory / METADATA, json.dumps(meta))
     return directory
 
@@ -217,23 +242,44 @@ def load(directory) -> Segmenter:
     if query_symmetries is not None:
         check_symmetries(query_symmetries)
     recentre = bool(meta.get("recentre", True))
-    return Segmenter(tuple(meta["widths"]), variables, recentre, symmetries, query_symmetries)
+    mask_power, query_mask_power = float(meta.get("mask_power", 1.0)), meta.get("query_mask_power")
+    check_mask_power(mask_power)
+    if query_mask_power is not None:
+        check_mask_power(query_mask_power)
+        query_mask_power = float(query_mask_power)
+    return Segmenter(
+        tuple(meta["widths"]), variables, recentre, symmetries, query_symmetries, mask_power, query_mask_power
+    )
 
 
 def _segment_then_encode(
-    encoder_apply: Callable, widths: tuple[int, ...], recentre: bool, symmetries: int, params, images
+    encoder_apply: Callable,
+    widths: tuple[int, ...],
+    recentre: bool,
+    symmetries: int,
+    mask_power: float,
+    params,
+    images,
 ):
     segmenter_variables, encoder_params = params
-    return encoder_apply(encoder_params, prepare(Segmenter(widths, segmenter_variables, recentre, symmetries), images))
+    seg = Segmenter(widths, segmenter_variables, recentre, symmetries, mask_power=mask_power)
+    return encoder_apply(encoder_params, prepare(seg, images))
 
 
 def in_front_of(encoder: encoders.Encoder, seg: Segmenter) -> encoders.Encoder:
     """``encoder`` applied to :func:`prepare`'d crops; the same latent shapes.
     Its fingerprint marks the segmenter, so latent caches of the two never mix."""
+    check_mask_power(seg.mask_power)
     apply = functools.partial(
-        _segment_then_encode, encoder.apply, tuple(seg.widths), bool(seg.recentre), int(seg.symmetries)
+        _segment_then_encode,
+        encoder.apply,
+        tuple(seg.widths),
+        bool(seg.recentre),
+        int(seg.symmetries),
+        float(seg.mask_power),
     )
     settings = [bytes([seg.recentre])] + ([bytes([seg.symmetries])] if seg.symmetries != 1 else [])  # old keys kept
+    settings += [np.float64(seg.mask_power).tobytes()] if seg.mask_power != 1 else []
     digest = hashlib.sha256(
         b"".join(settings + [np.asarray(x).tobytes() for x in jax.tree.leaves(seg.variables)])
     ).hexdigest()
