@@ -75,10 +75,10 @@ def main(argv: list[str]) -> dict:
     objects = val_objects(train.data_paths(config), args.max_objects, max(refs))
     val_sets, rows, results = {}, [], {}  # one validation set per image encoder (a segmenter changes the latents)
     for name, model in zip(models, loaded):
-        key = (model.image_encoder.fingerprint, model.crop_size)
+        key = (model.image_encoder.fingerprint, model.query_encoder.fingerprint, model.crop_size)
         if key not in val_sets:
             val_sets[key] = train.detector_val_set(
-                objects, model.image_encoder, model.crop_size, config.eval, config.seed
+                objects, model.image_encoder, model.crop_size, config.eval, config.seed, model.query_encoder
             )
         results[name] = train.validate(model, val_sets[key], refs)
 

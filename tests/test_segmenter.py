@@ -138,9 +138,10 @@ def test_mask_power_fades_background_faster_and_is_stored_for_queries(tmp_path, 
         != segmenter.in_front_of(encoder, segmenter.for_queries(loaded)).fingerprint
     )
     meta = json.loads((tmp_path / "s" / segmenter.METADATA).read_text())
-    (tmp_path / "s" / segmenter.METADATA).write_text(json.dumps({**meta, "query_mask_power": -2}))
-    with pytest.raises(ValueError, match="mask_power"):
-        segmenter.load(tmp_path / "s")
+    for bad in (-2, "three"):
+        (tmp_path / "s" / segmenter.METADATA).write_text(json.dumps({**meta, "query_mask_power": bad}))
+        with pytest.raises(ValueError, match=f"`query_mask_power` must be a positive number, got {bad!r}"):
+            segmenter.load(tmp_path / "s")
 
 
 def test_centre_foreground_moves_the_centroid_to_the_centre_and_leaves_empty_crops():

@@ -290,8 +290,13 @@ def test_queries_go_through_the_segmenter_at_their_own_symmetries(reference_run,
     np.testing.assert_allclose(
         sharper.encode_queries(images), trained.with_segmenter(seg._replace(mask_power=3.0)).encode(images), atol=1e-5
     )
-    with pytest.raises(ValueError, match="mask_power"):
+    np.testing.assert_allclose(  # what the demo shows of a query
+        sharper.encoder_input(images, queries=True),
+        trained.with_segmenter(seg._replace(mask_power=3.0)).encoder_input(images),
+    )
+    with pytest.raises(ValueError, match="--query-mask-power. must be a positive number, got 0.0"):
         predictor.main([*attach, str(tmp_path / "bad"), "--query-mask-power", "0"])
+    assert not (tmp_path / "bad").exists()
     onboarded = apart.onboard(images, np.broadcast_to(np.eye(3), (4, 3, 3)))
     np.testing.assert_allclose(
         apart.predict(onboarded, images), apart.predict_latents(onboarded, query_latents), atol=1e-5

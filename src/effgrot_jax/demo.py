@@ -170,7 +170,7 @@ def background_case(trained, objects, refs_list, k: int, out: Path) -> dict:
     ref_crops, _ = trained.reference_views(obj.images[ref_idx], obj.rotations[ref_idx])
     shown_idx = query_idx[:: max(1, len(query_idx) // 4)][:4]
     predicted, attention = trained.predict(kept["onboarded"], obj.query_images[shown_idx], return_attention=True)
-    seen = trained.encoder_input(obj.query_images[shown_idx]) if trained.segmenter is not None else None
+    seen = trained.encoder_input(obj.query_images[shown_idx], queries=True) if trained.segmenter is not None else None
     shown = [
         dict(
             crop=obj.query_images[i],

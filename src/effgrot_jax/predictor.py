@@ -325,13 +325,14 @@ class Predictor:
             BATCH_SIZE,
         )
 
-    def encoder_input(self, images) -> np.ndarray:
-        """What the encoder sees of images (N, H, W, 3): float32 (N, S, S, 3) in [0, 1] at the crop
-        size, with the background removed (and the object centred) when there is a segmenter."""
+    def encoder_input(self, images, queries: bool = False) -> np.ndarray:
+        """What the encoder sees of images (N, H, W, 3) as references (as queries with ``queries``):
+        float32 (N, S, S, 3) in [0, 1] at the crop size, with the background removed (and the object
+        centred) when there is a segmenter."""
         images = self._prepare(images, "images")
         if self.segmenter is None:
             return images
-        seg = self.segmenter
+        seg = seg_lib.for_queries(self.segmenter) if queries else self.segmenter
         return map_in_chunks(
             lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre, seg.symmetries, seg.mask_power),
             images,
@@ -966,6 +967,8 @@ def main(argv=None) -> None:
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
         print(f"exported step {predictor.step} of {args.run} -> {predictor.save(args.out)}")
     elif args.command == "attach-segmenter":
+        if args.query_mask_power is not None:
+            seg_lib.check_mask_power(args.query_mask_power, "--query-mask-power")
         settings = {
             "recentre": not args.no_recentre,
             "symmetries": args.symmetries,

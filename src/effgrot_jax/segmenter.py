@@ -148,9 +148,15 @@ def foreground(widths: Sequence[int], variables: dict, images: jax.Array, symmet
     return sum(_untransform(probabilities[k * batch : (k + 1) * batch], k) for k in range(symmetries)) / symmetries
 
 
-def check_mask_power(power: float) -> None:
-    if not (np.isfinite(power) and power > 0):
-        raise ValueError(f"segmenter `mask_power` must be a positive number, got {power}")
+def check_mask_power(power, name: str = "mask_power") -> float:
+    """``power`` as a float; ValueError naming the setting ``name`` unless it is a positive number."""
+    try:
+        value = float(power)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"segmenter `{name}` must be a positive number, got {power!r}")
+    return value
 
 
 def for_queries(seg: Segmenter) -> Segmenter:
@@ -242,11 +248,10 @@ def load(directory) -> Segmenter:
     if query_symmetries is not None:
         check_symmetries(query_symmetries)
     recentre = bool(meta.get("recentre", True))
-    mask_power, query_mask_power = float(meta.get("mask_power", 1.0)), meta.get("query_mask_power")
-    check_mask_power(mask_power)
+    mask_power = check_mask_power(meta.get("mask_power", 1.0))
+    query_mask_power = meta.get("query_mask_power")
     if query_mask_power is not None:
-        check_mask_power(query_mask_power)
-        query_mask_power = float(query_mask_power)
+        query_mask_power = check_mask_power(query_mask_power, "query_mask_power")
     return Segmenter(
         tuple(meta["widths"]), variables, recentre, symmetries, query_symmetries, mask_power, query_mask_power
     )

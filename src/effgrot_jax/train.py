@@ -204,19 +204,20 @@ def cached_val_set(
     return ValSet(objects[:max_objects], latents[:max_objects])
 
 
-def detector_val_set(objects, encoder, crop_size: int, eval_config, seed: int) -> ValSet:
+def detector_val_set(objects, encoder, crop_size: int, eval_config, seed: int, query_encoder=None) -> ValSet:
     """Held-out ObjectViews (with masks) as issue 8's photo rows show them (``augment.detector_views``):
     every view on a crop of a photo from ``eval_config.photos`` (a folder or a split of
     ``effgrot_jax.photos``; "" takes ``train``, so no test photo steers training), the queries also cropped
     with a box shifted and scaled by up to ``eval_config.query_jitter``; references keep the
-    ground-truth box. Deterministic in ``seed``."""
+    ground-truth box. Queries are encoded by ``query_encoder`` where given (a model's
+    ``Predictor.query_encoder``), else as references. Deterministic in ``seed``."""
     backgrounds = str(photos.folder(eval_config.photos or "train"))
     shown = augment.detector_views(objects, backgrounds, eval_config.query_jitter, seed)
 
-    def encode(images):
-        return encoders.encode(encoder, encoders.resize_square(images, crop_size))
+    def encode(images, by=encoder):
+        return encoders.encode(by, encoders.resize_square(images, crop_size))
 
-    latents = [(encode(obj.images), encode(obj.query_images)) for obj in shown]
+    latents = [(encode(obj.images), encode(obj.query_images, query_encoder or encoder)) for obj in shown]
     # The reference images stay for a model whose in-plane policy rolls references (inplane.py).
     numbered = [obj._replace(name=f"{i}/{obj.name}", query_images=None) for i, obj in enumerate(shown)]
     return ValSet(numbered, latents)
@@ -269,8 +270,9 @@ def _concat(parts: list[latent_cache.CachedLatents]) -> latent_cache.CachedLaten
     return latent_cache.CachedLatents(*([x for part in parts for x in getattr(part, field)] for field in fields))
 
 
-def _open_data(config, encoder, progress: bool):
+def _open_data(config, encoder, progress: bool, query_encoder=None):
     """Validates the datasets; returns (training batches, ValSet or None, latent stats, (h, w, C)).
+    ``query_encoder``: the detector-view validation's queries' (:func:`detector_val_set`).
 
     The ValSet: the first ``config.eval.max_objects`` objects of the datasets' 'val' splits, from
     the training caches, or with ``config.eval.detector_views`` as :func:`detector_val_set` shows them.
@@ -325,7 +327,7 @@ def _open_data(config, encoder, progress: bool):
         held_out = [(dataset, n) for _, dataset, _, val_names in datasets for n in val_names][: config.eval.max_objects]
         if held_out:
             val_objects = [dataset.load(name) for dataset, name in held_out]
-            val_set = detector_val_set(val_objects, encoder, d.crop_size, config.eval, config.seed)
+            val_set = detector_val_set(val_objects, encoder, d.crop_size, config.eval, config.seed, query_encoder)
     elif val_parts["queries"]:
         references = _concat(val_parts["references"]) if d.separate_references else None
         val_set = cached_val_set(_concat(val_parts["queries"]), config.eval.max_objects, references)
@@ -423,10 +425,11 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     encoder = encoders.from_config(config.encoder) if encoder is None else encoder
     seg = predictor.configured_segmenter(config)
     image_encoder = encoder if seg is None else segmenter.in_front_of(encoder, seg)
+    query_encoder = segmenter.in_front_of(encoder, segmenter.for_queries(seg)) if seg is not None else None
     _check_workdir(workdir, image_encoder)
     is_main = jax.process_index() == 0
     start_from = _load_init_checkpoint(config, encoder) if config.init.checkpoint else None
-    batches, val_set, stats, latent_shape = _open_data(config, image_encoder, progress and is_main)
+    batches, val_set, stats, latent_shape = _open_data(config, image_encoder, progress and is_main, query_encoder)
     if start_from is not None:
         stats = start_from.variables["latent_stats"]
     workdir.mkdir(parents=True, exist_ok=True)
