@@ -43,7 +43,7 @@ def check_same_views(first: dict, second: dict) -> None:
         raise ValueError(f"the two files were scored on other views ({', '.join(changed)} differ): not comparable")
 
 
-def other_renders(first: dict, second: dict, only: str | None) -> dict[str, list[str]]:
+def objects_rendered_otherwise(first: dict, second: dict, only: str | None) -> dict[str, list[str]]:
     """``{condition: objects}`` whose views the two files' finished conditions digested differently
     (generalisation.view_digests; files before session 50 hold none): there the renders differ, so a
     difference need not be the models'."""
@@ -110,7 +110,7 @@ def main(argv: list[str]) -> list[list]:
     header = ["condition", "K", "objects", "first", "second", "second - first", "paired SE", "second ahead / behind"]
     print(f"{args.method} {args.metric}: first {args.first}, second {args.second}\n")
     print(common.markdown_table(header, rows))
-    for label, names in other_renders(*saved, args.only).items():
+    for label, names in objects_rendered_otherwise(*saved, args.only).items():
         print(f"\n{label}: the two files saw other renders of {', '.join(names)}")
     return rows
 

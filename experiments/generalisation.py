@@ -601,11 +601,12 @@ def main(argv: list[str]) -> dict:
             args.onboard_symmetries,
             extra_views,
         )
+        digests = view_digests(loaded, extra_views)
         for condition in group:
             results[condition.label] = {
                 **protocol.results_of_errors(predictor, errors[condition.label], args.inplane_aug),
                 "symmetries": symmetries,
-                "view_digests": view_digests(loaded, extra_views),
+                "view_digests": digests,
             }
             done[condition.label] = results[condition.label]
             unfinished.pop(condition.label, None)

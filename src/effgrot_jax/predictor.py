@@ -120,10 +120,8 @@ class Onboarded(NamedTuple):
 _combine = jax.jit(estimates.combine, static_argnums=0)
 _foreground = jax.jit(seg_lib.foreground, static_argnums=(0, 3))
 _segmented = jax.jit(
-    lambda variables, images, widths, recentre, symmetries, mask_power: seg_lib.prepare(
-        seg_lib.Segmenter(widths, variables, recentre, symmetries, mask_power=mask_power), images
-    ),
-    static_argnums=(2, 3, 4, 5),
+    lambda variables, images, settings: seg_lib.prepare(settings._replace(variables=variables), images),
+    static_argnums=2,
 )
 
 
@@ -333,11 +331,7 @@ class Predictor:
         if self.segmenter is None:
             return images
         seg = seg_lib.for_queries(self.segmenter) if queries else self.segmenter
-        return map_in_chunks(
-            lambda x: _segmented(seg.variables, x, tuple(seg.widths), seg.recentre, seg.symmetries, seg.mask_power),
-            images,
-            BATCH_SIZE,
-        )
+        return map_in_chunks(lambda x: _segmented(seg.variables, x, seg_lib.settings_of(seg)), images, BATCH_SIZE)
 
     # ------------------------------------------------------------------ what the model expects
 

@@ -49,9 +49,7 @@ class Segmenter(NamedTuple):
     recentre: bool = True  # also move each crop so its foreground's centroid is centred
     symmetries: int = 1  # average the foreground over this many of the square's symmetries (foreground)
     query_symmetries: int | None = None  # queries at this many instead (None: as the references)
-    mask_power: float = (
-        1.0  # the crop is multiplied by foreground ** mask_power (above 1: background pixels fade faster)
-    )
+    mask_power: float = 1.0  # crops times foreground ** this (above 1: background fades faster)
     query_mask_power: float | None = None  # queries at this power instead (None: as the references)
 
 
@@ -257,32 +255,28 @@ def load(directory) -> Segmenter:
     )
 
 
-def _segment_then_encode(
-    encoder_apply: Callable,
-    widths: tuple[int, ...],
-    recentre: bool,
-    symmetries: int,
-    mask_power: float,
-    params,
-    images,
-):
+def settings_of(seg: Segmenter) -> Segmenter:
+    """``seg`` without its variables (None), its settings normalised: hashable, a static argument for jit;
+    ``settings_of(seg)._replace(variables=v)`` prepares crops as ``seg`` with variables ``v``."""
+    return seg._replace(
+        widths=tuple(seg.widths),
+        variables=None,
+        recentre=bool(seg.recentre),
+        symmetries=int(seg.symmetries),
+        mask_power=float(seg.mask_power),
+    )
+
+
+def _segment_then_encode(encoder_apply: Callable, settings: Segmenter, params, images):
     segmenter_variables, encoder_params = params
-    seg = Segmenter(widths, segmenter_variables, recentre, symmetries, mask_power=mask_power)
-    return encoder_apply(encoder_params, prepare(seg, images))
+    return encoder_apply(encoder_params, prepare(settings._replace(variables=segmenter_variables), images))
 
 
 def in_front_of(encoder: encoders.Encoder, seg: Segmenter) -> encoders.Encoder:
     """``encoder`` applied to :func:`prepare`'d crops; the same latent shapes.
     Its fingerprint marks the segmenter, so latent caches of the two never mix."""
     check_mask_power(seg.mask_power)
-    apply = functools.partial(
-        _segment_then_encode,
-        encoder.apply,
-        tuple(seg.widths),
-        bool(seg.recentre),
-        int(seg.symmetries),
-        float(seg.mask_power),
-    )
+    apply = functools.partial(_segment_then_encode, encoder.apply, settings_of(seg))
     settings = [bytes([seg.recentre])] + ([bytes([seg.symmetries])] if seg.symmetries != 1 else [])  # old keys kept
     settings += [np.float64(seg.mask_power).tobytes()] if seg.mask_power != 1 else []
     digest = hashlib.sha256(

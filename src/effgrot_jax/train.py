@@ -425,7 +425,8 @@ def train_and_evaluate(config, workdir, progress: bool = True, encoder=None) -> 
     encoder = encoders.from_config(config.encoder) if encoder is None else encoder
     seg = predictor.configured_segmenter(config)
     image_encoder = encoder if seg is None else segmenter.in_front_of(encoder, seg)
-    query_encoder = segmenter.in_front_of(encoder, segmenter.for_queries(seg)) if seg is not None else None
+    queries_apart = seg is not None and segmenter.queries_apart(seg)
+    query_encoder = segmenter.in_front_of(encoder, segmenter.for_queries(seg)) if queries_apart else None
     _check_workdir(workdir, image_encoder)
     is_main = jax.process_index() == 0
     start_from = _load_init_checkpoint(config, encoder) if config.init.checkpoint else None
