@@ -304,6 +304,16 @@ def _check_resumable(out: Path, header: dict) -> None:
     writer.write_json_atomic(path, header)
 
 
+def _remove_partial_writes(out: Path, twin) -> None:
+    """What a killed run left half-written in ``out`` (and ``twin``): scene folders, meshes, JSON files."""
+    folders = [out / "train", out / "test", out / "models"]
+    files = [out / "datagen_bop.json", out / "camera.json", out / "models" / "models_info.json"]
+    if twin is not None:
+        folders.append(Path(twin) / "objects")
+        files.append(Path(twin) / "manifest.json")
+    writer.remove_partial_writes(folders, files)
+
+
 def run(settings: BopSettings, seed: int, out, twin=None, progress: bool = True) -> dict:
     """Renders (or resumes) the dataset into ``out`` (and the centred twin into ``twin``); returns
     ``{"objects": number, "frames": number written now}``."""
@@ -313,6 +323,7 @@ def run(settings: BopSettings, seed: int, out, twin=None, progress: bool = True)
     out = Path(out)
     header = {"settings": settings.to_json(), "seed": seed}
     _check_resumable(out, header)
+    _remove_partial_writes(out, twin)
     pool = None
     if settings.backgrounds is not None:
         from effgrot_jax import backgrounds

@@ -364,7 +364,7 @@ def run(settings: Settings, seed: int, out: str | Path, workers: int = 1, progre
     objects_dir.mkdir(parents=True, exist_ok=True)
     manifest = _Manifest(out / "manifest.json", settings, seed, specs, splits)
     manifest.check_resumable()
-    writer.remove_partial_writes(objects_dir, manifest.path)
+    writer.remove_partial_writes([objects_dir], [manifest.path])
     pending = []
     for spec in specs:
         if (objects_dir / spec.name).is_dir():

@@ -96,11 +96,18 @@ def write_object(objects_dir: Path, name: str, files: dict[str, bytes], arrays: 
         shutil.rmtree(tmp)
 
 
-def remove_partial_writes(objects_dir: Path, manifest: Path) -> None:
-    """Deletes what a run killed mid-write left behind: temporary object folders and manifests."""
-    for path in objects_dir.glob(f"{TMP_PREFIX}*"):
-        shutil.rmtree(path, ignore_errors=True)
-    remove_stale_temporaries(manifest)
+def remove_partial_writes(folders, atomic_files) -> None:
+    """Deletes what a run killed mid-write left behind: the temporary folders and files (``TMP_PREFIX``)
+    in ``folders``, and the temporaries of the files in ``atomic_files`` (written by ``write_json_atomic``).
+    Call it only when a run resumes its own output, where nothing else is writing."""
+    for folder in folders:
+        for path in Path(folder).glob(f"{TMP_PREFIX}*"):
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+    for path in atomic_files:
+        remove_stale_temporaries(path)
 
 
 def write_json_atomic(path: Path, data: dict) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from data_gen import writer  # noqa: E402
 from data_gen.__main__ import main  # noqa: E402
 from effgrot_jax import crop_camera, rotations  # noqa: E402
 from effgrot_jax.datasets import bop, renders  # noqa: E402
@@ -91,3 +93,34 @@ def test_rerun_resumes_and_other_settings_are_refused(dataset, capsys):
     assert (root / "test" / "000002" / "rgb" / "000000.png").read_bytes() == before
     assert main(["render-bop", "--out", str(root), *ARGS[:-3], "--seed", "4"]) == 2
     assert main(["render-bop", "--out", str(root / "x"), *ARGS, "--focal", "900"]) == 2
+
+
+def test_resume_removes_what_a_killed_run_left_mid_write(dataset, tmp_path):
+    root, twin = (tmp_path / "bop", tmp_path / "twin")
+    shutil.copytree(dataset[0], root)
+    shutil.copytree(dataset[1], twin)
+    expected = _all_files(tmp_path)
+    shutil.rmtree(root / "test" / "000002")
+    leftovers = [
+        root / "test" / f"{writer.TMP_PREFIX}000002-123" / "rgb" / "000000.png",
+        root / "models" / f"{writer.TMP_PREFIX}obj_000002.ply-123",
+        twin / "objects" / f"{writer.TMP_PREFIX}obj_000002-123" / "views" / "0000.png",
+        root / "models" / ".models_info.json.abcd1234.tmp",
+        twin / ".manifest.json.abcd1234.tmp",
+    ]
+    for path in leftovers:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"half written")
+    assert main(["render-bop", "--out", str(root), "--centred-twin", str(twin), *ARGS]) == 0
+    got = _all_files(tmp_path)
+    assert sorted(got) == sorted(expected), sorted(set(got) ^ set(expected))
+    differ = [name for name in expected if got[name] != expected[name]]
+    assert differ == ["twin/manifest.json"]  # it names its BOP folder, here another one
+    manifests = [json.loads(files["twin/manifest.json"]) for files in (got, expected)]
+    for manifest in manifests:
+        del manifest["settings"]["centred_twin_of"]
+    assert manifests[0] == manifests[1]
+
+
+def _all_files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
