@@ -102,6 +102,11 @@ def write_renders(
     return root
 
 
+def all_files(root: Path) -> dict[str, bytes]:
+    """Every file under ``root``: relative path -> bytes (to compare two output trees byte for byte)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
 def make_stub_encoder(fingerprint: str = "stub-1", channels: int = 4):
     """A fast stand-in encoder: 8x8 average pooling then a fixed channel projection,
     (B, H, W, 3) -> (B, H/8, W/8, C)."""

@@ -21,6 +21,8 @@ import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from conftest import all_files  # noqa: E402
+
 from data_gen import cameras, job, meshes, procedural, procedural_v2, procedural_v3, writer  # noqa: E402
 from data_gen.__main__ import main, parser, settings_from_args  # noqa: E402
 from effgrot_jax.datasets.renders import open_renders  # noqa: E402
@@ -30,10 +32,6 @@ from effgrot_jax.rotations import check_rotations  # noqa: E402
 SEED = 3
 SETTINGS = job.Settings(procedural=4, views=8, size=64, split_fractions=(0.5, 0.25, 0.25))
 KILL_SETTINGS = ["--procedural", "8", "--views", "6", "--size", "32", "--seed", "5"]
-
-
-def _all_files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _hits(uv: np.ndarray, masks: np.ndarray) -> np.ndarray:
@@ -121,7 +119,7 @@ def test_convention_projected_vertices_fall_on_mask(rendered):
 
 def test_same_seed_same_bytes_other_seed_differs(rendered, tmp_path):
     job.run(SETTINGS, SEED, tmp_path / "again", workers=1, progress=False)
-    assert _all_files(tmp_path / "again") == _all_files(rendered)
+    assert all_files(tmp_path / "again") == all_files(rendered)
     other = job.run(job.Settings(procedural=1, views=8, size=64), SEED + 1, tmp_path / "other", progress=False)
     assert other["objects"]
     assert (tmp_path / "other/objects/proc_000000/views/0000.png").read_bytes() != (
@@ -198,7 +196,7 @@ def test_resume_removes_what_a_killed_run_left_mid_write(rendered, tmp_path):
 
 
 def _assert_same_files(folder: Path, expected: Path) -> None:
-    got, want = _all_files(folder), _all_files(expected)
+    got, want = all_files(folder), all_files(expected)
     assert sorted(got) == sorted(want), "other files"
     assert [name for name in want if got[name] != want[name]] == [], "files with other bytes"
 
@@ -375,7 +373,7 @@ def test_version_1_output_unchanged(tmp_path):
     manifest = job.run(V1_SETTINGS, 7, tmp_path, progress=False)
     assert manifest["settings"]["procedural_version"] == 1
     rendered = hashlib.sha256()
-    for name, data in _all_files(tmp_path / "objects").items():
+    for name, data in all_files(tmp_path / "objects").items():
         rendered.update(f"objects/{name}".encode())
         rendered.update(data)
     assert rendered.hexdigest() == V1_OBJECTS_SHA256  # pixels too: a different GL stack would change them

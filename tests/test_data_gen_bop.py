@@ -13,6 +13,8 @@ import trimesh
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+from conftest import all_files  # noqa: E402
+
 from data_gen import writer  # noqa: E402
 from data_gen.__main__ import main  # noqa: E402
 from effgrot_jax import crop_camera, rotations  # noqa: E402
@@ -99,7 +101,7 @@ def test_resume_removes_what_a_killed_run_left_mid_write(dataset, tmp_path):
     root, twin = (tmp_path / "bop", tmp_path / "twin")
     shutil.copytree(dataset[0], root)
     shutil.copytree(dataset[1], twin)
-    expected = _all_files(tmp_path)
+    expected = all_files(tmp_path)
     shutil.rmtree(root / "test" / "000002")
     leftovers = [
         root / "test" / f"{writer.TMP_PREFIX}000002-123" / "rgb" / "000000.png",
@@ -112,7 +114,7 @@ def test_resume_removes_what_a_killed_run_left_mid_write(dataset, tmp_path):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(b"half written")
     assert main(["render-bop", "--out", str(root), "--centred-twin", str(twin), *ARGS]) == 0
-    got = _all_files(tmp_path)
+    got = all_files(tmp_path)
     assert sorted(got) == sorted(expected), sorted(set(got) ^ set(expected))
     differ = [name for name in expected if got[name] != expected[name]]
     assert differ == ["twin/manifest.json"]  # it names its BOP folder, here another one
@@ -120,7 +122,3 @@ def test_resume_removes_what_a_killed_run_left_mid_write(dataset, tmp_path):
     for manifest in manifests:
         del manifest["settings"]["centred_twin_of"]
     assert manifests[0] == manifests[1]
-
-
-def _all_files(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
