@@ -37,7 +37,6 @@ import copy
 import dataclasses
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -257,18 +256,6 @@ def scene_files(obj_id: int, frames, masks, R, t, K) -> dict[str, bytes]:
     return files
 
 
-def _write_folder(final: Path, files: dict[str, bytes]) -> None:
-    """Writes ``final`` atomically: a temporary sibling folder, then one rename."""
-    tmp = final.with_name(f"{writer.TMP_PREFIX}{final.name}-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    for rel, data in files.items():
-        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-        (tmp / rel).write_bytes(data)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    os.rename(tmp, final)
-
-
 def _twin_files(parts, settings: BopSettings, R_c, t_c, lights_rng) -> tuple[dict, dict]:
     """The centred renders of the views, rendered, cropped and stored as data_gen's renders format
     writes an object (``job.render_crops``); ``lights_rng`` draws the same lights as the frames'."""
@@ -348,7 +335,7 @@ def run(settings: BopSettings, seed: int, out, twin=None, progress: bool = True)
                 frames, masks = render_frames(mesh, settings, R, t, _turn_lights(lights, R_ray))
                 if pool is not None:
                     frames = _with_backgrounds(rng, settings, pool, frames, masks)
-                _write_folder(scene, scene_files(obj_id, frames, masks, R, t, settings.K))
+                writer.write_folder_atomic(scene, scene_files(obj_id, frames, masks, R, t, settings.K))
                 written += num_views
             bar.update(num_views)
             if twin is not None and split == "test":
@@ -390,7 +377,7 @@ def _write_twin(twin: Path, parts, settings, obj_id, R_c, t_c, lights_rng) -> di
     if not (twin / "objects" / name).is_dir():
         files, arrays = _twin_files(parts, settings, R_c, t_c, lights_rng)
         (twin / "objects").mkdir(parents=True, exist_ok=True)
-        writer.write_object(twin / "objects", name, files, arrays)
+        writer.write_folder_atomic(twin / "objects" / name, files, arrays)
     return {"name": name, "source": f"bop:{obj_id}", "split": "test", "num_views": len(R_c)}
 
 

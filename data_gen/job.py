@@ -235,7 +235,7 @@ def render_object(settings: Settings, seed: int, spec: ObjectSpec, objects_dir: 
             "object_centre": centre,
             "object_radius": np.float64(radius),
         }
-        writer.write_object(objects_dir, spec.name, files, arrays)
+        writer.write_folder_atomic(objects_dir / spec.name, files, arrays)
         return {"name": spec.name, "num_views": len(R), "views": mode}
     except Exception as error:  # noqa: BLE001 - any failure of one object is recorded, the run goes on
         return {"name": spec.name, "error": f"{type(error).__name__}: {error}"}

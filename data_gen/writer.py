@@ -72,22 +72,22 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
             archive.writestr(zipfile.ZipInfo(f"{key}.npy", date_time=_ZIP_DATE), buffer.getvalue())
 
 
-def write_object(objects_dir: Path, name: str, files: dict[str, bytes], arrays: dict[str, np.ndarray]) -> None:
-    """Writes ``objects_dir/name`` atomically: into a temporary folder, then one rename.
+def write_folder_atomic(final: Path, files: dict[str, bytes], arrays: dict[str, np.ndarray] | None = None) -> None:
+    """Writes the folder ``final`` atomically: into a temporary sibling folder, then one rename.
 
-    ``files``: relative path -> bytes (e.g. ``views/0000.png``); ``arrays`` go to ``cameras.npz``.
-    If another process already completed the same object (an orphaned worker of a killed
+    ``files``: relative path -> bytes (e.g. ``views/0000.png``); ``arrays``, if given, go to ``cameras.npz``.
+    If another process already completed the same folder (an orphaned worker of a killed
     run), its copy is kept: both are byte-identical.
     """
-    final = objects_dir / name
-    tmp = objects_dir / f"{TMP_PREFIX}{name}-{os.getpid()}"
+    tmp = final.with_name(f"{TMP_PREFIX}{final.name}-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
     for rel, data in files.items():
         path = tmp / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(data)
-    save_npz(tmp / "cameras.npz", arrays)
+    if arrays is not None:
+        save_npz(tmp / "cameras.npz", arrays)
     try:
         os.rename(tmp, final)
     except OSError:

@@ -39,7 +39,7 @@ def _write_dataset(root: Path, splits=("train", "val", "test")) -> dict:
             "render_size": np.int64(32),
         }
         (root / "objects").mkdir(parents=True, exist_ok=True)
-        writer.write_object(root / "objects", name, files, arrays)
+        writer.write_folder_atomic(root / "objects" / name, files, arrays)
         objects.append({"name": name, "source": f"test:{i}", "split": split, "num_views": VIEWS})
     manifest = {
         "format": "effgrot-renders",
