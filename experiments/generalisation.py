@@ -43,6 +43,7 @@ import common
 import numpy as np
 
 from effgrot_jax import augment, estimates, files, inplane, photos, protocol
+from effgrot_jax import predictor as predictor_lib
 from effgrot_jax.datasets import renders
 
 NAME = "generalisation"
@@ -243,6 +244,7 @@ def run_settings(args, predictor, refs: list[int]) -> dict:
         **({"references_on_black": True} if args.references_on_black else {}),
         **({"segmenter_adapt_steps": predictor.segmenter_adapt_steps} if predictor.segmenter_adapt_steps else {}),
         **({"adapt_query_views": predictor.adapt_query_views} if predictor.adapt_query_views else {}),
+        **({"query_mask_choices": list(predictor.query_mask_choices)} if predictor.query_mask_choices else {}),
         **({"extra_views": True} if args.extra_views is not None else {}),
         **({"extra_views_first": args.extra_views} if args.extra_views not in (None, ALL_EXTRA_VIEWS) else {}),
         # since session 43 onboarding with extra views chooses each object's estimate on them (Onboarded.estimate)
@@ -509,6 +511,7 @@ def main(argv: list[str]) -> dict:
         "this many query-like copies, else from itself (adapt.query_views, from the references' masks; 0: always "
         "from itself); own section",
     )
+    predictor_lib.add_query_mask_choices_argument(parser, "default: the model's; own section")
     parser.add_argument(
         "--references-on-black",
         action="store_true",
@@ -536,6 +539,8 @@ def main(argv: list[str]) -> dict:
         predictor = predictor.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
     if args.adapt_query_views is not None:
         predictor = predictor.with_adapt_query_views(args.adapt_query_views)
+    if args.query_mask_choices is not None:
+        predictor = predictor.with_query_mask_choices(args.query_mask_choices)
     conditions = select_conditions(args.only)
     if args.extra_views is not None:
         if not predictor.adapt_steps:
@@ -634,6 +639,9 @@ def main(argv: list[str]) -> dict:
         adaptation_words += (
             f"; held-out references predicted half the time from one of {copies} query-like copies of each"
         )
+    if predictor.query_mask_choices:
+        powers = ", ".join(f"{p:g}" for p in predictor.query_mask_choices)
+        adaptation_words += f"; each query also at foreground power {powers}, the least spread prediction kept"
     if args.extra_views is not None:
         how_many = "" if args.extra_views == ALL_EXTRA_VIEWS else f"{args.extra_views} "
         adaptation_words += (
@@ -672,6 +680,9 @@ def main(argv: list[str]) -> dict:
     if args.adapt_query_views is not None:
         copies = args.adapt_query_views
         section, title = f"{section}_adapt_query_views_{copies}", title + f", adapted on {copies} query-like copies"
+    if args.query_mask_choices is not None:
+        powers = "_".join(f"{p:g}" for p in args.query_mask_choices) or "none"
+        section, title = f"{section}_query_mask_choices_{powers}", title + f", query mask choices {powers}"
     if args.references_on_black:
         section, title = f"{section}_references_on_black", title + ", references on black (as from a mesh)"
     if args.extra_views is not None:

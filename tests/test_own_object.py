@@ -207,9 +207,14 @@ def test_onboard_adapts_on_extra_renders_and_says_so(mug, tmp_path, monkeypatch)
     default = onboard.load_object(onboard.main([*args, "--out", str(tmp_path / "default")]))
     assert default.info["source"]["adapt_renders"] == 3
     assert default.predictor.segmenter_adapt_steps == 2 and default.onboarded.segmenter is not None
+    assert default.predictor.query_mask_choices == onboard.DEFAULT_QUERY_MASK_CHOICES  # where the segmenter adapts
+    assert extra.predictor.query_mask_choices == ()
+    unchosen = [*args, "--out", str(tmp_path / "unchosen"), "--adapt-renders", "0", "--query-mask-choices"]
+    assert onboard.load_object(onboard.main(unchosen)).predictor.query_mask_choices == ()
     unadapted = onboard.load_object(onboard.main([*args[:-1], "0", "--out", str(tmp_path / "unadapted")]))
     assert "adapt_renders" not in unadapted.info["source"]
     assert unadapted.predictor.segmenter_adapt_steps == 0 and unadapted.onboarded.segmenter is None
+    assert unadapted.predictor.query_mask_choices == ()
     kernel = lambda obj: np.asarray(obj.onboarded.params["head_fc2"]["kernel"])  # noqa: E731
     assert not np.allclose(kernel(extra), kernel(plain))
     np.testing.assert_array_equal(extra.onboarded.rotations, plain.onboarded.rotations)  # the same references

@@ -308,6 +308,52 @@ def test_queries_go_through_the_segmenter_at_their_own_symmetries(reference_run,
     assert protocol.encode_object(same, views)[1] is None  # the pool's latents serve
 
 
+def test_query_mask_choices_keep_each_querys_least_spread_prediction(reference_run, tmp_path, monkeypatch):
+    """``query_mask_choices``: each query is also encoded at the other powers, and predict keeps, query by
+    query, the encoding whose attention spread is smallest; saved, configured, and used by the protocol.
+    (The tiny net's spreads favour one power everywhere, so the spreads predict sees are drawn here.)"""
+    trained = predictor.load(reference_run)
+    widths = (4, 8)
+    seg = segmenter.Segmenter(widths, segmenter.init_variables(jax.random.key(0), widths, trained.crop_size))
+    plain = trained.with_segmenter(seg)
+    choosing = plain.with_query_mask_choices([0.5, 3])
+    assert choosing.query_mask_choices == (0.5, 3.0)
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (6, trained.crop_size, trained.crop_size, 3), np.uint8)
+    onboarded = plain.onboard(images[:4], np.asarray(rotations.random_rotations(jax.random.key(1), (4,))))
+    queries = rng.integers(0, 256, (24, trained.crop_size, trained.crop_size, 3), np.uint8)
+    candidates = [
+        plain.with_segmenter(seg._replace(query_mask_power=power)).predict(onboarded, queries, return_attention=True)
+        for power in (1.0, 0.5, 3.0)
+    ]
+    true_spreads = [confidence.attention_spread_deg(R, a, onboarded.rotations) for R, a in candidates]
+    assert np.abs(true_spreads[2] - true_spreads[0]).max() > 1e-3  # the powers are not the same encoding
+    spreads = rng.random((3, 24))  # one row per call: the segmenter's own power first, then the choices
+    drawn = iter(spreads)
+    monkeypatch.setattr(confidence, "attention_spread_deg", lambda *_: next(drawn))
+    kept = np.argmin(spreads, axis=0)
+    R, attention = choosing.predict(onboarded, queries, return_attention=True)
+    chex.assert_shape((R, attention), [(24, 3, 3), (24, 4)])
+    for q, c in enumerate(kept):
+        np.testing.assert_allclose(R[q], candidates[c][0][q], atol=1e-6)
+        np.testing.assert_allclose(attention[q], candidates[c][1][q], atol=1e-6)
+    monkeypatch.undo()
+    least = np.argmin(true_spreads, axis=0)
+    expected = np.stack([R for R, _ in candidates])[least, np.arange(len(least))]
+    np.testing.assert_allclose(choosing.predict(onboarded, queries), expected, atol=1e-6)
+    assert predictor.load(choosing.save(tmp_path / "choosing")).query_mask_choices == (0.5, 3.0)
+    predictor.main(["configure", str(tmp_path / "choosing"), str(tmp_path / "cleared"), "--query-mask-choices"])
+    assert predictor.load(tmp_path / "cleared").query_mask_choices == ()
+    views = ObjectViews("obj", queries[:12], np.asarray(rotations.random_rotations(jax.random.key(2), (12,))), None)
+    out = protocol.object_predictions(choosing, views, 4)
+    _, query_idx, _ = protocol._split(views, 4)
+    np.testing.assert_allclose(out["model"], choosing.predict(out["onboarded"], queries[:12][query_idx]), atol=1e-6)
+    with pytest.raises(ValueError, match="`query_mask_choices` are powers of a segmenter's foreground"):
+        trained.with_query_mask_choices([3])
+    with pytest.raises(ValueError, match="`query_mask_choices` must be a positive number, got -1"):
+        plain.with_query_mask_choices([-1])
+
+
 def _blackout_segmenter(folder: Path, crop_size: int, bias: float = -30.0) -> Path:
     """A segmenter that calls every pixel background (every crop turns black), saved to ``folder``."""
     widths = (4, 8)

@@ -33,7 +33,9 @@ are; ``--inplane-aug always`` is for queries that will be seen with camera roll.
 folder keeps the adapted parameters with the references; with ``--segmenter-adapt-steps N`` (a mesh's
 references, whose masks the renderer gives; by default :data:`DEFAULT_SEGMENTER_ADAPT_STEPS` where the net
 adapts, the model has a segmenter and does not set its own steps) the segmenter is fine-tuned N steps on them
-and on the ``--adapt-renders`` renders first and the folder keeps it too; with ``--adapt-query-views V`` (a mesh's
+and on the ``--adapt-renders`` renders first and the folder keeps it too, and where it adapts, predictions also
+encode each query at the foreground powers ``--query-mask-choices`` (by default :data:`DEFAULT_QUERY_MASK_CHOICES`
+where the model sets none; ``Predictor.query_mask_choices``); with ``--adapt-query-views V`` (a mesh's
 references too) the net's adaptation predicts each held-out reference half the time from itself and half
 the time from one of V copies of it put on training photos as a detector would crop it; with
 ``--adapt-renders N`` (a mesh; by default :data:`DEFAULT_ADAPT_RENDERS` where the net adapts without
@@ -73,6 +75,8 @@ DEFAULT_ADAPT_RENDERS = 256  # RESULTS.md "Session 42": +28 Acc@15 at K = 16 on 
 # RESULTS.md "Session 46": ahead or level on every mesh-user row of the real meshes at every K (+1.3 to +3.7
 # Acc@15 at K = 64 on photo queries), about 75 s more onboarding at K = 64
 DEFAULT_SEGMENTER_ADAPT_STEPS = 100
+# RESULTS.md "Session 52": each photo query also through foreground ** 3, the least spread prediction kept
+DEFAULT_QUERY_MASK_CHOICES = (3.0,)
 
 
 class OnboardedObject(NamedTuple):
@@ -290,6 +294,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         f"their masks first (adapt.adapt_segmenter; 0: none; default: the model's, or {DEFAULT_SEGMENTER_ADAPT_STEPS} "
         "where it is 0, the net adapts and the model has a segmenter; photos: 0)",
     )
+    predictor.add_query_mask_choices_argument(
+        parser,
+        f"default: the model's, or {' '.join(f'{p:g}' for p in DEFAULT_QUERY_MASK_CHOICES)} where the segmenter "
+        "adapts on a mesh and the model sets none",
+    )
     parser.add_argument(
         "--adapt-query-views",
         type=int,
@@ -346,6 +355,11 @@ def run(args: argparse.Namespace) -> Path:
         segmenter_steps = model.segmenter_adapt_steps or DEFAULT_SEGMENTER_ADAPT_STEPS
     if segmenter_steps is not None:
         model = model.with_segmenter_adapt_steps(segmenter_steps)
+    choices = args.query_mask_choices
+    if choices is None and args.mesh is not None and model.segmenter_adapt_steps and not model.query_mask_choices:
+        choices = DEFAULT_QUERY_MASK_CHOICES
+    if choices is not None:
+        model = model.with_query_mask_choices(choices)
     if args.adapt_query_views is not None:
         model = model.with_adapt_query_views(args.adapt_query_views)
     renders = args.adapt_renders
@@ -390,7 +404,9 @@ def run(args: argparse.Namespace) -> Path:
     info = json.loads((out / OBJECT_JSON).read_text())
     print(
         f"onboarded {len(crops)} views as {info['num_references']} references (estimate: {info['estimate']}; "
-        f"net adapted {model.adapt_steps} steps, segmenter {model.segmenter_adapt_steps}) -> {out}",
+        f"net adapted {model.adapt_steps} steps, segmenter {model.segmenter_adapt_steps}"
+        + (f"; queries also at foreground power {list(model.query_mask_choices)}" if model.query_mask_choices else "")
+        + f") -> {out}",
         file=sys.stderr,
     )
     return out

@@ -12,6 +12,8 @@ CLIs) goes through it.
     predictor.estimate                                  # how predict combines regression and retrieval (estimates.py)
     predictor.inplane_aug                               # when onboard adds in-plane rolled references (inplane.py)
     predictor.adapt_steps                               # onboard fine-tunes the net on the references (adapt.py)
+    predictor.query_mask_choices                        # more foreground powers predict encodes each query at, keeping
+                                                        # the prediction whose attention spread is smallest
     obj = predictor.onboard(ref_images, ref_rotations, masks=ref_masks)  # masks (K, H, W): with segmenter_adapt_steps,
                                                         # the segmenter is fine-tuned on them (and on extra views
                                                         # with extra_masks) first (adapt.adapt_segmenter);
@@ -39,13 +41,13 @@ reference rotations, an adapted object's net parameters under ``params/`` and it
 ``predictor.json`` (format, version, net fields, crop size, encoder name, fingerprint and
 ``random_init``, training config and step when known, number of references, ``estimate``,
 ``segmenter``, ``inplane_aug``, ``flag_threshold``, ``adapt_steps``, ``adapt_learning_rate``,
-``segmenter_adapt_steps``, ``adapt_query_views``; with an onboarded object whose estimate onboarding chose,
+``segmenter_adapt_steps``, ``adapt_query_views``, ``query_mask_choices``; with an onboarded object whose estimate onboarding chose,
 ``onboarded_estimate``), each written atomically, ``predictor.json`` last.
 
     python -m effgrot_jax.predictor export RUN OUT    # a training run's latest checkpoint -> OUT
     python -m effgrot_jax.predictor attach-segmenter MODEL SEGMENTER OUT [--symmetries 8 --query-symmetries 1]
     python -m effgrot_jax.predictor configure MODEL OUT --estimate E --inplane-aug P --flag-threshold T --adapt-steps N --adapt-learning-rate R \
-        --segmenter-adapt-steps N --adapt-query-views V
+        --segmenter-adapt-steps N --adapt-query-views V --query-mask-choices 3
 """
 
 from __future__ import annotations
@@ -164,7 +166,11 @@ class Predictor:
     ``adapt_learning_rate``: the rate of those steps; both are read from :attr:`adapt_config` (adapt.AdaptConfig).
     ``segmenter_adapt_steps``: above zero, :meth:`onboard` given the references' masks first fine-tunes the
     segmenter that many steps on them and on any extra views with masks (adapt.adapt_segmenter,
-    :attr:`segmenter_adapt_config`)."""
+    :attr:`segmenter_adapt_config`).
+    ``query_mask_choices``: foreground powers (``segmenter.Segmenter.mask_power``) at which :meth:`predict`
+    also encodes each query, besides the segmenter's own; of the predictions it keeps, per query, the one
+    whose attention spread (``confidence.FLAG_SCORE``) is smallest, the segmenter's own on a tie. Each
+    choice costs a query another pass through segmenter, encoder and net."""
 
     def __init__(
         self,
@@ -182,8 +188,15 @@ class Predictor:
         adapt_learning_rate: float = adapt.AdaptConfig().learning_rate,
         segmenter_adapt_steps: int = 0,
         adapt_query_views: int = 0,
+        query_mask_choices: tuple[float, ...] = (),
     ):
         estimates.check_estimate(estimate)
+        query_mask_choices = tuple(seg_lib.check_mask_power(p, "query_mask_choices") for p in query_mask_choices)
+        if query_mask_choices and segmenter is None:
+            raise ValueError(
+                "`query_mask_choices` are powers of a segmenter's foreground, and this model has none "
+                "(with_query_mask_choices(()), or `configure --query-mask-choices` with no value)"
+            )
         adapt_config = adapt.AdaptConfig(steps=adapt_steps, learning_rate=adapt_learning_rate)
         adapt.check_config(adapt_config)
         segmenter_adapt_config = adapt.SegmenterAdaptConfig(steps=segmenter_adapt_steps)
@@ -220,6 +233,11 @@ class Predictor:
         if segmenter is not None and seg_lib.queries_apart(segmenter):
             self._query_encoder = seg_lib.in_front_of(encoder, seg_lib.for_queries(segmenter))
             self._encode_queries = encoders.make_batched_encode(self._query_encoder, BATCH_SIZE)
+        self.query_mask_choices = query_mask_choices
+        self._choice_encoders = tuple(
+            seg_lib.in_front_of(encoder, seg_lib.for_queries(segmenter)._replace(mask_power=power))
+            for power in query_mask_choices
+        )
 
     def _replace(self, **changes) -> Predictor:
         fields = dict(
@@ -237,6 +255,7 @@ class Predictor:
             adapt_learning_rate=self.adapt_learning_rate,
             segmenter_adapt_steps=self.segmenter_adapt_steps,
             adapt_query_views=self.adapt_query_views,
+            query_mask_choices=self.query_mask_choices,
         )
         return Predictor(**{**fields, **changes})
 
@@ -271,6 +290,11 @@ class Predictor:
                 "`adapt_query_views` shapes the net's adaptation, and this model adapts 0 steps: with_adapt_steps(N) first"
             )
         return self._replace(adapt_query_views=copies)
+
+    def with_query_mask_choices(self, powers) -> Predictor:
+        """The same model, also encoding each query at these foreground powers and keeping the prediction
+        with the smallest attention spread (``()``: the segmenter's own power only)."""
+        return self._replace(query_mask_choices=tuple(powers))
 
     @property
     def uses_masks(self) -> bool:
@@ -397,9 +421,13 @@ class Predictor:
     def _query_encoder_for(self, onboarded: Onboarded) -> encoders.Encoder:
         """:attr:`query_encoder`, behind ``onboarded``'s adapted segmenter where it has one (checked to fit)."""
         self._check_segmenter_fits(onboarded)
+        return self._adapted_encoder(self._query_encoder, onboarded)
+
+    def _adapted_encoder(self, encoder: encoders.Encoder, onboarded: Onboarded) -> encoders.Encoder:
+        """``encoder`` (one of this model's behind its segmenter) behind ``onboarded``'s adapted segmenter where it has one."""
         if onboarded.segmenter is None:
-            return self._query_encoder
-        return self._with_segmenter_variables(self._query_encoder, onboarded.segmenter)
+            return encoder
+        return self._with_segmenter_variables(encoder, onboarded.segmenter)
 
     def _with_segmenter_variables(self, encoder: encoders.Encoder, variables: dict) -> encoders.Encoder:
         """``encoder`` (one of this model's, with its segmenter in front) with other segmenter variables:
@@ -641,11 +669,25 @@ class Predictor:
         """Rotations (Q, 3, 3) float32 numpy of query images (Q, H, W, 3); with ``return_attention``
         also the last layer's attention over the references (Q, K), rows summing to 1; with
         ``return_scores`` also the references' scores (Q, K): a retrieval head's, or for a net without
-        one the latent scores (``baselines.latent_scores``, higher is nearer).
+        one the latent scores (``baselines.latent_scores``, higher is nearer). With
+        :attr:`query_mask_choices`, each output is that of the query's kept encoding.
         Encoding and prediction run as one jitted call per chunk of ``BATCH_SIZE`` images."""
         self._check_onboarded(onboarded, return_scores)
         images = self._prepare(images, "images")
         query_encoder = self._query_encoder_for(onboarded)
+        if not self.query_mask_choices:
+            return self._predict_through(query_encoder, onboarded, images, return_attention, return_scores)
+        encoders_ = [query_encoder] + [self._adapted_encoder(e, onboarded) for e in self._choice_encoders]
+        outputs = [self._predict_through(e, onboarded, images, True, return_scores) for e in encoders_]
+        spreads = np.stack([confidence.attention_spread_deg(out[0], out[1], onboarded.rotations) for out in outputs])
+        kept = np.argmin(spreads, axis=0)  # the first (the segmenter's own power) on a tie
+        chosen = tuple(np.stack(parts)[kept, np.arange(len(kept))] for parts in zip(*outputs, strict=True))
+        if not return_attention:
+            chosen = chosen[:1] + chosen[2:]
+        return chosen if len(chosen) > 1 else chosen[0]
+
+    def _predict_through(self, query_encoder, onboarded: Onboarded, images, return_attention, return_scores):
+        """:meth:`predict` of prepared images through one query encoder."""
         predict = functools.partial(
             _predict_images,
             self.net,
@@ -725,6 +767,7 @@ class Predictor:
             "adapt_learning_rate": self.adapt_learning_rate,
             "segmenter_adapt_steps": self.segmenter_adapt_steps,
             "adapt_query_views": self.adapt_query_views,
+            "query_mask_choices": list(self.query_mask_choices),
         }
         if self.segmenter is not None:
             seg_lib.save(directory, self.segmenter)
@@ -828,6 +871,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
     rate = meta.get("adapt_learning_rate", adapt.AdaptConfig().learning_rate)  # written since session 17
     seg_steps = meta.get("segmenter_adapt_steps", 0)  # written since session 37
     query_views = meta.get("adapt_query_views", 0)  # written since session 39
+    mask_choices = tuple(meta.get("query_mask_choices", ()))  # written since session 52
     predictor = Predictor(
         net,
         variables,
@@ -843,6 +887,7 @@ def load_onboarded(path=None, encoder=None) -> tuple[Predictor, Onboarded | None
         rate,
         seg_steps,
         query_views,
+        mask_choices,
     )
     if meta["num_references"] is None:
         return predictor, None
@@ -888,6 +933,20 @@ def average(first: Predictor, second: Predictor, weight: float) -> Predictor:
     )
     variables = {**first.variables, "params": params}
     return second._replace(variables=variables)
+
+
+def add_query_mask_choices_argument(parser, default: str) -> None:
+    """``--query-mask-choices POWER ...`` (None where not given; no value: none), for :meth:`Predictor.with_query_mask_choices`;
+    ``default`` says what not giving it means."""
+    parser.add_argument(
+        "--query-mask-choices",
+        type=float,
+        nargs="*",
+        default=None,
+        metavar="POWER",
+        help="predict also encodes each query at these foreground powers and keeps the prediction with the smallest "
+        f"attention spread (Predictor.query_mask_choices; no value: none; {default})",
+    )
 
 
 def main(argv=None) -> None:
@@ -956,6 +1015,7 @@ def main(argv=None) -> None:
         type=int,
         help="onboard with masks adapts the net on this many query-like copies of each reference (0: none)",
     )
+    add_query_mask_choices_argument(configure, "default: MODEL's")
     args = parser.parse_args(argv)
     if args.command == "export":
         predictor = load(args.run).with_estimate(args.estimate).with_inplane_aug(args.inplane_aug)
@@ -986,12 +1046,15 @@ def main(argv=None) -> None:
             configured = configured.with_segmenter_adapt_steps(args.segmenter_adapt_steps)
         if args.adapt_query_views is not None:
             configured = configured.with_adapt_query_views(args.adapt_query_views)
+        if args.query_mask_choices is not None:
+            configured = configured.with_query_mask_choices(args.query_mask_choices)
         print(
             f"wrote {args.model} with estimate {configured.estimate}, in-plane policy {configured.inplane_aug},"
             f" flag threshold {configured.flag_threshold:g}, {configured.adapt_steps} adaptation steps"
             f" at rate {configured.adapt_learning_rate:g}"
             + (f" on {configured.adapt_query_views} query-like copies" if configured.adapt_query_views else "")
-            + f" and {configured.segmenter_adapt_steps} segmenter adaptation steps"
+            + f", {configured.segmenter_adapt_steps} segmenter adaptation steps"
+            + f" and query mask choices {list(configured.query_mask_choices)}"
             f" -> {configured.save(args.out, onboarded)}"
         )
     else:

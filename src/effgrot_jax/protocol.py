@@ -230,7 +230,8 @@ def object_predictions(
     with masks (:func:`onboards_with_masks`) encodes the object again from its images, ignoring ``latents``,
     and takes ``extra`` as ObjectViews only. Returns
     ``{"ref_latents" (K', h, w, C), "ref_rotations" (K', 3, 3), "query_rotations" (Q, 3, 3), "model",
-    "oracle", "latent_nn" (Q, 3, 3), "onboarded"}`` (and "retrieval", see :func:`methods_of`). K' = k, or
+    "oracle", "latent_nn" (Q, 3, 3), "onboarded"}`` (and "retrieval", see :func:`methods_of`); a predictor
+    with ``query_mask_choices`` predicts "model" from the query images (``Predictor.predict``). K' = k, or
     ``k * len(INPLANE_ANGLES_DEG)`` where ``inplane_aug`` (a policy, see the module docstring) rolls the
     references; "onboarded" is the predictor's ``Onboarded`` object, to predict more queries without
     onboarding again (:func:`twin_predictions`).
@@ -260,7 +261,10 @@ def object_predictions(
         if extra is not None and not isinstance(extra, adapt.ExtraViews):
             extra = encoded_extra_views(predictor, extra)
         onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries, extra=extra)
-    return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations)
+    out = _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations)
+    if predictor.query_mask_choices:  # each query encoded at several powers: predicted from its image
+        out["model"] = predictor.predict(onboarded, _query_crops(obj, query_idx))
+    return out
 
 
 def twin_predictions(predictor, predictions: dict, twin, k: int) -> dict:
