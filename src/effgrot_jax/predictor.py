@@ -677,8 +677,8 @@ class Predictor:
         query_encoder = self._query_encoder_for(onboarded)
         if not self.query_mask_choices:
             return self._predict_through(query_encoder, onboarded, images, return_attention, return_scores)
-        encoders_ = [query_encoder] + [self._adapted_encoder(e, onboarded) for e in self._choice_encoders]
-        outputs = [self._predict_through(e, onboarded, images, True, return_scores) for e in encoders_]
+        query_encoders = [query_encoder] + [self._adapted_encoder(e, onboarded) for e in self._choice_encoders]
+        outputs = [self._predict_through(e, onboarded, images, True, return_scores) for e in query_encoders]
         spreads = np.stack([confidence.attention_spread_deg(out[0], out[1], onboarded.rotations) for out in outputs])
         kept = np.argmin(spreads, axis=0)  # the first (the segmenter's own power) on a tie
         chosen = tuple(np.stack(parts)[kept, np.arange(len(kept))] for parts in zip(*outputs, strict=True))
