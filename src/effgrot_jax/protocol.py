@@ -261,10 +261,10 @@ def object_predictions(
         if extra is not None and not isinstance(extra, adapt.ExtraViews):
             extra = encoded_extra_views(predictor, extra)
         onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries, extra=extra)
-    out = _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations)
+    chosen = None
     if predictor.query_mask_choices:  # each query encoded at several powers: predicted from its image
-        out["model"] = predictor.predict(onboarded, _query_crops(obj, query_idx))
-    return out
+        chosen = predictor.predict(onboarded, _query_crops(obj, query_idx))
+    return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations, chosen)
 
 
 def twin_predictions(predictor, predictions: dict, twin, k: int) -> dict:
@@ -303,7 +303,8 @@ def _query_crops(obj, query_idx: np.ndarray | None) -> np.ndarray:
     return query_images if query_idx is None else query_images[query_idx]
 
 
-def _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations) -> dict:
+def _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations, model=None) -> dict:
+    """Every method's predictions; ``model`` (Q, 3, 3): the model's, where already predicted from the images."""
     stats = predictor.latent_stats
     out = {
         "onboarded": onboarded,
@@ -314,10 +315,11 @@ def _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents
         "latent_nn": np.asarray(_latent_nn(ref_latents, ref_rotations, query_latents, stats["mean"], stats["std"])),
     }
     if RETRIEVAL in methods_of(predictor):
-        out["model"], scores = predictor.predict_latents(onboarded, query_latents, return_scores=True)
+        regressed, scores = predictor.predict_latents(onboarded, query_latents, return_scores=True)
         out[RETRIEVAL] = predictor.retrieve(onboarded, scores)
-    else:
-        out["model"] = predictor.predict_latents(onboarded, query_latents)
+    elif model is None:
+        regressed = predictor.predict_latents(onboarded, query_latents)
+    out["model"] = regressed if model is None else model
     return out
 
 
