@@ -549,3 +549,22 @@ def test_the_protocol_adapts_each_object_on_its_own_extra_views_encoded_once(mon
     segmenting = adapting.with_segmenter(seg).with_segmenter_adapt_steps(1)
     with pytest.raises(ValueError, match="segmenter adapted to the references"):
         segmenting.encode_extra_views(extras["a"].images, extras["a"].rotations)
+
+
+def test_extra_views_query_like_copies_go_through_each_query_power_in_turn():
+    """With ``query_mask_choices`` the net adapts on copies through every power its queries will be encoded
+    at: copy i of the extra views through the segmenter's own power for even i, through the choice for odd."""
+    seg = segmenter.Segmenter(WIDTHS, segmenter.init_variables(jax.random.key(0), WIDTHS, CROP))
+    plain = _predictor().with_adapt_steps(2, 3e-3).with_segmenter(seg)
+    images, masks = _images(5, CROP), np.zeros((5, CROP, CROP), bool)
+    masks[:, 4:12, 3:13] = True
+    extra = plain.with_query_mask_choices([3]).encode_extra_views(images, _rotations(5), masks)
+    copies = adapt.query_views(images, masks, 1, plain.adapt_config.seed)[0]
+    through_p = plain.encode_queries(copies)
+    through_p3 = plain.with_segmenter(seg._replace(query_mask_power=3.0)).encode_queries(copies)
+    assert np.abs(through_p - through_p3).max() > 1e-3
+    chex.assert_shape(extra.latents, (10, *through_p.shape[1:]))
+    np.testing.assert_allclose(extra.latents[:5], plain.encode(images), atol=1e-5)
+    np.testing.assert_allclose(extra.latents[5::2], through_p[0::2], atol=1e-5)
+    np.testing.assert_allclose(extra.latents[6::2], through_p3[1::2], atol=1e-5)
+    np.testing.assert_allclose(plain.encode_extra_views(images, _rotations(5), masks).latents[5:], through_p, atol=1e-5)

@@ -523,7 +523,9 @@ class Predictor:
         ``extra_images`` (N, H, W, 3) with ``extra_rotations`` (N, 3, 3): more labelled views of the object
         (renders of its mesh besides the references), never references: each step predicts some of them
         from every reference instead of holding references out (adapt.ExtraViews). With ``extra_masks``
-        (N, H, W) each is shown as itself and as a query-like copy (adapt.query_views, one copy each). Where
+        (N, H, W) each is shown as itself and as a query-like copy (adapt.query_views, one copy each; with
+        :attr:`query_mask_choices` the copies go through the queries' powers in turn, as :meth:`predict`'s
+        encodings of a query will). Where
         the references are dense enough, some choose the object's estimate instead (:meth:`onboard_latents`).
 
         ``inplane_aug``: the policy (``inplane.POLICIES``; None: this model's :attr:`inplane_aug`)
@@ -545,7 +547,7 @@ class Predictor:
             raise ValueError("`extra_rotations` and `extra_masks` come with `extra_images`")
         views, view_rotations = self.reference_views(images, ref_rotations, inplane_aug)
         with_masks = masks is not None and self.uses_masks
-        adapted, encode, encode_queries = None, self._encode, self._encode_queries
+        adapted = None
         if with_masks:
             masks = self._resized_masks(masks)
             seg_images, seg_masks = images, masks[..., 0] > 0.5
@@ -553,11 +555,7 @@ class Predictor:
                 seg_images = np.concatenate([seg_images, extra_images])
                 seg_masks = np.concatenate([seg_masks, extra_masks])
             adapted = self._adapted_segmenter(seg_images, seg_masks)
-        if adapted is not None:
-            encode, encode_queries = (
-                encoders.make_batched_encode(self._with_segmenter_variables(encoder, adapted), BATCH_SIZE)
-                for encoder in (self._image_encoder, self._query_encoder)
-            )
+        encode, *encode_queries = self._batched_encodes(adapted)
         query_latents, extra = None, None
         if extra_images is not None:
             extra = self._extra_views(extra_images, extra_rotations, extra_masks, encode, encode_queries)
@@ -566,7 +564,7 @@ class Predictor:
             copies = adapt.query_views(
                 _as_uint8(views), view_masks[..., 0] > 0.5, self.adapt_query_views, self.adapt_config.seed
             )
-            query_latents = encode_queries(copies.reshape(-1, *copies.shape[2:]).astype(np.float32) / 255.0)
+            query_latents = encode_queries[0](copies.reshape(-1, *copies.shape[2:]).astype(np.float32) / 255.0)
             query_latents = query_latents.reshape(*copies.shape[:2], *query_latents.shape[1:])
         onboarded = self.onboard_latents(encode(views), view_rotations, symmetries, query_latents, extra)
         return onboarded._replace(segmenter=adapted)
@@ -604,7 +602,16 @@ class Predictor:
                 "onboard(..., extra_images=...)"
             )
         checked = self._checked_extra(extra_images, extra_rotations, extra_masks)
-        return self._extra_views(*checked, self._encode, self._encode_queries)
+        encode, *encode_queries = self._batched_encodes(None)
+        return self._extra_views(*checked, encode, encode_queries)
+
+    def _batched_encodes(self, segmenter_variables: dict | None) -> list:
+        """Batched encode functions: the references', then the queries' at the segmenter's own power and at
+        each of :attr:`query_mask_choices`; behind ``segmenter_variables`` where given (an adapted segmenter)."""
+        used = (self._image_encoder, self._query_encoder, *self._choice_encoders)
+        if segmenter_variables is not None:
+            used = tuple(self._with_segmenter_variables(encoder, segmenter_variables) for encoder in used)
+        return [encoders.make_batched_encode(encoder, BATCH_SIZE) for encoder in used]
 
     def _resized_masks(self, masks) -> np.ndarray:
         """Masks (N, H, W) as float images (N, S, S, 3) at the crop size, resized as the images are."""
@@ -616,11 +623,17 @@ class Predictor:
 
     def _extra_views(self, images, extra_rotations, masks, encode, encode_queries) -> adapt.ExtraViews:
         """Prepared extra views as adapt.ExtraViews: encoded as references are, and with masks also once
-        each as a query-like copy encoded as queries are."""
+        each as a query-like copy, copy i through ``encode_queries[i % len(encode_queries)]`` (the queries'
+        encodings: the segmenter's own power, then each of :attr:`query_mask_choices`)."""
         latents, labels = encode(images), np.asarray(extra_rotations, np.float32)
         if masks is not None:
-            copies = adapt.query_views(_as_uint8(images), masks, 1, self.adapt_config.seed)[0]
-            latents = np.concatenate([latents, encode_queries(copies.astype(np.float32) / 255.0)])
+            copies = (
+                adapt.query_views(_as_uint8(images), masks, 1, self.adapt_config.seed)[0].astype(np.float32) / 255.0
+            )
+            copy_latents = np.empty_like(latents)
+            for first, encode_copies in enumerate(encode_queries[: len(copies)]):
+                copy_latents[first :: len(encode_queries)] = encode_copies(copies[first :: len(encode_queries)])
+            latents = np.concatenate([latents, copy_latents])
             labels = np.concatenate([labels, labels])
         return adapt.ExtraViews(latents, labels)
 
