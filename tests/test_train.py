@@ -348,6 +348,13 @@ def test_query_mask_choices_keep_each_querys_least_spread_prediction(reference_r
     out = protocol.object_predictions(choosing, views, 4)
     _, query_idx, _ = protocol._split(views, 4)
     np.testing.assert_allclose(out["model"], choosing.predict(out["onboarded"], queries[:12][query_idx]), atol=1e-6)
+    twin = ObjectViews("obj", queries[12:], views.rotations, None)  # the same references, other looks
+    spreads = iter([1.0, 1.0, 0.0])  # power 3 is the least spread for every twin query
+    monkeypatch.setattr(confidence, "attention_spread_deg", lambda R, *_: np.full(len(R), next(spreads)))
+    twin_model = protocol.twin_predictions(choosing, out, twin, 4)["model"]
+    monkeypatch.undo()
+    sharp = plain.with_segmenter(seg._replace(query_mask_power=3.0))
+    np.testing.assert_allclose(twin_model, sharp.predict(out["onboarded"], queries[12:][query_idx]), atol=1e-6)
     with pytest.raises(ValueError, match="`query_mask_choices` are powers of a segmenter's foreground"):
         trained.with_query_mask_choices([3])
     with pytest.raises(ValueError, match="`query_mask_choices` must be a positive number, got -1"):

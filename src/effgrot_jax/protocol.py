@@ -261,9 +261,7 @@ def object_predictions(
         if extra is not None and not isinstance(extra, adapt.ExtraViews):
             extra = encoded_extra_views(predictor, extra)
         onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries, extra=extra)
-    chosen = None
-    if predictor.query_mask_choices:  # each query encoded at several powers: predicted from its image
-        chosen = predictor.predict(onboarded, _query_crops(obj, query_idx))
+    chosen = _chosen_from_images(predictor, onboarded, _query_crops(obj, query_idx))
     return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations, chosen)
 
 
@@ -271,17 +269,24 @@ def twin_predictions(predictor, predictions: dict, twin, k: int) -> dict:
     """:func:`object_predictions` output for ``twin`` with ``k`` references, predicted by the onboarding in
     ``predictions`` (that function's output for ``k`` references of an object with the same reference pool,
     masks, symmetries and extra views, and other queries; e.g. views on black, and ``twin`` their photo
-    copies) without onboarding again."""
+    copies) without onboarding again; with ``query_mask_choices`` "model" from the twin's query images, as there."""
     ref_idx, query_idx, query_rotations = _split(twin, k)
     onboarded_rotations = np.asarray(predictions["ref_rotations"])
     twin_rotations = np.asarray(pool_and_queries(twin)[1].rotations[ref_idx])
     nearest = np.abs(onboarded_rotations[None] - twin_rotations[:, None]).max(axis=(2, 3)).min(axis=1)
     if len(onboarded_rotations) % k or np.any(nearest > 1e-5):
         raise ValueError(f"`predictions` were onboarded with other references than {twin.name!r}'s {k}")
-    onboarded = predictions["onboarded"]
-    query_latents = predictor.encode_queries(_query_crops(twin, query_idx), onboarded)
+    onboarded, crops = predictions["onboarded"], _query_crops(twin, query_idx)
+    query_latents = predictor.encode_queries(crops, onboarded)
     ref_latents, ref_rotations = predictions["ref_latents"], predictions["ref_rotations"]
-    return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations)
+    chosen = _chosen_from_images(predictor, onboarded, crops)
+    return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations, chosen)
+
+
+def _chosen_from_images(predictor, onboarded, crops) -> np.ndarray | None:
+    """The model's rotations (Q, 3, 3) of query crops where the predictor has ``query_mask_choices``
+    (each query encoded at several powers: ``Predictor.predict`` from the images), else None."""
+    return predictor.predict(onboarded, crops) if predictor.query_mask_choices else None
 
 
 def _split(obj, k: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
