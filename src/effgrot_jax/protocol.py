@@ -261,7 +261,7 @@ def object_predictions(
         if extra is not None and not isinstance(extra, adapt.ExtraViews):
             extra = encoded_extra_views(predictor, extra)
         onboarded = predictor.onboard_latents(ref_latents, ref_rotations, symmetries, extra=extra)
-    chosen = _chosen_from_images(predictor, onboarded, _query_crops(obj, query_idx))
+    chosen = _chosen_from_images(predictor, onboarded, obj, query_idx)
     return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations, chosen)
 
 
@@ -276,17 +276,20 @@ def twin_predictions(predictor, predictions: dict, twin, k: int) -> dict:
     nearest = np.abs(onboarded_rotations[None] - twin_rotations[:, None]).max(axis=(2, 3)).min(axis=1)
     if len(onboarded_rotations) % k or np.any(nearest > 1e-5):
         raise ValueError(f"`predictions` were onboarded with other references than {twin.name!r}'s {k}")
-    onboarded, crops = predictions["onboarded"], _query_crops(twin, query_idx)
-    query_latents = predictor.encode_queries(crops, onboarded)
+    onboarded = predictions["onboarded"]
+    query_latents = predictor.encode_queries(_query_crops(twin, query_idx), onboarded)
     ref_latents, ref_rotations = predictions["ref_latents"], predictions["ref_rotations"]
-    chosen = _chosen_from_images(predictor, onboarded, crops)
+    chosen = _chosen_from_images(predictor, onboarded, twin, query_idx)
     return _predictions(predictor, onboarded, ref_latents, ref_rotations, query_latents, query_rotations, chosen)
 
 
-def _chosen_from_images(predictor, onboarded, crops) -> np.ndarray | None:
-    """The model's rotations (Q, 3, 3) of query crops where the predictor has ``query_mask_choices``
-    (each query encoded at several powers: ``Predictor.predict`` from the images), else None."""
-    return predictor.predict(onboarded, crops) if predictor.query_mask_choices else None
+def _chosen_from_images(predictor, onboarded, obj, query_idx: np.ndarray | None) -> np.ndarray | None:
+    """The model's rotations (Q, 3, 3) of ``obj``'s query crops (:func:`_query_crops`) where the predictor has
+    ``query_mask_choices`` (each query encoded at several powers: ``Predictor.predict`` from the images), else
+    None, without touching the images (an object given as latents may have none)."""
+    if not predictor.query_mask_choices:
+        return None
+    return predictor.predict(onboarded, _query_crops(obj, query_idx))
 
 
 def _split(obj, k: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
