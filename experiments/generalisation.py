@@ -312,6 +312,24 @@ class Unfinished(NamedTuple):
     errors: dict
 
 
+def on_new_symmetries(resumed: Unfinished, objects, symmetries: str | None, label: str) -> Unfinished:
+    """``resumed`` (an unfinished condition's errors) on the test set's symmetries now, of digest
+    ``symmetries``: the errors of the objects scored without symmetries that have none now are kept (a
+    ``models_info.json`` written later changes only the symmetric objects' errors); the others are
+    computed again."""
+    plain = {obj.name for obj in objects if protocol.object_symmetries(obj) is None}
+    kept = {
+        k: {name: e for name, e in by_object.items() if name in plain and "symmetry_aware" not in e}
+        for k, by_object in resumed.errors.items()
+    }
+    again = sorted({name for k, by_object in resumed.errors.items() for name in by_object if name not in kept[k]})
+    print(
+        f"{label}: its test set's symmetries changed: {', '.join(again) or 'no finished object'} computed again",
+        file=sys.stderr,
+    )
+    return Unfinished(symmetries, kept)
+
+
 def reused_results(args, settings: dict) -> tuple[dict, dict]:
     """What the run starts from: ``{label: results}`` of the finished conditions and ``{label:
     Unfinished}`` (errors of :func:`protocol.per_query_errors`) of the finished objects of unfinished
@@ -574,13 +592,12 @@ def main(argv: list[str]) -> dict:
             continue
         print("== " + "\n== ".join(c.label for c in group), file=sys.stderr)
         data = group[0].data
+        loaded = common.load_test_objects(str(folders[data]), "test", predictor.crop_size, args.max_objects)
         symmetries = symmetries_digest(folders[data])
         for condition in group:
             resumed = unfinished.get(condition.label)
             if resumed is not None and resumed.symmetries != symmetries:
-                print(f"{condition.label}: its test set's symmetries changed: computed again", file=sys.stderr)
-                del unfinished[condition.label]
-        loaded = common.load_test_objects(str(folders[data]), "test", predictor.crop_size, args.max_objects)
+                unfinished[condition.label] = on_new_symmetries(resumed, loaded, symmetries, condition.label)
         objects = {
             c.label: condition_objects(
                 loaded, c.photos, args.query_jitter, args.seed, args.photo_split, args.references_on_black

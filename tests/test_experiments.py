@@ -602,6 +602,9 @@ def test_every_condition_has_other_renders_that_a_command_makes():
         assert other == test_set  # seen alike otherwise
 
 
+ABOUT_Z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}  # a models_info.json entry
+
+
 def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str], Path]:
     """generalisation.py's arguments for the tabletop black condition with ``--out-json`` and ``--resume``."""
     root = tmp_path / "data"
@@ -610,6 +613,15 @@ def resumed_run_args(workspace, trained, tmp_path, refs: str) -> tuple[list[str]
     out = tmp_path / "general.json"
     args = ["--checkpoint", str(trained), "--data-root", str(root), "--refs", refs, "--out-json", str(out)]
     return [*args, "--only", "procedural, tabletop, black", "--resume", *outputs(workspace)], out
+
+
+def copied_test_set(workspace, tmp_path) -> Path:
+    """The tabletop test set of :func:`resumed_run_args` as a copy, so that a models_info.json written into
+    it stays in the test."""
+    test_set = tmp_path / "data" / "procedural_test"
+    test_set.unlink()
+    shutil.copytree(workspace["test"], test_set)
+    return test_set
 
 
 def test_generalisation_resumes_the_conditions_it_saved_and_only_for_the_same_settings(
@@ -646,15 +658,12 @@ def test_generalisation_scores_symmetric_objects_and_recomputes_when_their_symme
 ):
     generalisation = script("generalisation")
     args, out = resumed_run_args(workspace, trained, tmp_path, "4")
-    test_set = tmp_path / "data" / "procedural_test"
-    test_set.unlink()
-    shutil.copytree(workspace["test"], test_set)  # a copy: its models_info.json stays in this test
+    test_set = copied_test_set(workspace, tmp_path)
     plain = generalisation.main(args)["procedural, tabletop, black"]
     assert plain["symmetries"] is None and not any(o["symmetric"] for o in plain["refs"]["4"]["per_object"].values())
     assert set(plain["view_digests"]) == set(plain["refs"]["4"]["per_object"])  # each scored object's renders
     first = generalisation.renders.open_renders(test_set).object_names("test")[0]
-    about_z = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
-    (test_set / "models_info.json").write_text(json.dumps({first: about_z}))
+    (test_set / "models_info.json").write_text(json.dumps({first: ABOUT_Z}))
     aware = generalisation.main(args)["procedural, tabletop, black"]  # computed again, with the symmetries
     entry = aware["refs"]["4"]
     assert aware["symmetries"] is not None and entry["per_object"][first]["symmetric"]
@@ -781,7 +790,7 @@ def test_generalisation_killed_mid_condition_resumes_at_the_object(workspace, tr
 def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(workspace, trained, tmp_path, monkeypatch):
     """With ``--only``, the unfinished objects of conditions not run stay in ``--out-json`` with their
     symmetries; a finished row whose test set is not here is kept (nothing to find changed); an
-    unfinished one whose symmetries changed is computed again."""
+    unfinished one's object that loses its symmetries is computed again."""
     generalisation = script("generalisation")
     args, out = resumed_run_args(workspace, trained, tmp_path, "4")
     test_sets = {}
@@ -790,7 +799,7 @@ def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(works
         shutil.copytree(workspace["test"], test_sets.setdefault(name, tmp_path / "data" / name))
     first = generalisation.renders.open_renders(test_sets["procedural_test"]).object_names("test")[0]
     for folder in test_sets.values():
-        (folder / "models_info.json").write_text(json.dumps({first: {"symmetries_continuous": []}}))
+        (folder / "models_info.json").write_text(json.dumps({first: ABOUT_Z}))
     sphere = "procedural, whole sphere, roll +-30, black"
     evaluate, evaluated = generalisation.protocol.per_query_errors, []
     side = tmp_path / "sphere.json"
@@ -844,6 +853,28 @@ def test_generalisation_keeps_what_it_did_not_run_and_what_it_cannot_check(works
     out.write_text(json.dumps(saved))
     with pytest.raises(ValueError, match=r"other settings \(extra\)"):  # a key only the file has is named too
         generalisation.main(args)
+
+
+def test_generalisation_resumed_on_a_new_symmetries_file_keeps_the_objects_it_leaves_without_symmetries(
+    workspace, trained, tmp_path, monkeypatch
+):
+    generalisation = script("generalisation")
+    args, out = resumed_run_args(workspace, trained, tmp_path, "4")
+    test_set = copied_test_set(workspace, tmp_path)
+    evaluate, evaluated = generalisation.protocol.per_query_errors, []
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated, killed_after=1))
+    with pytest.raises(KeyboardInterrupt):
+        generalisation.main(args)  # one object scored, without symmetries
+    first, second = generalisation.renders.open_renders(test_set).object_names("test")
+    assert evaluated == [first]
+    (test_set / "models_info.json").write_text(json.dumps({second: ABOUT_Z}))
+    monkeypatch.setattr(generalisation.protocol, "per_query_errors", recorded(evaluate, evaluated))
+    resumed = generalisation.main(args)["procedural, tabletop, black"]
+    assert evaluated == [first, second]  # the first kept: it has no symmetries then or now
+    assert resumed["refs"]["4"]["per_object"][second]["symmetric"] and resumed["symmetries"] is not None
+    monkeypatch.undo()
+    fresh = generalisation.main([*args, "--out-json", str(tmp_path / "fresh.json")])["procedural, tabletop, black"]
+    assert resumed == fresh
 
 
 def test_onboard_cost_times_both_layouts_with_and_without_adaptation(workspace, trained, tmp_path):
