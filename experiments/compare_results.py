@@ -6,8 +6,10 @@ The two must have been scored on the same views (:data:`VIEW_SETTINGS`); the mod
 
     python experiments/compare_results.py experiments/results/general_machined.json ~/runs/stage8.json
 
-``--per-object`` also lists every object; ``--only`` picks conditions as generalisation.py's does. Objects
-whose renders differ between the two files (their view digests, where both files hold them) are named below the table.
+``--per-object`` also lists every object; ``--only`` picks conditions as generalisation.py's does;
+``--symmetry-aware`` compares the symmetry-aware values. Objects whose renders differ between the two files (their view
+digests, where both files hold them), and with ``--symmetry-aware`` those only one file scored with symmetries, are
+named below the table.
 """
 
 from __future__ import annotations
@@ -57,15 +59,48 @@ def objects_rendered_otherwise(first: dict, second: dict, only: str | None) -> d
     return found
 
 
-def per_object(saved: dict, method: str, metric: str) -> dict:
-    """``{condition: {k: {object: value}}}`` of one results file, finished or not."""
+def scored_objects(saved: dict) -> dict:
+    """``{condition: {k: {object: its per_object entry}}}`` of one results file, finished or not."""
     found = {}
     parts = [(label, entry["refs"]) for label, entry in saved["conditions"].items()]
     parts += [(label, protocol.summarize(by_k)) for label, by_k in saved.get("unfinished", {}).items()]
     for label, refs in parts:
         for k, entry in refs.items():
-            values = found.setdefault(label, {}).setdefault(int(k), {})
-            values.update({name: o[method][metric] for name, o in entry["per_object"].items() if method in o})
+            found.setdefault(label, {}).setdefault(int(k), {}).update(entry["per_object"])
+    return found
+
+
+def per_object(scored: dict, method: str, metric: str, symmetry_aware: bool = False) -> dict:
+    """``{condition: {k: {object: value}}}`` of :func:`scored_objects` output; ``symmetry_aware``: the value up
+    to each object's symmetries (the plain one for objects scored without)."""
+    return {
+        label: {
+            k: {
+                name: (o["symmetry_aware"] if symmetry_aware else o)[method][metric]
+                for name, o in by_object.items()
+                if method in o
+            }
+            for k, by_object in by_k.items()
+        }
+        for label, by_k in scored.items()
+    }
+
+
+def symmetric_in_one_file(first: dict, second: dict, only: str | None) -> dict[str, list[str]]:
+    """``{condition: objects}`` of :func:`scored_objects` outputs that one file scored with symmetries and the other
+    without (its test set had no models_info.json then): there a symmetry-aware difference is the scoring's."""
+    found = {}
+    for label in [c.label for c in generalisation.select_conditions(only)]:
+        if label not in first or label not in second:
+            continue
+        differing = {
+            name
+            for k in set(first[label]) & set(second[label])
+            for name in set(first[label][k]) & set(second[label][k])
+            if first[label][k][name]["symmetric"] != second[label][k][name]["symmetric"]
+        }
+        if differing:
+            found[label] = sorted(differing)
     return found
 
 
@@ -100,18 +135,28 @@ def main(argv: list[str]) -> list[list]:
     parser.add_argument("--metric", choices=protocol.METRICS, default="acc15")
     parser.add_argument("--only", default=None, help="semicolon-separated substrings of the conditions' labels")
     parser.add_argument("--per-object", action="store_true", help="also a row per object")
+    parser.add_argument(
+        "--symmetry-aware", action="store_true", help="the metric up to each symmetric object's symmetries"
+    )
     args = parser.parse_args(argv)
+    if args.symmetry_aware and args.method not in protocol.SYMMETRY_AWARE:
+        raise ValueError(f"--symmetry-aware scores {', '.join(protocol.SYMMETRY_AWARE)}, not {args.method}")
     saved = [read_results(path) for path in (args.first, args.second)]
     check_same_views(*saved)
-    first, second = (per_object(results, args.method, args.metric) for results in saved)
+    scored = [scored_objects(results) for results in saved]
+    first, second = (per_object(s, args.method, args.metric, args.symmetry_aware) for s in scored)
     rows = comparison_rows(first, second, args.only, args.per_object)
     if not rows:
         raise ValueError(f"`{args.first}` and `{args.second}` share no scored object of the chosen conditions")
     header = ["condition", "K", "objects", "first", "second", "second - first", "paired SE", "second ahead / behind"]
-    print(f"{args.method} {args.metric}: first {args.first}, second {args.second}\n")
+    scoring = " (symmetry-aware)" if args.symmetry_aware else ""
+    print(f"{args.method} {args.metric}{scoring}: first {args.first}, second {args.second}\n")
     print(common.markdown_table(header, rows))
     for label, names in objects_rendered_otherwise(*saved, args.only).items():
         print(f"\n{label}: the two files saw other renders of {', '.join(names)}")
+    if args.symmetry_aware:
+        for label, names in symmetric_in_one_file(*scored, args.only).items():
+            print(f"\n{label}: one file scored {', '.join(names)} with symmetries, the other without")
     return rows
 
 

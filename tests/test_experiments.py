@@ -754,6 +754,18 @@ def test_compare_results_pairs_the_objects_both_files_scored(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"other views \(seed differ\)"):
         script("compare_results").main([paths[0], str(tmp_path / "seed.json")])
 
+    symmetric = errors({4: {"a": [1, 20], "b": [30, 40]}})
+    symmetric[4]["a"]["symmetry_aware"] = {m: np.asarray([1.0, 2.0]) for m in protocol.SYMMETRY_AWARE}
+    aware = {"settings": {}, "conditions": {label: {"refs": protocol.summarize(symmetric)}}}
+    (tmp_path / "aware.json").write_text(json.dumps(aware, default=lambda a: a.tolist()))
+    capsys.readouterr()
+    rows = script("compare_results").main([paths[0], str(tmp_path / "aware.json"), "--symmetry-aware"])
+    assert rows[0][3:6] == [25.0, 50.0, "+25.0"]  # a: 50 -> 100 within 15 deg up to its symmetries, b: 0 as before
+    assert capsys.readouterr().out.endswith(f"{label}: one file scored a with symmetries, the other without\n")
+    assert script("compare_results").main([paths[0], str(tmp_path / "aware.json")])[0][3:6] == [25.0, 25.0, "+0.0"]
+    with pytest.raises(ValueError, match="not retrieval"):
+        script("compare_results").main([*paths, "--symmetry-aware", "--method", "retrieval"])
+
 
 def recorded(evaluate, evaluated: list, killed_after: int | None = None):
     """``evaluate`` (protocol.per_query_errors, one object a call) appending each object's name to
