@@ -73,17 +73,12 @@ def scored_objects(saved: dict) -> dict:
 def per_object(scored: dict, method: str, metric: str, symmetry_aware: bool = False) -> dict:
     """``{condition: {k: {object: value}}}`` of :func:`scored_objects` output; ``symmetry_aware``: the value up
     to each object's symmetries (the plain one for objects scored without)."""
-    return {
-        label: {
-            k: {
-                name: (o["symmetry_aware"] if symmetry_aware else o)[method][metric]
-                for name, o in by_object.items()
-                if method in o
-            }
-            for k, by_object in by_k.items()
-        }
-        for label, by_k in scored.items()
-    }
+    found = {}
+    for label, by_k in scored.items():
+        for k, by_object in by_k.items():
+            scores = {name: o["symmetry_aware"] if symmetry_aware else o for name, o in by_object.items()}
+            found.setdefault(label, {})[k] = {name: o[method][metric] for name, o in scores.items() if method in o}
+    return found
 
 
 def symmetric_in_one_file(first: dict, second: dict, only: str | None) -> dict[str, list[str]]:
